@@ -1,0 +1,1 @@
+"""Obstacle tracking: motion models, EKF tracker, R estimators, SDAE/DAE, metrics (pure numpy/torch)."""

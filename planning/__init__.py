@@ -1,0 +1,1 @@
+"""Planning: global paths, MPC and baselines behind one planner interface (pure numpy/casadi)."""

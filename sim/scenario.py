@@ -1,0 +1,461 @@
+"""Scenario files (TOML): schema as frozen dataclasses, validated on load.
+
+Every error is a :class:`ScenarioError` whose message names the file, the field (as a dotted path such as
+``moving_obstacles[1].motion.velocity``) and what was expected, so the CLI can print one line and exit.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from dataclasses import MISSING, dataclass, field, fields, replace
+from pathlib import Path
+from typing import Any
+
+NOISE_KINDS = ("none", "white", "pink", "brown", "blue")
+#: spectral exponent alpha of each noise kind (power ~ 1/f^alpha)
+NOISE_ALPHA = {"white": 0.0, "pink": 1.0, "brown": 2.0, "blue": -1.0}
+
+MOTION_MODELS = (
+    "constant_velocity",
+    "unicycle",
+    "circular",
+    "random_acceleration",
+    "stop_and_go",
+    "trajectory",
+    "eth_ucy",
+)
+
+
+class ScenarioError(ValueError):
+    """A scenario file (or scenario value) that does not satisfy the schema."""
+
+
+@dataclass(frozen=True)
+class Arena:
+    """Rectangular arena [m]; walls are placed on its border."""
+
+    x_min: float = -2.0
+    x_max: float = 14.0
+    y_min: float = -2.0
+    y_max: float = 12.0
+    walls: bool = True
+
+
+@dataclass(frozen=True)
+class RobotSpec:
+    """Robot start pose and goal.
+
+    Attributes:
+        start: start position (x, y) [m].
+        start_heading_rad: start heading [rad].
+        goal: goal position (x, y) [m].
+        goal_tolerance_m: goal reached within this distance [m].
+        max_speed_mps: forward speed limit [m/s].
+        max_turn_rate_radps: turn-rate limit [rad/s].
+    """
+
+    start: tuple[float, float] = (0.0, 0.0)
+    start_heading_rad: float = 0.0
+    goal: tuple[float, float] = (10.0, 10.0)
+    goal_tolerance_m: float = 0.3
+    max_speed_mps: float = 1.0
+    max_turn_rate_radps: float = 2.0
+
+
+@dataclass(frozen=True)
+class SensorSpec:
+    """Rangefinder ring: ``num_rays`` rays evenly over 360 degrees, ray 0 along the robot's heading."""
+
+    num_rays: int = 36
+    max_range_m: float = 5.0
+
+
+@dataclass(frozen=True)
+class NoiseSpec:
+    """Range noise.
+
+    Attributes:
+        kind: one of ``none, white, pink, brown, blue``.
+        sigma_m: standard deviation of the range noise at zero range [m].
+        sigma_per_m: growth of the standard deviation per metre of range [m/m].
+        dropout_prob: probability that a ray returns nothing (a miss) at a tick.
+    """
+
+    kind: str = "none"
+    sigma_m: float = 0.0
+    sigma_per_m: float = 0.0
+    dropout_prob: float = 0.0
+
+
+@dataclass(frozen=True)
+class StaticObstacleSpec:
+    """A static obstacle: ``shape`` box (``size`` = half extents) or cylinder (``radius_m``)."""
+
+    name: str
+    shape: str
+    center: tuple[float, float]
+    size: tuple[float, float] = (0.5, 0.5)
+    radius_m: float = 0.5
+    yaw_rad: float = 0.0
+
+
+@dataclass(frozen=True)
+class MotionSpec:
+    """Motion model of a moving obstacle and its parameters (unused parameters keep their defaults).
+
+    Attributes:
+        model: one of ``constant_velocity, unicycle, circular, random_acceleration, stop_and_go, trajectory,
+            eth_ucy``.
+        start: start position (x, y) [m] (constant_velocity, unicycle, random_acceleration, stop_and_go).
+        velocity: velocity (vx, vy) [m/s] (constant_velocity, stop_and_go; initial for random_acceleration).
+        heading_rad: initial heading [rad] (unicycle).
+        speed_mps: mean speed [m/s] (unicycle).
+        speed_amplitude_mps: amplitude of the sinusoidal speed variation [m/s] (unicycle).
+        speed_period_s: period of the speed variation [s] (unicycle).
+        turn_rate_radps: mean turn rate [rad/s] (unicycle).
+        turn_rate_amplitude_radps: amplitude of the sinusoidal turn-rate variation [rad/s] (unicycle).
+        turn_rate_period_s: period of the turn-rate variation [s] (unicycle).
+        center: circle centre (x, y) [m] (circular).
+        circle_radius_m: circle radius [m] (circular).
+        angular_speed_radps: angular speed on the circle [rad/s], sign gives the direction (circular).
+        phase_rad: angle of the start point on the circle [rad] (circular).
+        accel_sigma_mps2: standard deviation of the random acceleration [m/s^2] (random_acceleration).
+        max_speed_mps: speed cap [m/s] (random_acceleration).
+        go_s: duration of each moving phase [s] (stop_and_go).
+        stop_s: duration of each stopped phase [s] (stop_and_go).
+        file: trajectory file, relative to the scenario file (trajectory: CSV ``t,id,x,y``; eth_ucy: text).
+        track_id: id of the trajectory in the file (trajectory, eth_ucy).
+        frame_period_s: seconds per frame of an ETH/UCY file (0.4; 0.667 for biwi_eth) (eth_ucy).
+        offset: shift added to replayed positions (x, y) [m] (trajectory, eth_ucy).
+        time_offset_s: the replay starts this far into the recording [s] (trajectory, eth_ucy).
+    """
+
+    model: str
+    start: tuple[float, float] = (0.0, 0.0)
+    velocity: tuple[float, float] = (0.0, 0.0)
+    heading_rad: float = 0.0
+    speed_mps: float = 0.5
+    speed_amplitude_mps: float = 0.0
+    speed_period_s: float = 10.0
+    turn_rate_radps: float = 0.0
+    turn_rate_amplitude_radps: float = 0.0
+    turn_rate_period_s: float = 10.0
+    center: tuple[float, float] = (0.0, 0.0)
+    circle_radius_m: float = 1.0
+    angular_speed_radps: float = 0.5
+    phase_rad: float = 0.0
+    accel_sigma_mps2: float = 0.3
+    max_speed_mps: float = 1.2
+    go_s: float = 3.0
+    stop_s: float = 2.0
+    file: str = ""
+    track_id: int = 1
+    frame_period_s: float = 0.4
+    offset: tuple[float, float] = (0.0, 0.0)
+    time_offset_s: float = 0.0
+
+
+@dataclass(frozen=True)
+class MovingObstacleSpec:
+    """A moving obstacle: a cylinder of ``radius_m`` [m] following ``motion``."""
+
+    name: str
+    radius_m: float
+    motion: MotionSpec
+
+
+@dataclass(frozen=True)
+class ComponentSpec:
+    """A component chosen by name with its settings (estimator, planner)."""
+
+    name: str
+    settings: dict[str, Any] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """A complete episode description.
+
+    Attributes:
+        name: short identifier.
+        description: one line for ``sdaenav scenarios``.
+        duration_s: episode length [s].
+        control_period_s: time between control ticks [s].
+        physics_timestep_s: MuJoCo timestep [s].
+        seed: default seed (the CLI's ``--seed`` overrides it).
+        arena, robot, sensor, noise: see their classes.
+        static_obstacles, moving_obstacles: obstacle lists.
+        estimator, planner: components chosen by name.
+        source: file the scenario was read from (for relative paths and messages).
+    """
+
+    name: str
+    description: str = ""
+    duration_s: float = 30.0
+    control_period_s: float = 0.1
+    physics_timestep_s: float = 0.002
+    seed: int = 0
+    arena: Arena = field(default_factory=Arena)
+    robot: RobotSpec = field(default_factory=RobotSpec)
+    sensor: SensorSpec = field(default_factory=SensorSpec)
+    noise: NoiseSpec = field(default_factory=NoiseSpec)
+    static_obstacles: tuple[StaticObstacleSpec, ...] = ()
+    moving_obstacles: tuple[MovingObstacleSpec, ...] = ()
+    estimator: ComponentSpec = field(default_factory=lambda: ComponentSpec("ground-truth"))
+    planner: ComponentSpec = field(default_factory=lambda: ComponentSpec("go-to-goal"))
+    source: str = ""
+
+    def with_overrides(self, **changes: Any) -> Scenario:
+        """Copy with top-level fields replaced (re-validated)."""
+        out = replace(self, **changes)
+        validate_scenario(out)
+        return out
+
+    def resolve_path(self, relative: str) -> Path:
+        """Resolve a path written in the scenario file relative to that file."""
+        p = Path(relative)
+        if p.is_absolute() or not self.source:
+            return p
+        return Path(self.source).parent / p
+
+
+# ---------------------------------------------------------------------------------------------------------
+# Parsing
+# ---------------------------------------------------------------------------------------------------------
+
+_NESTED = {
+    "arena": Arena,
+    "robot": RobotSpec,
+    "sensor": SensorSpec,
+    "noise": NoiseSpec,
+}
+
+
+def _fail(where: str, path: str, expected: str, got: Any = None) -> ScenarioError:
+    got_txt = "" if got is None else f", got {got!r}"
+    return ScenarioError(f"{where}: field '{path}': expected {expected}{got_txt}")
+
+
+def _coerce(value: Any, annotation: str, where: str, path: str) -> Any:
+    """Convert a TOML value to the dataclass field type named by ``annotation``."""
+    if annotation == "float":
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            raise _fail(where, path, "a number", value)
+        if not math.isfinite(value):
+            raise _fail(where, path, "a finite number", value)
+        return float(value)
+    if annotation == "int":
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise _fail(where, path, "an integer", value)
+        return int(value)
+    if annotation == "str":
+        if not isinstance(value, str):
+            raise _fail(where, path, "a string", value)
+        return value
+    if annotation == "bool":
+        if not isinstance(value, bool):
+            raise _fail(where, path, "true or false", value)
+        return value
+    if annotation == "tuple[float, float]":
+        if (
+            not isinstance(value, list)
+            or len(value) != 2
+            or any(isinstance(v, bool) or not isinstance(v, int | float) for v in value)
+        ):
+            raise _fail(where, path, "a pair of numbers [x, y]", value)
+        return (float(value[0]), float(value[1]))
+    raise AssertionError(f"unsupported annotation {annotation}")
+
+
+def _build(cls: type, table: Any, where: str, path: str, skip: tuple[str, ...] = ()) -> Any:
+    """Build dataclass ``cls`` from a TOML table, rejecting unknown keys and wrong types."""
+    if not isinstance(table, dict):
+        raise _fail(where, path, "a table", table)
+    known = {f.name: f for f in fields(cls) if f.name not in skip}
+    unknown = sorted(set(table) - set(known))
+    if unknown:
+        prefix = f"{path}." if path else ""
+        raise _fail(where, prefix + unknown[0], f"one of the fields {', '.join(sorted(known))}")
+    kwargs = {}
+    for name, value in table.items():
+        sub = f"{path}.{name}" if path else name
+        kwargs[name] = _coerce(value, str(known[name].type), where, sub)
+    try:
+        return cls(**kwargs)
+    except TypeError:
+        missing = [
+            f.name
+            for f in fields(cls)
+            if f.name not in kwargs and f.name not in skip and f.default is MISSING and f.default_factory is MISSING
+        ]
+        raise _fail(where, f"{path}.{missing[0]}" if missing else path, "a value (required)") from None
+
+
+def _component(table: Any, where: str, path: str, default: str) -> ComponentSpec:
+    if table is None:
+        return ComponentSpec(default)
+    if not isinstance(table, dict):
+        raise _fail(where, path, "a table with 'name' and optional settings", table)
+    name = table.get("name", default)
+    if not isinstance(name, str):
+        raise _fail(where, f"{path}.name", "a string", name)
+    return ComponentSpec(name, {k: v for k, v in table.items() if k != "name"})
+
+
+def scenario_from_dict(data: dict[str, Any], where: str = "<scenario>") -> Scenario:
+    """Build and validate a :class:`Scenario` from a parsed TOML document."""
+    top_skip = (
+        "arena", "robot", "sensor", "noise", "static_obstacles", "moving_obstacles", "estimator", "planner",
+        "source",
+    )  # fmt: skip
+    flat = {k: v for k, v in data.items() if k not in top_skip}
+    if "source" in data:
+        raise _fail(where, "source", "no such field in a file (it is set on load)")
+    base = _build(Scenario, flat, where, "", skip=top_skip)
+    nested = {key: _build(cls, data.get(key, {}), where, key) for key, cls in _NESTED.items()}
+
+    statics = data.get("static_obstacles", [])
+    if not isinstance(statics, list):
+        raise _fail(where, "static_obstacles", "an array of tables [[static_obstacles]]", statics)
+    static_specs = tuple(_build(StaticObstacleSpec, s, where, f"static_obstacles[{i}]") for i, s in enumerate(statics))
+
+    movers = data.get("moving_obstacles", [])
+    if not isinstance(movers, list):
+        raise _fail(where, "moving_obstacles", "an array of tables [[moving_obstacles]]", movers)
+    moving_specs = []
+    for i, m in enumerate(movers):
+        path = f"moving_obstacles[{i}]"
+        if not isinstance(m, dict):
+            raise _fail(where, path, "a table", m)
+        if "motion" not in m:
+            raise _fail(where, f"{path}.motion", "a [moving_obstacles.motion] table (required)")
+        motion = _build(MotionSpec, m["motion"], where, f"{path}.motion")
+        rest = {k: v for k, v in m.items() if k != "motion"}
+        for key in ("name", "radius_m"):
+            if key not in rest:
+                raise _fail(where, f"{path}.{key}", "a value (required)")
+        extra = sorted(set(rest) - {"name", "radius_m"})
+        if extra:
+            raise _fail(where, f"{path}.{extra[0]}", "one of the fields motion, name, radius_m")
+        moving_specs.append(
+            MovingObstacleSpec(
+                name=_coerce(rest["name"], "str", where, f"{path}.name"),
+                radius_m=_coerce(rest["radius_m"], "float", where, f"{path}.radius_m"),
+                motion=motion,
+            )
+        )
+
+    scenario = replace(
+        base,
+        **nested,
+        static_obstacles=static_specs,
+        moving_obstacles=tuple(moving_specs),
+        estimator=_component(data.get("estimator"), where, "estimator", "ground-truth"),
+        planner=_component(data.get("planner"), where, "planner", "go-to-goal"),
+        source=where,
+    )
+    validate_scenario(scenario)
+    return scenario
+
+
+def load_scenario(path: str | Path) -> Scenario:
+    """Read and validate a scenario file; every problem raises :class:`ScenarioError` naming file and field."""
+    p = Path(path)
+    where = str(p)
+    if not p.is_file():
+        raise ScenarioError(f"{where}: no such scenario file")
+    try:
+        data = tomllib.loads(p.read_text(encoding="utf-8"))
+    except tomllib.TOMLDecodeError as exc:
+        raise ScenarioError(f"{where}: not valid TOML: {exc}") from None
+    except UnicodeDecodeError:
+        raise ScenarioError(f"{where}: not a UTF-8 text file") from None
+    return scenario_from_dict(data, where)
+
+
+# ---------------------------------------------------------------------------------------------------------
+# Validation of values (types were checked while parsing)
+# ---------------------------------------------------------------------------------------------------------
+
+
+def _check(ok: bool, where: str, path: str, expected: str, got: Any = None) -> None:
+    if not ok:
+        raise _fail(where, path, expected, got)
+
+
+def _inside(a: Arena, xy: tuple[float, float]) -> bool:
+    return a.x_min <= xy[0] <= a.x_max and a.y_min <= xy[1] <= a.y_max
+
+
+def validate_scenario(s: Scenario) -> None:
+    """Check values and cross-field rules; raise :class:`ScenarioError` on the first violation."""
+    w = s.source or "<scenario>"
+    _check(bool(s.name.strip()), w, "name", "a non-empty string", s.name)
+    _check(s.duration_s > 0, w, "duration_s", "a positive duration [s]", s.duration_s)
+    _check(s.physics_timestep_s > 0, w, "physics_timestep_s", "a positive timestep [s]", s.physics_timestep_s)
+    _check(
+        s.control_period_s >= s.physics_timestep_s,
+        w, "control_period_s", "a period [s] >= physics_timestep_s", s.control_period_s,
+    )  # fmt: skip
+    ratio = s.control_period_s / s.physics_timestep_s
+    _check(
+        abs(ratio - round(ratio)) < 1e-6,
+        w, "control_period_s", "an integer multiple of physics_timestep_s", s.control_period_s,
+    )  # fmt: skip
+    _check(s.seed >= 0, w, "seed", "a non-negative integer", s.seed)
+    a = s.arena
+    _check(a.x_max - a.x_min >= 1.0, w, "arena.x_max", "x_max at least 1 m above x_min", a.x_max)
+    _check(a.y_max - a.y_min >= 1.0, w, "arena.y_max", "y_max at least 1 m above y_min", a.y_max)
+    r = s.robot
+    _check(_inside(a, r.start), w, "robot.start", "a point inside the arena", list(r.start))
+    _check(_inside(a, r.goal), w, "robot.goal", "a point inside the arena", list(r.goal))
+    _check(r.goal_tolerance_m > 0, w, "robot.goal_tolerance_m", "a positive distance [m]", r.goal_tolerance_m)
+    _check(0 < r.max_speed_mps <= 2.0, w, "robot.max_speed_mps", "a speed in (0, 2] m/s", r.max_speed_mps)
+    _check(r.max_turn_rate_radps > 0, w, "robot.max_turn_rate_radps", "a positive rate", r.max_turn_rate_radps)
+    _check(1 <= s.sensor.num_rays <= 2048, w, "sensor.num_rays", "an integer in [1, 2048]", s.sensor.num_rays)
+    _check(s.sensor.max_range_m > 0, w, "sensor.max_range_m", "a positive range [m]", s.sensor.max_range_m)
+    n = s.noise
+    _check(n.kind in NOISE_KINDS, w, "noise.kind", f"one of {', '.join(NOISE_KINDS)}", n.kind)
+    _check(n.sigma_m >= 0, w, "noise.sigma_m", "a non-negative sigma [m]", n.sigma_m)
+    _check(n.sigma_per_m >= 0, w, "noise.sigma_per_m", "a non-negative growth [m/m]", n.sigma_per_m)
+    _check(0 <= n.dropout_prob < 1, w, "noise.dropout_prob", "a probability in [0, 1)", n.dropout_prob)
+    names: set[str] = set()
+    for i, o in enumerate(s.static_obstacles):
+        p = f"static_obstacles[{i}]"
+        _check(o.shape in ("box", "cylinder"), w, f"{p}.shape", "'box' or 'cylinder'", o.shape)
+        _check(bool(o.name) and o.name not in names, w, f"{p}.name", "a unique non-empty name", o.name)
+        names.add(o.name)
+        _check(_inside(a, o.center), w, f"{p}.center", "a point inside the arena", list(o.center))
+        if o.shape == "box":
+            _check(min(o.size) > 0, w, f"{p}.size", "positive half extents [m]", list(o.size))
+        else:
+            _check(o.radius_m > 0, w, f"{p}.radius_m", "a positive radius [m]", o.radius_m)
+    for i, m in enumerate(s.moving_obstacles):
+        p = f"moving_obstacles[{i}]"
+        _check(bool(m.name) and m.name not in names, w, f"{p}.name", "a unique non-empty name", m.name)
+        names.add(m.name)
+        _check(0 < m.radius_m <= 2.0, w, f"{p}.radius_m", "a radius in (0, 2] m", m.radius_m)
+        _validate_motion(m.motion, s, w, f"{p}.motion")
+
+
+def _validate_motion(mo: MotionSpec, s: Scenario, w: str, p: str) -> None:
+    _check(mo.model in MOTION_MODELS, w, f"{p}.model", f"one of {', '.join(MOTION_MODELS)}", mo.model)
+    if mo.model == "unicycle":
+        _check(mo.speed_period_s > 0, w, f"{p}.speed_period_s", "a positive period [s]", mo.speed_period_s)
+        _check(mo.turn_rate_period_s > 0, w, f"{p}.turn_rate_period_s", "a positive period [s]",
+               mo.turn_rate_period_s)  # fmt: skip
+    elif mo.model == "circular":
+        _check(mo.circle_radius_m > 0, w, f"{p}.circle_radius_m", "a positive radius [m]", mo.circle_radius_m)
+    elif mo.model == "random_acceleration":
+        _check(mo.accel_sigma_mps2 >= 0, w, f"{p}.accel_sigma_mps2", "a non-negative sigma", mo.accel_sigma_mps2)
+        _check(mo.max_speed_mps > 0, w, f"{p}.max_speed_mps", "a positive speed [m/s]", mo.max_speed_mps)
+    elif mo.model == "stop_and_go":
+        _check(mo.go_s > 0, w, f"{p}.go_s", "a positive duration [s]", mo.go_s)
+        _check(mo.stop_s >= 0, w, f"{p}.stop_s", "a non-negative duration [s]", mo.stop_s)
+    elif mo.model in ("trajectory", "eth_ucy"):
+        _check(bool(mo.file), w, f"{p}.file", "a path to a trajectory file")
+        _check(s.resolve_path(mo.file).is_file(), w, f"{p}.file", "an existing file", mo.file)
+        _check(mo.time_offset_s >= 0, w, f"{p}.time_offset_s", "a non-negative time [s]", mo.time_offset_s)
+        if mo.model == "eth_ucy":
+            _check(mo.frame_period_s > 0, w, f"{p}.frame_period_s", "a positive period [s]", mo.frame_period_s)
