@@ -166,6 +166,29 @@ class MovingObstacleSpec:
 
 
 @dataclass(frozen=True)
+class GeneratorSpec:
+    """Seeded random moving obstacles added to the scenario at run time (``sim.generate``).
+
+    Attributes:
+        kind: ``crossing_flows`` (obstacles stream across the start-goal line from both sides) or ``none``.
+        num_obstacles: how many obstacles to generate.
+        speed_min_mps: slowest obstacle speed [m/s].
+        speed_max_mps: fastest obstacle speed [m/s].
+        radius_min_m: smallest obstacle radius [m].
+        radius_max_m: largest obstacle radius [m].
+        keep_out_m: no obstacle starts closer than this to the robot's start or goal [m].
+    """
+
+    kind: str = "none"
+    num_obstacles: int = 0
+    speed_min_mps: float = 0.3
+    speed_max_mps: float = 1.0
+    radius_min_m: float = 0.25
+    radius_max_m: float = 0.4
+    keep_out_m: float = 2.0
+
+
+@dataclass(frozen=True)
 class ComponentSpec:
     """A component chosen by name with its settings (estimator, planner)."""
 
@@ -184,7 +207,7 @@ class Scenario:
         control_period_s: time between control ticks [s].
         physics_timestep_s: MuJoCo timestep [s].
         seed: default seed (the CLI's ``--seed`` overrides it).
-        arena, robot, sensor, noise: see their classes.
+        arena, robot, sensor, noise, generator: see their classes.
         static_obstacles, moving_obstacles: obstacle lists.
         estimator, planner: components chosen by name.
         source: file the scenario was read from (for relative paths and messages).
@@ -200,6 +223,7 @@ class Scenario:
     robot: RobotSpec = field(default_factory=RobotSpec)
     sensor: SensorSpec = field(default_factory=SensorSpec)
     noise: NoiseSpec = field(default_factory=NoiseSpec)
+    generator: GeneratorSpec = field(default_factory=GeneratorSpec)
     static_obstacles: tuple[StaticObstacleSpec, ...] = ()
     moving_obstacles: tuple[MovingObstacleSpec, ...] = ()
     estimator: ComponentSpec = field(default_factory=lambda: ComponentSpec("ground-truth"))
@@ -229,6 +253,7 @@ _NESTED = {
     "robot": RobotSpec,
     "sensor": SensorSpec,
     "noise": NoiseSpec,
+    "generator": GeneratorSpec,
 }
 
 
@@ -306,8 +331,8 @@ def _component(table: Any, where: str, path: str, default: str) -> ComponentSpec
 def scenario_from_dict(data: dict[str, Any], where: str = "<scenario>") -> Scenario:
     """Build and validate a :class:`Scenario` from a parsed TOML document."""
     top_skip = (
-        "arena", "robot", "sensor", "noise", "static_obstacles", "moving_obstacles", "estimator", "planner",
-        "source",
+        "arena", "robot", "sensor", "noise", "generator", "static_obstacles", "moving_obstacles",
+        "estimator", "planner", "source",
     )  # fmt: skip
     flat = {k: v for k, v in data.items() if k not in top_skip}
     if "source" in data:
@@ -420,6 +445,17 @@ def validate_scenario(s: Scenario) -> None:
     _check(n.sigma_m >= 0, w, "noise.sigma_m", "a non-negative sigma [m]", n.sigma_m)
     _check(n.sigma_per_m >= 0, w, "noise.sigma_per_m", "a non-negative growth [m/m]", n.sigma_per_m)
     _check(0 <= n.dropout_prob < 1, w, "noise.dropout_prob", "a probability in [0, 1)", n.dropout_prob)
+    g = s.generator
+    _check(g.kind in ("none", "crossing_flows"), w, "generator.kind", "'none' or 'crossing_flows'", g.kind)
+    _check(0 <= g.num_obstacles <= 200, w, "generator.num_obstacles", "an integer in [0, 200]", g.num_obstacles)
+    _check(0 < g.speed_min_mps <= g.speed_max_mps, w, "generator.speed_max_mps", "speeds 0 < min <= max [m/s]",
+           g.speed_max_mps)  # fmt: skip
+    _check(0 < g.radius_min_m <= g.radius_max_m <= 2.0, w, "generator.radius_max_m", "radii 0 < min <= max <= 2 m",
+           g.radius_max_m)  # fmt: skip
+    margin = 0.35  # the robot footprint (0.23 m) plus a little room, from every wall [m]
+    for key, xy in (("robot.start", r.start), ("robot.goal", r.goal)):
+        ok = a.x_min + margin <= xy[0] <= a.x_max - margin and a.y_min + margin <= xy[1] <= a.y_max - margin
+        _check(ok, w, key, f"a point at least {margin} m inside the arena walls", list(xy))
     names: set[str] = set()
     for i, o in enumerate(s.static_obstacles):
         p = f"static_obstacles[{i}]"

@@ -1,0 +1,286 @@
+"""The dm_control side of sdaenav: a ``Physics`` subclass, a navigation ``Task`` and the ``Environment`` factory.
+
+``NavigationPhysics`` is the only code in the project that reads or writes MuJoCo arrays, and it does so
+through element names. ``NavigationTask`` reads state only through its methods, so RL users get a standard
+``dm_env`` interface: ``env = make_environment(scenario, seed)``, ``ts = env.reset()``, ``env.step([v, omega])``.
+"""
+
+from __future__ import annotations
+
+import collections
+import math
+
+import numpy as np
+from dm_control import mujoco
+from dm_control.rl import control
+from dm_control.suite import base
+from dm_env import specs
+
+from sim.detection import StaticMap
+from sim.motion import MotionSchedule
+from sim.noise import RangeNoise
+from sim.scenario import Scenario
+from sim.world import build_mjcf, moving_body_name, ray_angles_body, ray_sensor_name
+
+
+class NavigationPhysics(mujoco.Physics):
+    """Physics with named accessors for the robot, its rangefinders and the mocap obstacles.
+
+    Besides stepping MuJoCo, :meth:`step` moves every moving obstacle to its scheduled position before each
+    physics step and checks the robot footprint against every obstacle after it (minimum clearance and a
+    collision flag, both kept until :meth:`take_clearance` reads them).
+    """
+
+    def configure(self, scenario: Scenario, schedule: MotionSchedule | None, static_map: StaticMap) -> None:
+        """Look up every element the simulation needs by name; attach the obstacle schedule and static map."""
+        model = self.model
+        self._ray_adr = np.array(
+            [model.sensor_adr[model.name2id(ray_sensor_name(i), "sensor")] for i in range(scenario.sensor.num_rays)]
+        )
+        self._ray_angles = np.array(ray_angles_body(scenario.sensor.num_rays))
+        self._max_range_m = scenario.sensor.max_range_m
+        body_ids = [model.name2id(moving_body_name(o.name), "body") for o in scenario.moving_obstacles]
+        self._mocap_ids = np.array([model.body_mocapid[b] for b in body_ids], dtype=int)
+        self._obstacle_radii = np.array([o.radius_m for o in scenario.moving_obstacles], dtype=float)
+        self._schedule = schedule
+        self._static_map = static_map
+        self._root_qpos = model.jnt_qposadr[model.name2id("root", "joint")]
+        self._root_qvel = model.jnt_dofadr[model.name2id("root", "joint")]
+        self.reset_clearance()
+
+    # ----- robot ---------------------------------------------------------------------------------------------
+    @property
+    def robot_radius_m(self) -> float:
+        """Radius of the robot footprint [m] (the chassis collision cylinder)."""
+        return float(self.named.model.geom_size["chassis_collision"][0])
+
+    @property
+    def wheel_radius_m(self) -> float:
+        """Wheel radius [m]."""
+        return float(self.named.model.geom_size["left_wheel_collision"][0])
+
+    @property
+    def wheel_separation_m(self) -> float:
+        """Distance between the wheel centres [m]."""
+        return float(self.named.model.body_pos["left_wheel"][1] - self.named.model.body_pos["right_wheel"][1])
+
+    def robot_pose(self) -> np.ndarray:
+        """Robot (x [m], y [m], heading [rad]) from the free joint ``root``."""
+        q = self.named.data.qpos["root"]
+        w, x, y, z = q[3:7]
+        yaw = math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+        return np.array([q[0], q[1], yaw])
+
+    def set_robot_pose(self, x_m: float, y_m: float, heading_rad: float) -> None:
+        """Place the robot at rest on the floor at (x, y) facing ``heading_rad``."""
+        q = self.named.data.qpos["root"]
+        q[0], q[1] = x_m, y_m
+        q[3:7] = [math.cos(heading_rad / 2), 0.0, 0.0, math.sin(heading_rad / 2)]
+        self.named.data.qvel["root"][:] = 0.0
+
+    def robot_velocity(self) -> np.ndarray:
+        """Robot forward speed [m/s] (along the heading) and turn rate [rad/s]."""
+        qv = self.named.data.qvel["root"]
+        th = self.robot_pose()[2]
+        return np.array([qv[0] * math.cos(th) + qv[1] * math.sin(th), qv[5]])
+
+    def set_wheel_speeds(self, left_radps: float, right_radps: float) -> None:
+        """Velocity set points of the wheel actuators [rad/s]."""
+        self.named.data.ctrl["left_wheel"] = left_radps
+        self.named.data.ctrl["right_wheel"] = right_radps
+
+    # ----- sensors -------------------------------------------------------------------------------------------
+    def rangefinder_ranges(self) -> tuple[np.ndarray, np.ndarray]:
+        """Noise-free ranges of the ring [m] and a hit mask.
+
+        MuJoCo reports -1 when a ray meets nothing; such rays and readings beyond the sensor range are misses,
+        reported as ``max_range_m`` with ``hit=False``, so no -1 reaches the geometry downstream.
+        """
+        raw = self.data.sensordata[self._ray_adr]
+        hit = (raw >= 0.0) & (raw <= self._max_range_m)
+        return np.where(hit, raw, self._max_range_m), hit
+
+    def ray_angles_world(self) -> np.ndarray:
+        """World-frame direction of every ray [rad]."""
+        return self._ray_angles + self.robot_pose()[2]
+
+    # ----- obstacles -----------------------------------------------------------------------------------------
+    def obstacle_positions(self) -> np.ndarray:
+        """(N, 2) centres of the moving obstacles [m] as placed in MuJoCo."""
+        return self.data.mocap_pos[self._mocap_ids, :2].copy()
+
+    def obstacle_radii(self) -> np.ndarray:
+        """(N,) radii of the moving obstacles [m]."""
+        return self._obstacle_radii
+
+    def place_obstacles(self, t_s: float) -> None:
+        """Move every moving obstacle to its scheduled position at time ``t_s``."""
+        if self._schedule is not None and len(self._mocap_ids):
+            self.data.mocap_pos[self._mocap_ids, :2] = self._schedule.positions(t_s)
+
+    # ----- clearance -----------------------------------------------------------------------------------------
+    def footprint_clearance(self) -> float:
+        """Smallest gap between the robot footprint and any obstacle or wall right now [m] (< 0: overlap)."""
+        xy = self.data.qpos[self._root_qpos : self._root_qpos + 2]
+        gap = float(self._static_map.distance(xy[None, :])[0]) - self._robot_radius_m
+        if len(self._mocap_ids):
+            d = self.data.mocap_pos[self._mocap_ids, :2] - xy
+            gap = min(gap, float(np.min(np.hypot(d[:, 0], d[:, 1]) - self._obstacle_radii)) - self._robot_radius_m)
+        return gap
+
+    def reset_clearance(self) -> None:
+        """Start a new clearance window at the current state."""
+        self._window_clearance = math.inf
+        self._window_collided = False
+
+    def take_clearance(self) -> tuple[float, bool]:
+        """Minimum clearance [m] and collision flag over the physics steps since the last call; resets both."""
+        out = (self._window_clearance, self._window_collided)
+        self.reset_clearance()
+        return out
+
+    def step(self, nstep: int = 1) -> None:
+        """Advance ``nstep`` physics steps, moving the obstacles and checking clearance at every one."""
+        dt = self.model.opt.timestep
+        for _ in range(nstep):
+            self.place_obstacles(self.data.time + dt)
+            super().step(1)
+            gap = self.footprint_clearance()
+            if gap < self._window_clearance:
+                self._window_clearance = gap
+            if gap < 0.0:
+                self._window_collided = True
+
+
+class NavigationTask(base.Task):
+    """Drive the robot from its start to its goal among the scenario's obstacles.
+
+    Action: [v (m/s), omega (rad/s)], clipped to the robot's limits and turned into wheel speeds.
+    Observation: ``ranges`` (noisy, m), ``hit`` (1 where a ray returned), ``pose`` (x, y, heading),
+    ``velocity`` (v, omega) and ``goal`` (x, y). Reward: +1 on reaching the goal, -1 on a collision,
+    -0.01 per tick otherwise. The episode ends at the goal, at a collision or at the time limit.
+    """
+
+    def __init__(self, scenario: Scenario, rng: np.random.Generator, end_on_collision: bool = True) -> None:
+        """Keep the scenario and the generator all episode randomness is drawn from."""
+        super().__init__(random=np.random.RandomState(0))  # dm_control's own generator; unused by sdaenav
+        self._scenario = scenario
+        self._rng = rng
+        self._end_on_collision = end_on_collision
+        self._num_ticks = int(round(scenario.duration_s / scenario.control_period_s)) + 2
+        self._static_map = StaticMap.from_scenario(scenario)
+        self.schedule: MotionSchedule | None = None
+        self._noise: RangeNoise | None = None
+        self._tick = 0
+        self.collided = False
+        self.last_clearance_m = math.inf
+
+    @property
+    def scenario(self) -> Scenario:
+        """The scenario this task runs."""
+        return self._scenario
+
+    @property
+    def static_map(self) -> StaticMap:
+        """Known static geometry (walls and static obstacles)."""
+        return self._static_map
+
+    def initialize_episode(self, physics: NavigationPhysics) -> None:
+        """Place robot and obstacles; draw this episode's obstacle motion and sensor noise."""
+        s = self._scenario
+        motion_rng, noise_rng = self._rng.spawn(2)
+        self.schedule = MotionSchedule.from_scenario(s, motion_rng)
+        self._noise = RangeNoise(s.noise, s.sensor.num_rays, s.sensor.max_range_m, self._num_ticks, noise_rng)
+        physics.configure(s, self.schedule, self._static_map)
+        physics.set_robot_pose(s.robot.start[0], s.robot.start[1], s.robot.start_heading_rad)
+        physics.place_obstacles(0.0)
+        physics.set_wheel_speeds(0.0, 0.0)
+        physics.forward()
+        physics.reset_clearance()
+        self._tick = 0
+        self.collided = False
+        self.last_clearance_m = physics.footprint_clearance()
+
+    def action_spec(self, physics: NavigationPhysics) -> specs.BoundedArray:
+        """[v, omega] within the robot's speed and turn-rate limits."""
+        r = self._scenario.robot
+        return specs.BoundedArray(
+            (2,),
+            np.float64,
+            minimum=[-r.max_speed_mps, -r.max_turn_rate_radps],
+            maximum=[r.max_speed_mps, r.max_turn_rate_radps],
+            name="v_omega",
+        )
+
+    def before_step(self, action, physics: NavigationPhysics) -> None:
+        """Unicycle command to wheel speeds: w_l,r = (v -/+ omega L / 2) / r_wheel."""
+        r = self._scenario.robot
+        v = float(np.clip(action[0], -r.max_speed_mps, r.max_speed_mps))
+        w = float(np.clip(action[1], -r.max_turn_rate_radps, r.max_turn_rate_radps))
+        half = 0.5 * physics.wheel_separation_m
+        physics.set_wheel_speeds((v - w * half) / physics.wheel_radius_m, (v + w * half) / physics.wheel_radius_m)
+
+    def after_step(self, physics: NavigationPhysics) -> None:
+        """Collect the clearance of the physics steps just taken."""
+        self._tick += 1
+        gap, collided = physics.take_clearance()
+        self.last_clearance_m = gap
+        self.collided = self.collided or collided
+
+    def get_observation(self, physics: NavigationPhysics) -> collections.OrderedDict:
+        """Noisy ranges with their hit mask, robot pose and velocity, and the goal."""
+        ranges, hit = physics.rangefinder_ranges()
+        ranges, hit = self._noise.apply(self._tick, ranges, hit)
+        obs = collections.OrderedDict()
+        obs["ranges"] = ranges
+        obs["hit"] = hit.astype(np.float64)
+        obs["pose"] = physics.robot_pose()
+        obs["velocity"] = physics.robot_velocity()
+        obs["goal"] = np.array(self._scenario.robot.goal, dtype=float)
+        return obs
+
+    def goal_distance(self, physics: NavigationPhysics) -> float:
+        """Distance from the robot centre to the goal [m]."""
+        x, y, _ = physics.robot_pose()
+        gx, gy = self._scenario.robot.goal
+        return math.hypot(gx - x, gy - y)
+
+    def reached_goal(self, physics: NavigationPhysics) -> bool:
+        """True once the robot centre is within the goal tolerance."""
+        return self.goal_distance(physics) <= self._scenario.robot.goal_tolerance_m
+
+    def get_reward(self, physics: NavigationPhysics) -> float:
+        """+1 at the goal, -1 on collision, -0.01 otherwise."""
+        if self.reached_goal(physics):
+            return 1.0
+        if self.collided:
+            return -1.0
+        return -0.01
+
+    def get_termination(self, physics: NavigationPhysics):
+        """Terminate (discount 0) at the goal, or at a collision when ``end_on_collision``."""
+        if self.reached_goal(physics) or (self._end_on_collision and self.collided):
+            return 0.0
+        return None
+
+
+def make_physics(scenario: Scenario) -> NavigationPhysics:
+    """Compile the scenario's MJCF into a :class:`NavigationPhysics`."""
+    root = build_mjcf(scenario)
+    return NavigationPhysics.from_xml_string(root.to_xml_string(), root.get_assets())
+
+
+def make_environment(scenario: Scenario, seed: int | None = None, end_on_collision: bool = True) -> control.Environment:
+    """A ``dm_env`` environment for ``scenario``: one ``step`` is one control period.
+
+    Args:
+        scenario: the scenario to run.
+        seed: seed of all episode randomness (obstacle motion, sensor noise); defaults to ``scenario.seed``.
+        end_on_collision: end the episode at the first collision.
+    """
+    seed = scenario.seed if seed is None else seed
+    rng = np.random.default_rng(np.random.SeedSequence(seed))
+    physics = make_physics(scenario)
+    task = NavigationTask(scenario, rng, end_on_collision=end_on_collision)
+    n_sub = int(round(scenario.control_period_s / scenario.physics_timestep_s))
+    return control.Environment(physics, task, time_limit=scenario.duration_s, n_sub_steps=n_sub, flat_observation=False)

@@ -1,0 +1,315 @@
+"""The episode loop: physics -> sensors -> detections -> estimator -> planner -> wheel commands.
+
+``run_episode`` drives a :func:`sim.environment.make_environment` environment tick by tick, with the estimator
+and the planner chosen by name, and writes the outputs documented in :mod:`sim.outputs` (and a Rerun
+recording). Physics divergence and Ctrl-C end the episode with a status and flushed outputs, never a crash.
+"""
+
+from __future__ import annotations
+
+import importlib.metadata
+import math
+import platform
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from dm_control.rl import control
+
+from estimation.interfaces import EstimatorInput, ObstacleEstimator, ObstacleTruth
+from estimation.registry import make_estimator
+from planning.interfaces import Planner, PlanningProblem, RobotState, StaticBox, StaticCircle
+from planning.registry import make_planner
+from sim.detection import DetectionSettings, detect_obstacles
+from sim.environment import NavigationPhysics, NavigationTask, make_environment
+from sim.outputs import EpisodeWriter, match_to_truth, match_tracks
+from sim.records import ScanRecord, TickRecord
+from sim.scenario import Scenario
+
+STATUSES = ("reached", "collision", "timeout", "physics_diverged", "interrupted")
+PACKAGES = ("numpy", "scipy", "mujoco", "dm-control", "torch", "filterpy", "casadi", "rerun-sdk", "colorednoise")
+
+
+@dataclass(frozen=True)
+class EpisodeSettings:
+    """How to run an episode (what to run is the :class:`Scenario`).
+
+    Attributes:
+        seed: seed of every random draw of the episode.
+        estimator: estimator name (``None``: the scenario's).
+        planner: planner name (``None``: the scenario's).
+        out_dir: where outputs go (``None``: write nothing).
+        record: write ``recording.rrd`` into ``out_dir``.
+        progress: show a progress bar.
+        end_on_collision: stop at the first collision.
+        detection: rangefinder detection settings (``None``: defaults for the scenario's obstacles).
+    """
+
+    seed: int = 0
+    estimator: str | None = None
+    planner: str | None = None
+    out_dir: Path | None = None
+    record: bool = False
+    progress: bool = False
+    end_on_collision: bool = True
+    detection: DetectionSettings | None = None
+
+
+@dataclass
+class EpisodeResult:
+    """What an episode produced: status, metrics and the per-tick records."""
+
+    status: str
+    metrics: dict[str, Any]
+    ticks: list[TickRecord] = field(default_factory=list)
+    out_dir: Path | None = None
+
+
+def planning_problem(scenario: Scenario, robot_radius_m: float) -> PlanningProblem:
+    """The static planning problem of a scenario."""
+    r = scenario.robot
+    a = scenario.arena
+    circles = tuple(StaticCircle(o.center, o.radius_m) for o in scenario.static_obstacles if o.shape == "cylinder")
+    boxes = tuple(StaticBox(o.center, o.size, o.yaw_rad) for o in scenario.static_obstacles if o.shape == "box")
+    return PlanningProblem(
+        start_m=r.start,
+        goal_m=r.goal,
+        goal_tolerance_m=r.goal_tolerance_m,
+        arena_m=(a.x_min, a.x_max, a.y_min, a.y_max),
+        static_circles=circles,
+        static_boxes=boxes,
+        robot_radius_m=robot_radius_m,
+        max_speed_mps=r.max_speed_mps,
+        max_turn_rate_radps=r.max_turn_rate_radps,
+        control_period_s=scenario.control_period_s,
+    )
+
+
+def _detection_settings(scenario: Scenario) -> DetectionSettings:
+    radii = [o.radius_m for o in scenario.moving_obstacles]
+    return DetectionSettings(assumed_radius_m=float(np.median(radii)) if radii else None)
+
+
+def _nominal_sigma(scenario: Scenario) -> float:
+    """Nominal position sigma of a detection [m]: the range sigma at mid range, floored at 1 cm."""
+    n = scenario.noise
+    if n.kind == "none":
+        return 0.01
+    return max(0.01, n.sigma_m + n.sigma_per_m * 0.5 * scenario.sensor.max_range_m)
+
+
+def _package_versions() -> dict[str, str]:
+    out = {"python": platform.python_version()}
+    for name in (*PACKAGES, "sdaenav"):
+        try:
+            out[name] = importlib.metadata.version(name)
+        except importlib.metadata.PackageNotFoundError:
+            out[name] = "not installed"
+    return out
+
+
+class EpisodeRunner:
+    """One episode, tick by tick; :meth:`run` returns an :class:`EpisodeResult`."""
+
+    def __init__(self, scenario: Scenario, settings: EpisodeSettings) -> None:
+        """Build the environment, the estimator, the planner and the outputs."""
+        self.scenario = scenario
+        self.settings = settings
+        self.env = make_environment(scenario, settings.seed, end_on_collision=settings.end_on_collision)
+        self.physics: NavigationPhysics = self.env.physics
+        self.task: NavigationTask = self.env.task
+        est_name = settings.estimator or scenario.estimator.name
+        est_cfg = scenario.estimator.settings if est_name == scenario.estimator.name else {}
+        self.estimator: ObstacleEstimator = make_estimator(est_name, **est_cfg)
+        plan_name = settings.planner or scenario.planner.name
+        plan_cfg = scenario.planner.settings if plan_name == scenario.planner.name else {}
+        self.planner: Planner = make_planner(plan_name, **plan_cfg)
+        self.detection = settings.detection or _detection_settings(scenario)
+        self.nominal_sigma_m = _nominal_sigma(scenario)
+        self.writer = EpisodeWriter(settings.out_dir) if settings.out_dir is not None else None
+        self.recorder = None
+        if settings.record:
+            if settings.out_dir is None:
+                raise ValueError("recording needs an output directory (--out DIR)")
+            from sim.recording import EpisodeRecorder
+
+            self.recorder = EpisodeRecorder(
+                Path(settings.out_dir) / "recording.rrd", scenario, self.physics.robot_radius_m
+            )
+
+    # ---------------------------------------------------------------------------------------------------------
+    def _truth(self) -> ObstacleTruth:
+        t = self.physics.data.time
+        sched = self.task.schedule
+        return ObstacleTruth(
+            ids=np.arange(len(self.scenario.moving_obstacles)),
+            positions_m=self.physics.obstacle_positions(),
+            velocities_mps=sched.velocities(t) if sched is not None else np.zeros((0, 2)),
+            radii_m=self.physics.obstacle_radii(),
+        )
+
+    def _tick(self, obs: dict[str, np.ndarray], clearance_m: float) -> TickRecord:
+        """Sense, estimate and plan for the current state; return the record (command inside)."""
+        t = float(self.physics.data.time)
+        pose = obs["pose"]
+        hit = obs["hit"] > 0.5
+        scan = ScanRecord(
+            origin_m=pose[:2].copy(),
+            angles_rad=self.physics.ray_angles_world(),
+            ranges_m=obs["ranges"],
+            hit=hit,
+            max_range_m=self.scenario.sensor.max_range_m,
+        )
+        dets = detect_obstacles(scan.origin_m, scan.angles_rad, scan.ranges_m, hit, self.task.static_map,
+                                self.detection)  # fmt: skip
+        truth = self._truth()
+        noise = self.scenario.noise
+        t0 = time.perf_counter()
+        tracks = self.estimator.step(
+            EstimatorInput(
+                t_s=t,
+                detections_m=dets.centers_m,
+                robot_xy_m=pose[:2].copy(),
+                nominal_sigma_m=self.nominal_sigma_m,
+                truth=truth,
+                true_sigma_m=None if noise.kind == "none" else noise.sigma_m,
+            )
+        )
+        predictions = self.estimator.predict_paths(
+            tracks, self.planner.horizon_steps, self.scenario.control_period_s, t
+        )
+        t1 = time.perf_counter()
+        v, w = obs["velocity"]
+        cmd = self.planner.step(t, RobotState(pose[0], pose[1], pose[2], v, w), predictions)
+        t2 = time.perf_counter()
+        det_match = match_to_truth(truth.positions_m, dets.centers_m) if len(dets.centers_m) else np.zeros(0, int)
+        return TickRecord(
+            t_s=t,
+            pose=pose.copy(),
+            v_mps=float(v),
+            omega_radps=float(w),
+            goal_dist_m=self.task.goal_distance(self.physics),
+            min_clearance_m=clearance_m,
+            estimator_ms=1e3 * (t1 - t0),
+            planner_ms=1e3 * (t2 - t1),
+            obstacle_ids=truth.ids,
+            obstacle_names=tuple(o.name for o in self.scenario.moving_obstacles),
+            obstacle_xy_m=truth.positions_m,
+            obstacle_radii_m=truth.radii_m,
+            scan=scan,
+            detections_m=dets.centers_m,
+            detection_truth_ids=np.where(det_match >= 0, det_match, -1),
+            tracks=tracks,
+            predictions=predictions,
+            planned_path_m=cmd.planned_path_m,
+            command=np.array([cmd.v_mps, cmd.omega_radps]),
+            planner_status=cmd.status,
+        )
+
+    def _emit(self, rec: TickRecord) -> None:
+        if self.writer is not None:
+            self.writer.write_tick(rec)
+        if self.recorder is not None:
+            self.recorder.log_tick(rec)
+
+    def run(self) -> EpisodeResult:
+        """Run to the goal, a collision, the time limit, a physics failure or Ctrl-C."""
+        ticks: list[TickRecord] = []
+        status = "timeout"
+        n_ticks = int(round(self.scenario.duration_s / self.scenario.control_period_s))
+        bar = _progress_bar(n_ticks, self.scenario.name) if self.settings.progress else None
+        wall0 = time.perf_counter()
+        try:
+            if self.recorder is not None:
+                self.recorder.log_static()
+            self.estimator.reset()
+            self.planner.reset(planning_problem(self.scenario, self.physics.robot_radius_m))
+            ts = self.env.reset()
+            clearance = self.task.last_clearance_m
+            while True:
+                rec = self._tick(ts.observation, clearance)
+                ticks.append(rec)
+                self._emit(rec)
+                if self.task.reached_goal(self.physics):
+                    status = "reached"
+                    break
+                if self.task.collided and self.settings.end_on_collision:
+                    status = "collision"
+                    break
+                if ts.last():
+                    break
+                ts = self.env.step(rec.command)
+                clearance = self.task.last_clearance_m
+                if bar is not None:
+                    bar.update(1)
+        except control.PhysicsError:
+            status = "physics_diverged"
+        except KeyboardInterrupt:
+            status = "interrupted"
+        finally:
+            if bar is not None:
+                bar.close()
+            wall = time.perf_counter() - wall0
+            if self.writer is not None:
+                self.writer.close()
+            if self.recorder is not None:
+                self.recorder.close()
+        metrics = episode_metrics(ticks, self.scenario, self.task.collided, wall)
+        result = EpisodeResult(status, metrics, ticks, self.settings.out_dir)
+        if self.writer is not None:
+            self.writer.write_summary(
+                {
+                    "scenario": self.scenario,
+                    "seed": self.settings.seed,
+                    "estimator": self.estimator.name,
+                    "planner": self.planner.name,
+                    "status": status,
+                    "metrics": metrics,
+                    "versions": _package_versions(),
+                    "outputs": sorted(p.name for p in Path(self.settings.out_dir).iterdir()),
+                }
+            )
+        return result
+
+
+def _progress_bar(total: int, name: str):
+    from tqdm import tqdm
+
+    return tqdm(total=total, desc=name, unit="tick", leave=False, dynamic_ncols=True)
+
+
+def episode_metrics(ticks: list[TickRecord], scenario: Scenario, collided: bool, wall_s: float) -> dict[str, Any]:
+    """Navigation and tracking metrics of an episode (JSON-friendly floats)."""
+    if not ticks:
+        return {"ticks": 0, "wall_time_s": wall_s}
+    xy = np.array([r.pose[:2] for r in ticks])
+    sim_t = ticks[-1].t_s
+    clear = np.array([r.min_clearance_m for r in ticks])
+    errs = []
+    for r in ticks:
+        matched = match_tracks(r.tracks, r.obstacle_ids, r.obstacle_xy_m)
+        errs += [np.linalg.norm(tr.position_m - r.obstacle_xy_m[k]) for k, tr in enumerate(matched) if tr is not None]
+    goal_d = ticks[-1].goal_dist_m
+    return {
+        "ticks": len(ticks),
+        "sim_time_s": sim_t,
+        "wall_time_s": wall_s,
+        "real_time_factor": sim_t / wall_s if wall_s > 0 else math.inf,
+        "reached_goal": bool(goal_d <= scenario.robot.goal_tolerance_m),
+        "time_to_goal_s": sim_t if goal_d <= scenario.robot.goal_tolerance_m else None,
+        "final_goal_dist_m": goal_d,
+        "path_length_m": float(np.sum(np.linalg.norm(np.diff(xy, axis=0), axis=1))),
+        "min_clearance_m": float(np.min(clear[np.isfinite(clear)])) if np.isfinite(clear).any() else None,
+        "collided": bool(collided),
+        "mean_estimator_ms": float(np.mean([r.estimator_ms for r in ticks])),
+        "mean_planner_ms": float(np.mean([r.planner_ms for r in ticks])),
+        "tracking_rmse_m": float(np.sqrt(np.mean(np.square(errs)))) if errs else None,
+        "detections_per_tick": float(np.mean([len(r.detections_m) for r in ticks])),
+    }
+
+
+def run_episode(scenario: Scenario, settings: EpisodeSettings | None = None) -> EpisodeResult:
+    """Run one episode of ``scenario`` (see :class:`EpisodeSettings`)."""
+    return EpisodeRunner(scenario, settings or EpisodeSettings(seed=scenario.seed)).run()
