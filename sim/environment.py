@@ -10,6 +10,7 @@ from __future__ import annotations
 import collections
 import math
 
+import mujoco as _mujoco
 import numpy as np
 from dm_control import mujoco
 from dm_control.rl import control
@@ -44,8 +45,8 @@ class NavigationPhysics(mujoco.Physics):
         self._obstacle_radii = np.array([o.radius_m for o in scenario.moving_obstacles], dtype=float)
         self._schedule = schedule
         self._static_map = static_map
+        self._robot_radius_m = self.robot_radius_m
         self._root_qpos = model.jnt_qposadr[model.name2id("root", "joint")]
-        self._root_qvel = model.jnt_dofadr[model.name2id("root", "joint")]
         self.reset_clearance()
 
     # ----- robot ---------------------------------------------------------------------------------------------
@@ -140,16 +141,24 @@ class NavigationPhysics(mujoco.Physics):
         return out
 
     def step(self, nstep: int = 1) -> None:
-        """Advance ``nstep`` physics steps, moving the obstacles and checking clearance at every one."""
-        dt = self.model.opt.timestep
-        for _ in range(nstep):
-            self.place_obstacles(self.data.time + dt)
-            super().step(1)
-            gap = self.footprint_clearance()
-            if gap < self._window_clearance:
-                self._window_clearance = gap
-            if gap < 0.0:
-                self._window_collided = True
+        """Advance ``nstep`` physics steps, moving the obstacles and checking clearance at every one.
+
+        Steps MuJoCo directly (``mj_step``) rather than through ``Physics.step`` one step at a time, which costs
+        about twice as much per step; dm_control's divergence check wraps the whole loop and raises
+        ``PhysicsError`` as usual. A final ``mj_forward`` brings sensors up to date with the last state.
+        """
+        model, data = self.model.ptr, self.data.ptr
+        dt = model.opt.timestep
+        with self.check_invalid_state():
+            for _ in range(nstep):
+                self.place_obstacles(data.time + dt)
+                _mujoco.mj_step(model, data)
+                gap = self.footprint_clearance()
+                if gap < self._window_clearance:
+                    self._window_clearance = gap
+                if gap < 0.0:
+                    self._window_collided = True
+            _mujoco.mj_forward(model, data)
 
 
 class NavigationTask(base.Task):

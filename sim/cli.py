@@ -1,0 +1,175 @@
+"""The ``sdaenav`` command line: ``run``, ``scenarios``, ``view`` (and the tracking commands).
+
+Bad input (a scenario file, a noise setting, an unknown estimator) ends with a one-line message on stderr and
+exit status 2, never a traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+from collections.abc import Sequence
+from dataclasses import replace
+from pathlib import Path
+
+SCENARIO_DIR = Path(__file__).resolve().parents[1] / "scenarios"
+EXIT_USAGE = 2
+
+
+class CliError(Exception):
+    """A user error: printed as one line, exit status 2."""
+
+
+def resolve_scenario_path(text: str) -> Path:
+    """A scenario given as a path, or as the name of a file in the project's ``scenarios/`` folder."""
+    p = Path(text)
+    if p.is_file():
+        return p
+    named = SCENARIO_DIR / f"{text}.toml"
+    if named.is_file():
+        return named
+    raise CliError(f"{text}: no such scenario file (and no scenario of that name in {SCENARIO_DIR})")
+
+
+def _parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(
+        prog="sdaenav",
+        description="Robot navigation among moving obstacles: MuJoCo episodes, SDAE-tuned EKF tracking, Rerun.",
+    )
+    sub = ap.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    run = sub.add_parser("run", help="run one episode of a scenario and write its outputs")
+    run.add_argument("scenario", help="scenario file (TOML) or the name of one in scenarios/")
+    run.add_argument("--seed", type=int, default=None, help="seed of all randomness (default: the scenario's)")
+    run.add_argument("--noise", default=None, metavar="KIND:SIGMA",
+                     help="range noise, e.g. white:0.02, pink:0.05, brown:0.05, blue:0.05, or none")  # fmt: skip
+    run.add_argument("--duration", type=float, default=None, metavar="S", help="episode length [s]")
+    run.add_argument("--out", type=Path, default=None, metavar="DIR",
+                     help="output directory (default: runs/<scenario>_seed<N>)")  # fmt: skip
+    run.add_argument("--record", action=argparse.BooleanOptionalAction, default=True,
+                     help="write a Rerun recording (recording.rrd) into DIR (default: on)")  # fmt: skip
+    run.add_argument("--estimator", default=None, help="obstacle estimator by name (default: the scenario's)")
+    run.add_argument("--planner", default=None, help="planner by name (default: the scenario's)")
+    run.add_argument("--stop-on-collision", action=argparse.BooleanOptionalAction, default=True,
+                     help="end the episode at the first collision (default: on)")  # fmt: skip
+    run.add_argument("--progress", action=argparse.BooleanOptionalAction, default=None,
+                     help="progress bar (default: on when stderr is a terminal)")  # fmt: skip
+    run.set_defaults(handler=cmd_run)
+
+    sc = sub.add_parser("scenarios", help="list the shipped scenarios with one-line descriptions")
+    sc.set_defaults(handler=cmd_scenarios)
+
+    view = sub.add_parser("view", help="open a recording in the Rerun viewer (or say how)")
+    view.add_argument("file", type=Path, help="a recording.rrd, or an episode output directory")
+    view.set_defaults(handler=cmd_view)
+    return ap
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    """``sdaenav run``: one episode with outputs and (by default) a recording."""
+    from estimation.noise import parse_noise_arg
+    from estimation.registry import estimator_names
+    from planning.registry import planner_names
+    from sim.episode import EpisodeSettings, run_episode
+    from sim.generate import expand_generator
+    from sim.scenario import load_scenario
+
+    scenario = load_scenario(resolve_scenario_path(args.scenario))
+    seed = scenario.seed if args.seed is None else args.seed
+    if seed < 0:
+        raise CliError(f"--seed: expected a non-negative integer, got {seed}")
+    changes = {}
+    if args.noise is not None:
+        try:
+            kind, sigma = parse_noise_arg(args.noise)
+        except ValueError as exc:
+            raise CliError(f"--noise: {exc}") from None
+        changes["noise"] = replace(scenario.noise, kind=kind, sigma_m=sigma)
+    if args.duration is not None:
+        if not args.duration > 0:
+            raise CliError(f"--duration: expected a positive number of seconds, got {args.duration}")
+        changes["duration_s"] = args.duration
+    if changes:
+        scenario = scenario.with_overrides(**changes)
+    scenario = expand_generator(scenario, seed)
+    if args.estimator is not None and args.estimator not in estimator_names():
+        raise CliError(f"--estimator: unknown {args.estimator!r}; expected one of: {', '.join(estimator_names())}")
+    if args.planner is not None and args.planner not in planner_names():
+        raise CliError(f"--planner: unknown {args.planner!r}; expected one of: {', '.join(planner_names())}")
+    out = args.out or Path("runs") / f"{scenario.name}_seed{seed}"
+    progress = sys.stderr.isatty() if args.progress is None else args.progress
+    settings = EpisodeSettings(
+        seed=seed,
+        estimator=args.estimator,
+        planner=args.planner,
+        out_dir=out,
+        record=args.record,
+        progress=progress,
+        end_on_collision=args.stop_on_collision,
+    )
+    result = run_episode(scenario, settings)
+    m = result.metrics
+    clearance = m.get("min_clearance_m")
+    print(
+        f"{scenario.name} seed {seed}: {result.status} after {m.get('sim_time_s', 0.0):.1f} s simulated "
+        f"({m.get('real_time_factor', 0.0):.0f}x real time); path {m.get('path_length_m', 0.0):.2f} m, "
+        f"goal distance {m.get('final_goal_dist_m', float('nan')):.2f} m, "
+        f"min clearance {'n/a' if clearance is None else f'{clearance:.2f} m'}"
+    )
+    print(f"outputs: {out}/ (episode.json, robot.csv, obstacles.csv{', recording.rrd' if args.record else ''})")
+    if args.record:
+        print(f"inspect: sdaenav view {out / 'recording.rrd'}")
+    return 0 if result.status != "physics_diverged" else 1
+
+
+def cmd_scenarios(args: argparse.Namespace) -> int:
+    """``sdaenav scenarios``: name and description of every shipped scenario."""
+    from sim.scenario import ScenarioError, load_scenario
+
+    files = sorted(SCENARIO_DIR.glob("*.toml"))
+    width = max((len(f.stem) for f in files), default=0)
+    for f in files:
+        try:
+            desc = load_scenario(f).description or "(no description)"
+        except ScenarioError as exc:
+            desc = f"INVALID: {exc}"
+        print(f"{f.stem:<{width}}  {desc}")
+    return 0
+
+
+def cmd_view(args: argparse.Namespace) -> int:
+    """``sdaenav view``: summarise a recording and open the viewer where a display exists."""
+    from sim.recording import open_viewer, recording_summary
+
+    path = args.file / "recording.rrd" if args.file.is_dir() else args.file
+    if not path.is_file():
+        raise CliError(f"{path}: no such recording")
+    try:
+        summary = recording_summary(path)
+    except Exception as exc:  # a damaged or foreign file: say so in one line
+        raise CliError(f"{path}: not a readable Rerun recording ({exc})") from None
+    entities = summary.get("entities", {})
+    print(f"{path}: {len(entities)} entities")
+    print(open_viewer(path))
+    return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of the ``sdaenav`` console script."""
+    os.environ.setdefault("MUJOCO_GL", "disable")
+    from sim.scenario import ScenarioError
+
+    args = _parser().parse_args(argv)
+    try:
+        return args.handler(args)
+    except (CliError, ScenarioError) as exc:
+        print(f"sdaenav: error: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    except KeyboardInterrupt:
+        print("sdaenav: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())
