@@ -357,12 +357,12 @@ def scenario_from_dict(data: dict[str, Any], where: str = "<scenario>") -> Scena
             raise _fail(where, f"{path}.motion", "a [moving_obstacles.motion] table (required)")
         motion = _build(MotionSpec, m["motion"], where, f"{path}.motion")
         rest = {k: v for k, v in m.items() if k != "motion"}
-        for key in ("name", "radius_m"):
-            if key not in rest:
-                raise _fail(where, f"{path}.{key}", "a value (required)")
         extra = sorted(set(rest) - {"name", "radius_m"})
         if extra:
             raise _fail(where, f"{path}.{extra[0]}", "one of the fields motion, name, radius_m")
+        for key in ("name", "radius_m"):
+            if key not in rest:
+                raise _fail(where, f"{path}.{key}", "a value (required)")
         moving_specs.append(
             MovingObstacleSpec(
                 name=_coerce(rest["name"], "str", where, f"{path}.name"),

@@ -1,0 +1,100 @@
+"""Scenario files: every shipped file loads; invalid files give one-line messages naming file and field."""
+
+import subprocess
+import sys
+
+import pytest
+from conftest import REPO, SCENARIO_DIR
+
+from sim.generate import expand_generator
+from sim.scenario import ScenarioError, load_scenario
+
+VALID = """
+name = "t"
+duration_s = 5.0
+[robot]
+start = [0.0, 0.0]
+goal = [5.0, 5.0]
+[[moving_obstacles]]
+name = "a"
+radius_m = 0.3
+[moving_obstacles.motion]
+model = "constant_velocity"
+start = [3.0, 0.0]
+"""
+
+BAD = [
+    ("duration_s = 5.0", "duration_s = -1.0", "duration_s", "positive"),
+    ("duration_s = 5.0", 'duration_s = "long"', "duration_s", "a number"),
+    ('model = "constant_velocity"', 'model = "teleport"', "moving_obstacles[0].motion.model", "one of"),
+    ("start = [3.0, 0.0]", "start = [3.0]", "moving_obstacles[0].motion.start", "pair of numbers"),
+    ("radius_m = 0.3", "radius_m = 0.0", "moving_obstacles[0].radius_m", "radius"),
+    ("goal = [5.0, 5.0]", "goal = [50.0, 5.0]", "robot.goal", "inside the arena"),
+    ('name = "t"', 'name = "t"\nspeed = 3', "speed", "one of the fields"),
+    ('name = "a"', 'nom = "a"', "moving_obstacles[0].nom", "one of the fields"),
+    ("[robot]", "[noise]\nkind = 'purple'\n[robot]", "noise.kind", "white"),
+    ("[robot]", "[sensor]\nnum_rays = 0\n[robot]", "sensor.num_rays", "integer in"),
+    ('model = "constant_velocity"', 'model = "trajectory"\nfile = "missing.csv"', "moving_obstacles[0].motion.file",
+     "existing file"),
+]  # fmt: skip
+
+
+@pytest.mark.parametrize("path", sorted(SCENARIO_DIR.glob("*.toml")), ids=lambda p: p.stem)
+def test_shipped_scenarios_load(path):
+    s = load_scenario(path)
+    assert s.description
+    assert expand_generator(s, 0).moving_obstacles
+
+
+def test_the_valid_base_loads(tmp_path):
+    p = tmp_path / "ok.toml"
+    p.write_text(VALID)
+    assert load_scenario(p).moving_obstacles[0].motion.start == (3.0, 0.0)
+
+
+@pytest.mark.parametrize(("old", "new", "field", "expected"), BAD, ids=[b[2] for b in BAD])
+def test_invalid_files_name_file_and_field(tmp_path, old, new, field, expected):
+    p = tmp_path / "bad.toml"
+    assert old in VALID
+    p.write_text(VALID.replace(old, new, 1))
+    with pytest.raises(ScenarioError) as err:
+        load_scenario(p)
+    msg = str(err.value)
+    assert str(p) in msg
+    assert f"'{field}'" in msg
+    assert expected in msg
+    assert "\n" not in msg
+
+
+def test_not_toml_and_missing_file(tmp_path):
+    p = tmp_path / "broken.toml"
+    p.write_text("name = [unclosed")
+    with pytest.raises(ScenarioError, match="not valid TOML"):
+        load_scenario(p)
+    with pytest.raises(ScenarioError, match="no such scenario file"):
+        load_scenario(tmp_path / "nope.toml")
+
+
+def test_cli_reports_an_invalid_file_in_one_line_without_traceback(tmp_path):
+    p = tmp_path / "bad.toml"
+    p.write_text(VALID.replace("duration_s = 5.0", "duration_s = -1.0"))
+    proc = subprocess.run([sys.executable, "-m", "sim.cli", "run", str(p)], capture_output=True, text=True,
+                          cwd=REPO, timeout=120)  # fmt: skip
+    assert proc.returncode == 2
+    assert "Traceback" not in proc.stderr
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1
+    assert "duration_s" in lines[0] and str(p) in lines[0]
+
+
+def test_random_generator_is_seeded_and_keeps_start_and_goal_clear():
+    s = load_scenario(SCENARIO_DIR / "random_crossing.toml")
+    a, b, c = expand_generator(s, 1), expand_generator(s, 1), expand_generator(s, 2)
+    assert a == b
+    assert a.moving_obstacles != c.moving_obstacles
+    assert len(a.moving_obstacles) == s.generator.num_obstacles
+    import math
+
+    for o in a.moving_obstacles:
+        assert math.dist(o.motion.start, s.robot.start) >= s.generator.keep_out_m
+        assert math.dist(o.motion.start, s.robot.goal) >= s.generator.keep_out_m
