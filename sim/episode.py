@@ -129,6 +129,9 @@ class EpisodeRunner:
         self.detection = settings.detection or _detection_settings(scenario)
         self.nominal_sigma_m = _nominal_sigma(scenario)
         self.writer = EpisodeWriter(settings.out_dir) if settings.out_dir is not None else None
+        self.stage_s = dict.fromkeys(
+            ("physics_and_sensing", "detection", "estimator", "planner", "outputs", "recording"), 0.0
+        )
         self.recorder = None
         if settings.record:
             if settings.out_dir is None:
@@ -162,6 +165,7 @@ class EpisodeRunner:
             hit=hit,
             max_range_m=self.scenario.sensor.max_range_m,
         )
+        td = time.perf_counter()
         dets = detect_obstacles(scan.origin_m, scan.angles_rad, scan.ranges_m, hit, self.task.static_map,
                                 self.detection)  # fmt: skip
         truth = self._truth()
@@ -184,6 +188,9 @@ class EpisodeRunner:
         v, w = obs["velocity"]
         cmd = self.planner.step(t, RobotState(pose[0], pose[1], pose[2], v, w), predictions)
         t2 = time.perf_counter()
+        self.stage_s["detection"] += t0 - td
+        self.stage_s["estimator"] += t1 - t0
+        self.stage_s["planner"] += t2 - t1
         det_match = match_to_truth(truth.positions_m, dets.centers_m) if len(dets.centers_m) else np.zeros(0, int)
         return TickRecord(
             t_s=t,
@@ -209,41 +216,49 @@ class EpisodeRunner:
         )
 
     def _emit(self, rec: TickRecord) -> None:
+        t0 = time.perf_counter()
         if self.writer is not None:
             self.writer.write_tick(rec)
+        t1 = time.perf_counter()
         if self.recorder is not None:
             self.recorder.log_tick(rec)
+        t2 = time.perf_counter()
+        self.stage_s["outputs"] += t1 - t0
+        self.stage_s["recording"] += t2 - t1
+
+    def _loop(self, ticks: list[TickRecord], bar) -> str:
+        """Tick until the episode ends; return its status (exceptions propagate to :meth:`run`)."""
+        if self.recorder is not None:
+            self.recorder.log_static()
+        self.estimator.reset()
+        self.planner.reset(planning_problem(self.scenario, self.physics.robot_radius_m))
+        ts = self.env.reset()
+        clearance = self.task.last_clearance_m
+        while True:
+            rec = self._tick(ts.observation, clearance)
+            ticks.append(rec)
+            self._emit(rec)
+            if self.task.reached_goal(self.physics):
+                return "reached"
+            if self.task.collided and self.settings.end_on_collision:
+                return "collision"
+            if ts.last():
+                return "timeout"
+            t0 = time.perf_counter()
+            ts = self.env.step(rec.command)
+            self.stage_s["physics_and_sensing"] += time.perf_counter() - t0
+            clearance = self.task.last_clearance_m
+            if bar is not None:
+                bar.update(1)
 
     def run(self) -> EpisodeResult:
         """Run to the goal, a collision, the time limit, a physics failure or Ctrl-C."""
         ticks: list[TickRecord] = []
-        status = "timeout"
         n_ticks = int(round(self.scenario.duration_s / self.scenario.control_period_s))
         bar = _progress_bar(n_ticks, self.scenario.name) if self.settings.progress else None
         wall0 = time.perf_counter()
         try:
-            if self.recorder is not None:
-                self.recorder.log_static()
-            self.estimator.reset()
-            self.planner.reset(planning_problem(self.scenario, self.physics.robot_radius_m))
-            ts = self.env.reset()
-            clearance = self.task.last_clearance_m
-            while True:
-                rec = self._tick(ts.observation, clearance)
-                ticks.append(rec)
-                self._emit(rec)
-                if self.task.reached_goal(self.physics):
-                    status = "reached"
-                    break
-                if self.task.collided and self.settings.end_on_collision:
-                    status = "collision"
-                    break
-                if ts.last():
-                    break
-                ts = self.env.step(rec.command)
-                clearance = self.task.last_clearance_m
-                if bar is not None:
-                    bar.update(1)
+            status = self._loop(ticks, bar)
         except control.PhysicsError:
             status = "physics_diverged"
         except KeyboardInterrupt:
@@ -251,12 +266,14 @@ class EpisodeRunner:
         finally:
             if bar is not None:
                 bar.close()
-            wall = time.perf_counter() - wall0
             if self.writer is not None:
                 self.writer.close()
             if self.recorder is not None:
                 self.recorder.close()
+            wall = time.perf_counter() - wall0
         metrics = episode_metrics(ticks, self.scenario, self.task.collided, wall)
+        n = max(len(ticks), 1)
+        metrics["stage_ms_per_tick"] = {k: 1e3 * v / n for k, v in sorted(self.stage_s.items())}
         result = EpisodeResult(status, metrics, ticks, self.settings.out_dir)
         if self.writer is not None:
             self.writer.write_summary(

@@ -1,0 +1,113 @@
+"""Simulation speed: physics steps per second, control-tick cost by stage, real-time factors and scaling.
+
+Run: ``make bench`` or ``.venv/bin/python benchmarks/bench_sim.py [--quick]``. Prints its figures; asserts
+nothing (the bar, scenario 1 with recording at least 20x real time, is reported against).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import statistics
+import tempfile
+import time
+from dataclasses import replace
+from pathlib import Path
+
+os.environ.setdefault("MUJOCO_GL", "disable")
+
+import mujoco  # noqa: E402
+import numpy as np  # noqa: E402
+
+from sim.environment import make_environment  # noqa: E402
+from sim.episode import EpisodeSettings, run_episode  # noqa: E402
+from sim.generate import expand_generator  # noqa: E402
+from sim.scenario import load_scenario  # noqa: E402
+from sim.world import SCENE_XML  # noqa: E402
+
+REPO = Path(__file__).resolve().parents[1]
+SCENARIO1 = REPO / "scenarios" / "paper_scenario1.toml"
+RT_BAR = 20.0  # scenario 1 with recording must run at least this many times faster than real time
+
+
+def raw_steps_per_second(n: int = 20000) -> float:
+    """Bare ``mj_step`` of the robot scene (no obstacles, no Python work per step)."""
+    m = mujoco.MjModel.from_xml_path(str(SCENE_XML))
+    d = mujoco.MjData(m)
+    d.ctrl[:] = [5.0, 5.0]
+    t = time.perf_counter()
+    for _ in range(n):
+        mujoco.mj_step(m, d)
+    return n / (time.perf_counter() - t)
+
+
+def env_steps_per_second(scenario, n_ticks: int = 200) -> float:
+    """Physics steps per second through the environment (obstacles moved, clearance checked each step)."""
+    env = make_environment(scenario, seed=0, end_on_collision=False)
+    env.reset()
+    sub = int(round(scenario.control_period_s / scenario.physics_timestep_s))
+    t = time.perf_counter()
+    for _ in range(n_ticks):
+        env.physics.step(sub)
+    return n_ticks * sub / (time.perf_counter() - t)
+
+
+def episode(scenario, record: bool, repeats: int) -> dict:
+    """Median real-time factor and stage costs of full episodes (go-to-goal, ground-truth estimator)."""
+    rtf, stages = [], []
+    for _ in range(repeats):
+        with tempfile.TemporaryDirectory() as tmp:
+            res = run_episode(scenario, EpisodeSettings(seed=1, out_dir=Path(tmp), record=record,
+                                                        end_on_collision=False))  # fmt: skip
+        rtf.append(res.metrics["real_time_factor"])
+        stages.append(res.metrics["stage_ms_per_tick"])
+    med = {k: statistics.median(s[k] for s in stages) for k in stages[0]}
+    return {"rtf": statistics.median(rtf), "stages": med, "ticks": res.metrics["ticks"]}
+
+
+def with_rays_and_obstacles(base, num_rays: int, num_obstacles: int):
+    """Scenario 1's arena with ``num_rays`` rays and ``num_obstacles`` generated crossing obstacles."""
+    s = replace(base, sensor=replace(base.sensor, num_rays=num_rays), moving_obstacles=(),
+                generator=replace(base.generator, kind="crossing_flows", num_obstacles=num_obstacles,
+                                  keep_out_m=1.0))  # fmt: skip
+    return expand_generator(s, seed=0)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="fewer repeats and a shorter scaling table")
+    args = ap.parse_args()
+    repeats = 1 if args.quick else 3
+    base = load_scenario(SCENARIO1)
+    print(f"machine: {os.cpu_count()} cores; numpy {np.__version__}, mujoco {mujoco.__version__}")
+    print(f"raw mj_step (robot scene):              {raw_steps_per_second():10.0f} steps/s")
+    print(f"environment physics step (scenario 1):  {env_steps_per_second(base):10.0f} steps/s")
+
+    print("\nscenario 1, go-to-goal + ground-truth estimator, full 30 s horizon (collisions do not stop it)")
+    rows = {}
+    for record in (False, True):
+        r = episode(base, record, repeats)
+        rows[record] = r
+        print(f"  recording {'on ' if record else 'off'}: {r['rtf']:6.1f}x real time over {r['ticks']} ticks")
+    print("  cost of one control tick by stage [ms] (recording on):")
+    for k, v in rows[True]["stages"].items():
+        print(f"    {k:<22}{v:8.3f}")
+    print(f"    {'total':<22}{sum(rows[True]['stages'].values()):8.3f}")
+    verdict = "meets" if rows[True]["rtf"] >= RT_BAR else "MISSES"
+    print(f"  bar: >= {RT_BAR:.0f}x real time with recording: {verdict} ({rows[True]['rtf']:.1f}x)")
+
+    print("\nscaling (recording on): real-time factor and tick cost [ms]")
+    rays = (8, 36, 360)
+    obstacles = (3, 10) if args.quick else (3, 10, 30)
+    print("  rays \\ obstacles " + "".join(f"{n:>18}" for n in obstacles))
+    for nr in rays:
+        cells = []
+        for no in obstacles:
+            s = with_rays_and_obstacles(base, nr, no).with_overrides(duration_s=10.0)
+            r = episode(s, True, 1)
+            cells.append(f"{r['rtf']:7.1f}x {sum(r['stages'].values()):6.2f}ms")
+        print(f"  {nr:>16} " + "".join(f"{c:>18}" for c in cells))
+
+
+if __name__ == "__main__":
+    main()
