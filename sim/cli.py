@@ -140,7 +140,7 @@ def cmd_scenarios(args: argparse.Namespace) -> int:
 
 def cmd_view(args: argparse.Namespace) -> int:
     """``sdaenav view``: summarise a recording and open the viewer where a display exists."""
-    from sim.recording import open_viewer, recording_summary
+    from sim.recording import format_recording_summary, open_viewer, recording_summary
 
     path = args.file / "recording.rrd" if args.file.is_dir() else args.file
     if not path.is_file():
@@ -149,8 +149,8 @@ def cmd_view(args: argparse.Namespace) -> int:
         summary = recording_summary(path)
     except Exception as exc:  # a damaged or foreign file: say so in one line
         raise CliError(f"{path}: not a readable Rerun recording ({exc})") from None
-    entities = summary.get("entities", {})
-    print(f"{path}: {len(entities)} entities")
+    print(f"{path}: {len(summary.get('entities', {}))} entities")
+    print(format_recording_summary(summary))
     print(open_viewer(path))
     return 0
 
@@ -169,6 +169,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("sdaenav: interrupted", file=sys.stderr)
         return 130
+    except BrokenPipeError:  # output piped into a command that stopped reading (e.g. `| head`)
+        sys.stderr.close()
+        return 0
 
 
 if __name__ == "__main__":

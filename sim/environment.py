@@ -43,6 +43,7 @@ class NavigationPhysics(mujoco.Physics):
         body_ids = [model.name2id(moving_body_name(o.name), "body") for o in scenario.moving_obstacles]
         self._mocap_ids = np.array([model.body_mocapid[b] for b in body_ids], dtype=int)
         self._obstacle_radii = np.array([o.radius_m for o in scenario.moving_obstacles], dtype=float)
+        self._obstacle_radii_list = self._obstacle_radii.tolist()
         self._schedule = schedule
         self._static_map = static_map
         self._robot_radius_m = self.robot_radius_m
@@ -122,12 +123,13 @@ class NavigationPhysics(mujoco.Physics):
     # ----- clearance -----------------------------------------------------------------------------------------
     def footprint_clearance(self) -> float:
         """Smallest gap between the robot footprint and any obstacle or wall right now [m] (< 0: overlap)."""
-        xy = self.data.qpos[self._root_qpos : self._root_qpos + 2]
-        gap = float(self._static_map.distance(xy[None, :])[0]) - self._robot_radius_m
-        if len(self._mocap_ids):
-            d = self.data.mocap_pos[self._mocap_ids, :2] - xy
-            gap = min(gap, float(np.min(np.hypot(d[:, 0], d[:, 1]) - self._obstacle_radii)) - self._robot_radius_m)
-        return gap
+        x, y = self.data.qpos[self._root_qpos : self._root_qpos + 2]
+        gap = self._static_map.signed_distance_point(x, y)
+        for (ox, oy), r in zip(
+            self.data.mocap_pos[self._mocap_ids, :2].tolist(), self._obstacle_radii_list, strict=True
+        ):
+            gap = min(gap, math.hypot(ox - x, oy - y) - r)
+        return gap - self._robot_radius_m
 
     def reset_clearance(self) -> None:
         """Start a new clearance window at the current state."""

@@ -88,8 +88,11 @@ def planning_problem(scenario: Scenario, robot_radius_m: float) -> PlanningProbl
 
 
 def _detection_settings(scenario: Scenario) -> DetectionSettings:
+    """Detection with the obstacles' median radius; consecutive hits on one cylinder are at most 2 r_max apart."""
     radii = [o.radius_m for o in scenario.moving_obstacles]
-    return DetectionSettings(assumed_radius_m=float(np.median(radii)) if radii else None)
+    if not radii:
+        return DetectionSettings()
+    return DetectionSettings(assumed_radius_m=float(np.median(radii)), cluster_gap_m=2.0 * max(radii) + 0.05)
 
 
 def _nominal_sigma(scenario: Scenario) -> float:

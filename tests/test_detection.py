@@ -172,3 +172,15 @@ def test_free_radius_fallback_on_a_flat_cluster() -> None:
                              DetectionSettings(assumed_radius_m=None, max_radius_m=1.0))  # fmt: skip
     assert len(found) == 1 and np.all(np.isfinite(found.centers_m)) and found.centers_m[0, 0] > 2.0
     assert 0.0 < found.radii_m[0] <= 1.0
+
+
+def test_signed_point_distance_agrees_with_distance_and_is_negative_inside():
+    smap = StaticMap((0.0, 10.0, 0.0, 8.0), [StaticCircle((3.0, 3.0), 0.5)], [StaticBox((7.0, 5.0), (1.0, 0.5), 0.4)])
+    pts = np.random.default_rng(0).uniform([-1.0, -1.0], [11.0, 9.0], (500, 2))
+    signed = np.array([smap.signed_distance_point(x, y) for x, y in pts])
+    unsigned = smap.distance(pts)
+    outside = signed > 0
+    np.testing.assert_allclose(signed[outside], unsigned[outside], atol=1e-12)
+    assert smap.signed_distance_point(3.0, 3.2) == pytest.approx(-0.3)
+    assert smap.signed_distance_point(7.0, 5.0) < 0
+    assert smap.signed_distance_point(-0.5, 4.0) == pytest.approx(-0.5)

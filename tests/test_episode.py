@@ -7,9 +7,8 @@ import numpy as np
 import pytest
 from conftest import SCENARIO_DIR
 
-from planning.interfaces import PlannerCommand
+from planning.interfaces import GoToGoalPlanner, PlannerCommand
 from planning.registry import register_planner
-from planning.interfaces import GoToGoalPlanner
 from sim.episode import EpisodeSettings, run_episode
 from sim.outputs import OBSTACLE_COLUMNS, ROBOT_COLUMNS
 from sim.scenario import load_scenario
@@ -67,8 +66,9 @@ def test_same_seed_same_csvs(tmp_path, noise):
         a = (tmp_path / "a" / name).read_text()
         b = (tmp_path / "b" / name).read_text()
         # compute-time columns differ from run to run; everything else must be identical
-        strip = lambda text: [line.rsplit(",", 2)[0] if name == "robot.csv" else line for line in text.splitlines()]  # noqa: E731
-        assert strip(a) == strip(b)
+        if name == "robot.csv":
+            a, b = ([line.rsplit(",", 2)[0] for line in text.splitlines()] for text in (a, b))
+        assert a == b
     run_episode(s, EpisodeSettings(seed=8, out_dir=tmp_path / "c"))
     assert (tmp_path / "c" / "obstacles.csv").read_text() != (tmp_path / "a" / "obstacles.csv").read_text()
 

@@ -242,3 +242,13 @@ def test_logged_geometry_reads_back(recorded):
     assert detections[3] == [] and len(detections[0]) == 2
     clearance = _column(path, "metrics/clearance_m", "Scalars:scalars")
     assert np.isnan(clearance[0][0]) and clearance[1][0] == pytest.approx(1.4)
+
+
+def test_trail_keeps_the_newest_points():
+    from sim.recording import _Trail
+
+    trail = _Trail(3)
+    for i in range(10):
+        trail.append(float(i), 0.0)
+        trail.append(float(i), 0.0)  # a repeated position is not added
+        np.testing.assert_array_equal(trail.points()[:, 0], np.arange(max(i - 2, 0), i + 1))

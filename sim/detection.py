@@ -1,0 +1,255 @@
+"""Obstacle centres from one rangefinder scan: drop static hits, cluster consecutive rays, fit circles.
+
+Steps of :func:`detect_obstacles`:
+
+1. end points of the rays that hit, p_i = origin + range_i (cos a_i, sin a_i);
+2. drop end points within ``static_tolerance_m`` of known static geometry (walls, static cylinders and boxes);
+3. cluster the remaining points in ray order (the ring wraps around from the last ray to the first): a point
+   joins the previous one's cluster when they are at most ``cluster_gap_m`` apart (rays without a kept hit in
+   between are skipped, so a dropout does not split an obstacle);
+4. one centre per cluster: with a known radius r, least squares of |p_i - c| = r (Gauss-Newton)
+   from the mean point pushed away from the sensor by r; a single hit gives c = p + r u (u the ray direction);
+   without a known radius and with >= 3 points an algebraic circle fit (Kasa), falling back to the mean point
+   pushed away by half the cluster's chord when the fit is implausible.
+
+Each cluster is taken to be one obstacle: two obstacles closer than ``cluster_gap_m`` (touching, or one just
+behind the other's edge) merge into one detection between them. Points on one cylinder are never more than its
+diameter apart, so ``cluster_gap_m`` at about the largest obstacle diameter never splits an obstacle.
+With few rays the error of a single-hit detection is set by where the ray meets the cylinder: up to ~r for a
+ray grazing the edge (e.g. 36 rays, r = 0.3 m, beyond ~2.5 m); this geometric noise grows with distance.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from planning.interfaces import StaticBox, StaticCircle
+from sim.scenario import Scenario
+
+GN_MAX_ITERS = 20  # Gauss-Newton iterations of the known-radius fit
+GN_STEP_TOL_M2 = 1e-16  # stop when a step moves the centre less than 1e-8 m (squared) [m^2]
+
+
+@dataclass(frozen=True)
+class DetectionSettings:
+    """Settings of :func:`detect_obstacles`.
+
+    Attributes:
+        cluster_gap_m: largest distance between consecutive hit points of one cluster [m].
+        static_tolerance_m: hit points closer than this to known static geometry are discarded [m].
+        assumed_radius_m: known obstacle radius [m] (0.3 m, the scene default), or ``None`` to fit it from the points.
+        min_hits: clusters with fewer hit points are discarded.
+        max_radius_m: a fitted radius above this is implausible and triggers the fallback [m].
+    """
+
+    cluster_gap_m: float = 0.6
+    static_tolerance_m: float = 0.1
+    assumed_radius_m: float | None = 0.3
+    min_hits: int = 1
+    max_radius_m: float = 2.0
+
+    def __post_init__(self) -> None:
+        """Reject settings that cannot work."""
+        if self.cluster_gap_m <= 0 or self.static_tolerance_m < 0 or self.min_hits < 1 or self.max_radius_m <= 0:
+            raise ValueError(f"invalid detection settings: {self}")
+        if self.assumed_radius_m is not None and not 0 < self.assumed_radius_m <= self.max_radius_m:
+            raise ValueError(f"assumed_radius_m must lie in (0, max_radius_m], got {self.assumed_radius_m}")
+
+
+@dataclass(frozen=True)
+class Detections:
+    """Obstacle detections of one scan, world frame.
+
+    Attributes:
+        centers_m: (M, 2) estimated obstacle centres [m].
+        radii_m: (M,) assumed or fitted radii [m].
+        num_hits: (M,) number of hit points in each cluster.
+        ray_indices: M integer arrays, the rays of each cluster in ring order.
+    """
+
+    centers_m: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
+    radii_m: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    num_hits: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=int))
+    ray_indices: list[np.ndarray] = field(default_factory=list)
+
+    def __len__(self) -> int:
+        """Number of detections M."""
+        return len(self.centers_m)
+
+
+class StaticMap:
+    """Known static geometry: the arena walls (the border of the arena), static circles and boxes."""
+
+    def __init__(
+        self,
+        bounds_m: tuple[float, float, float, float] | None = None,
+        circles: Sequence[StaticCircle] = (),
+        boxes: Sequence[StaticBox] = (),
+    ) -> None:
+        """``bounds_m`` = (x_min, x_max, y_min, y_max) of the walls' inner faces, or ``None`` without walls."""
+        self.bounds_m = None if bounds_m is None else tuple(float(b) for b in bounds_m)
+        self.circles = tuple(circles)
+        self.boxes = tuple(boxes)
+
+    @classmethod
+    def from_scenario(cls, scenario: Scenario) -> StaticMap:
+        """Walls (when ``arena.walls``) and the scenario's static obstacles."""
+        a = scenario.arena
+        bounds = (a.x_min, a.x_max, a.y_min, a.y_max) if a.walls else None
+        circles = [StaticCircle(o.center, o.radius_m) for o in scenario.static_obstacles if o.shape == "cylinder"]
+        boxes = [StaticBox(o.center, o.size, o.yaw_rad) for o in scenario.static_obstacles if o.shape == "box"]
+        return cls(bounds, circles, boxes)
+
+    def signed_distance_point(self, x_m: float, y_m: float) -> float:
+        """Signed distance from one point to the nearest static surface [m]: negative inside an obstacle or wall.
+
+        Plain-float arithmetic: the physics loop calls this at every step, where numpy's per-call overhead on a
+        single point costs more than the physics step itself.
+        """
+        best = math.inf
+        if self.bounds_m is not None:
+            x_lo, x_hi, y_lo, y_hi = self.bounds_m
+            best = min(x_m - x_lo, x_hi - x_m, y_m - y_lo, y_hi - y_m)
+        for c in self.circles:
+            best = min(best, math.hypot(x_m - c.center_m[0], y_m - c.center_m[1]) - c.radius_m)
+        for b in self.boxes:
+            cos, sin = math.cos(b.yaw_rad), math.sin(b.yaw_rad)
+            dx, dy = x_m - b.center_m[0], y_m - b.center_m[1]
+            qx = abs(cos * dx + sin * dy) - b.half_extents_m[0]
+            qy = abs(-sin * dx + cos * dy) - b.half_extents_m[1]
+            outside = math.hypot(max(qx, 0.0), max(qy, 0.0))
+            best = min(best, outside + min(max(qx, qy), 0.0))
+        return best
+
+    def distance(self, points_m: np.ndarray) -> np.ndarray:
+        """(K,) distance from each point (K, 2) to the nearest static surface [m] (inf when there is none).
+
+        Points on or beyond the arena border count as on the wall (distance 0), whatever the walls' thickness.
+        """
+        p = np.asarray(points_m, dtype=float).reshape(-1, 2)
+        d = np.full(len(p), np.inf)
+        if self.bounds_m is not None:
+            x_lo, x_hi, y_lo, y_hi = self.bounds_m
+            inner = np.minimum.reduce([p[:, 0] - x_lo, x_hi - p[:, 0], p[:, 1] - y_lo, y_hi - p[:, 1]])
+            d = np.minimum(d, np.maximum(inner, 0.0))
+        for c in self.circles:
+            d = np.minimum(d, np.abs(np.hypot(p[:, 0] - c.center_m[0], p[:, 1] - c.center_m[1]) - c.radius_m))
+        for b in self.boxes:
+            cos, sin = np.cos(b.yaw_rad), np.sin(b.yaw_rad)
+            dx, dy = p[:, 0] - b.center_m[0], p[:, 1] - b.center_m[1]
+            q = np.abs(np.stack([cos * dx + sin * dy, -sin * dx + cos * dy], axis=1)) - np.asarray(b.half_extents_m)
+            outside = np.linalg.norm(np.maximum(q, 0.0), axis=1)
+            inside = np.minimum(q.max(axis=1), 0.0)
+            d = np.minimum(d, np.abs(outside + inside))
+        return d
+
+
+def _clusters(points: np.ndarray, gap_m: float) -> list[np.ndarray]:
+    """Split points (K, 2), in ring order, into runs of consecutive points at most ``gap_m`` apart (with wrap)."""
+    if len(points) == 0:
+        return []
+    steps = np.linalg.norm(np.diff(points, axis=0), axis=1)
+    breaks = np.flatnonzero(steps > gap_m) + 1
+    groups = np.split(np.arange(len(points)), breaks)
+    if len(groups) > 1 and np.linalg.norm(points[0] - points[-1]) <= gap_m:
+        groups[0] = np.concatenate([groups.pop(), groups[0]])
+    return groups
+
+
+def _pushed_mean(points: np.ndarray, origin: np.ndarray, radius_m: float) -> np.ndarray:
+    """Mean of the points moved ``radius_m`` further from the sensor."""
+    mean = points.mean(axis=0)
+    away = mean - origin
+    norm = np.linalg.norm(away)
+    return mean if norm == 0.0 else mean + radius_m * away / norm
+
+
+def _plausible(center: np.ndarray, radius_m: float, points: np.ndarray, origin: np.ndarray, max_r: float) -> bool:
+    """A centre beyond the points as seen from the sensor, with the sensor outside the circle."""
+    if not (np.all(np.isfinite(center)) and np.isfinite(radius_m) and 0.0 < radius_m <= max_r):
+        return False
+    to_center = np.linalg.norm(center - origin)
+    return bool(to_center > np.linalg.norm(points.mean(axis=0) - origin) and to_center > radius_m)
+
+
+def _fit_known_radius(points: np.ndarray, origin: np.ndarray, radius_m: float, max_r: float) -> np.ndarray:
+    """Least squares of |p_i - c| = r from the pushed mean; the start point if the solution is implausible."""
+    start = _pushed_mean(points, origin, radius_m)
+    if len(points) == 1:
+        return start  # c = p + r u: the ray direction is the direction away from the sensor
+
+    # Gauss-Newton written out by hand: scipy.optimize.least_squares solves the same problem but costs ~0.3 ms
+    # per call in set-up, which dominated the control tick; a 2-unknown problem converges in a few steps.
+    c = start.copy()
+    for _ in range(GN_MAX_ITERS):
+        diff = points - c
+        dist = np.maximum(np.hypot(diff[:, 0], diff[:, 1]), 1e-12)
+        res = dist - radius_m
+        jac = -diff / dist[:, None]
+        jtj = jac.T @ jac
+        if abs(np.linalg.det(jtj)) < 1e-12:
+            break
+        step = np.linalg.solve(jtj, -jac.T @ res)
+        c = c + step
+        if step @ step < GN_STEP_TOL_M2:
+            break
+    return c if _plausible(c, radius_m, points, origin, max_r) else start
+
+
+def _fit_free_radius(points: np.ndarray, origin: np.ndarray, max_r: float) -> tuple[np.ndarray, float]:
+    """Kasa circle fit for >= 3 points, else (or if implausible) the mean pushed away by half the chord."""
+    chord_half = 0.5 * float(np.linalg.norm(points[-1] - points[0]))
+    fallback = (_pushed_mean(points, origin, chord_half), chord_half)
+    if len(points) < 3:
+        return fallback
+    mean = points.mean(axis=0)
+    q = points - mean  # centred for conditioning: q.q + D qx + E qy + F = 0
+    a = np.column_stack([q, np.ones(len(q))])
+    (d, e, f), *_ = np.linalg.lstsq(a, -(q * q).sum(axis=1), rcond=None)
+    center_q = np.array([-d / 2, -e / 2])
+    r2 = center_q @ center_q - f
+    if r2 <= 0:
+        return fallback
+    center, radius = mean + center_q, float(np.sqrt(r2))
+    return (center, radius) if _plausible(center, radius, points, origin, max_r) else fallback
+
+
+def detect_obstacles(
+    origin_m: np.ndarray,
+    angles_rad: np.ndarray,
+    ranges_m: np.ndarray,
+    hit: np.ndarray,
+    static_map: StaticMap,
+    settings: DetectionSettings,
+) -> Detections:
+    """Obstacle centres (world frame) from one scan: rays (R,) in ring order from ``origin_m`` (2,)."""
+    origin = np.asarray(origin_m, dtype=float).reshape(2)
+    angles = np.asarray(angles_rad, dtype=float)
+    ranges = np.asarray(ranges_m, dtype=float)
+    hits = np.asarray(hit, dtype=bool) & np.isfinite(ranges) & (ranges > 0)
+    rays = np.flatnonzero(hits)
+    ends = origin[None, :] + ranges[rays, None] * np.stack([np.cos(angles[rays]), np.sin(angles[rays])], axis=1)
+    keep = static_map.distance(ends) >= settings.static_tolerance_m
+    rays, ends = rays[keep], ends[keep]
+
+    centers, radii, counts, indices = [], [], [], []
+    for group in _clusters(ends, settings.cluster_gap_m):
+        if len(group) < settings.min_hits:
+            continue
+        points = ends[group]
+        if settings.assumed_radius_m is not None:
+            radius = float(settings.assumed_radius_m)
+            center = _fit_known_radius(points, origin, radius, settings.max_radius_m)
+        else:
+            center, radius = _fit_free_radius(points, origin, settings.max_radius_m)
+        centers.append(center)
+        radii.append(radius)
+        counts.append(len(group))
+        indices.append(rays[group])
+    if not centers:
+        return Detections()
+    return Detections(np.array(centers), np.array(radii), np.array(counts, dtype=int), indices)

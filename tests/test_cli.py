@@ -1,0 +1,78 @@
+"""Every CLI command runs headless on a small case."""
+
+import json
+
+import pytest
+from conftest import SCENARIO_DIR
+
+from sim.cli import main
+from sim.recording import recording_summary
+
+
+def test_run_writes_outputs_and_a_recording_with_one_row_per_tick(tmp_path, capsys):
+    out = tmp_path / "ep"
+    code = main(["run", "paper_scenario1", "--seed", "3", "--duration", "2", "--noise", "pink:0.03", "--out",
+                 str(out)])  # fmt: skip
+    assert code == 0
+    text = capsys.readouterr().out
+    assert "paper_scenario1 seed 3" in text and "recording.rrd" in text
+    summary = json.loads((out / "episode.json").read_text())
+    assert summary["scenario"]["noise"]["kind"] == "pink"
+    assert summary["scenario"]["duration_s"] == 2.0
+    ticks = summary["metrics"]["ticks"]
+    rec = recording_summary(out / "recording.rrd")
+    ents = rec["entities"]
+    for path in ("world/arena", "world/goal", "world/robot", "world/rays/hits", "world/rays/misses",
+                 "world/obstacles/0/truth", "world/detections", "world/tracks/0/estimate",
+                 "world/tracks/0/covariance", "world/tracks/0/prediction", "world/plan",
+                 "metrics/clearance_m", "timing/estimator_ms"):  # fmt: skip
+        assert path in ents, path
+    for path in ("world/robot", "world/rays/hits", "world/detections", "metrics/clearance_m"):
+        assert ents[path]["rows"] == ticks, path
+    assert rec["blueprint_views"]
+
+
+def test_run_without_recording_and_with_a_generated_scenario(tmp_path):
+    out = tmp_path / "rnd"
+    assert main(["run", str(SCENARIO_DIR / "random_crossing.toml"), "--seed", "5", "--duration", "1", "--out",
+                 str(out), "--no-record"]) == 0  # fmt: skip
+    summary = json.loads((out / "episode.json").read_text())
+    assert len(summary["scenario"]["moving_obstacles"]) == 8
+    assert not (out / "recording.rrd").exists()
+
+
+@pytest.mark.parametrize(
+    ("argv", "needle"),
+    [
+        (["run", "no_such_scenario"], "no such scenario"),
+        (["run", "paper_scenario1", "--noise", "purple:0.1"], "--noise"),
+        (["run", "paper_scenario1", "--noise", "white"], "KIND:SIGMA"),
+        (["run", "paper_scenario1", "--estimator", "crystal-ball"], "--estimator"),
+        (["run", "paper_scenario1", "--duration", "-3"], "--duration"),
+        (["view", "nothing_here.rrd"], "no such recording"),
+    ],
+)
+def test_bad_input_is_one_line_and_exit_2(argv, needle, capsys, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and needle in err[0]
+
+
+def test_scenarios_lists_every_file(capsys):
+    assert main(["scenarios"]) == 0
+    out = capsys.readouterr().out
+    for f in SCENARIO_DIR.glob("*.toml"):
+        assert f.stem in out
+    assert "INVALID" not in out
+
+
+def test_view_summarises_and_explains_when_headless(tmp_path, capsys, monkeypatch):
+    monkeypatch.delenv("DISPLAY", raising=False)
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+    out = tmp_path / "ep"
+    main(["run", "paper_scenario3", "--duration", "1", "--out", str(out)])
+    capsys.readouterr()
+    assert main(["view", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert "entities" in text and "rerun" in text
