@@ -119,30 +119,24 @@ class ObstacleEstimator(abc.ABC):
 def constant_velocity_prediction(
     track: TrackEstimate, horizon_steps: int, dt_s: float, t_s: float, accel_psd: float = 0.0
 ) -> PredictedPath:
-    """Predict one track with the constant-velocity model; ``accel_psd`` [m^2/s^3] adds white-acceleration Q."""
+    """Predict one track with the constant-velocity model over ``horizon_steps`` steps of ``dt_s``.
+
+    With T = k dt: x_k = F(T) x_0 and P_k = F(T) P_0 F(T)^T + Q(T), F(T) = [[I, T I], [0, I]] and the
+    white-acceleration Q(T) = q [[T^3/3 I, T^2/2 I], [T^2/2 I, T I]] (``accel_psd`` q in m^2/s^3). The
+    continuous model composes exactly, so this equals k repeated one-step predictions, computed in one go.
+    """
     if horizon_steps < 1:
         raise ValueError(f"horizon_steps must be >= 1, got {horizon_steps}")
-    f = np.eye(4)
-    f[0, 2] = f[1, 3] = dt_s
-    q = accel_psd * np.array(
-        [
-            [dt_s**3 / 3, 0, dt_s**2 / 2, 0],
-            [0, dt_s**3 / 3, 0, dt_s**2 / 2],
-            [dt_s**2 / 2, 0, dt_s, 0],
-            [0, dt_s**2 / 2, 0, dt_s],
-        ]
-    )
-    x = np.concatenate([track.position_m, track.velocity_mps]).astype(float)
+    tau = dt_s * np.arange(1, horizon_steps + 1)
+    pos = np.asarray(track.position_m, dtype=float)
+    vel = np.asarray(track.velocity_mps, dtype=float)
     p = np.asarray(track.covariance, dtype=float)
-    means = np.empty((horizon_steps, 2))
-    covs = np.empty((horizon_steps, 2, 2))
-    for k in range(horizon_steps):
-        x = f @ x
-        p = f @ p @ f.T + q
-        means[k] = x[:2]
-        covs[k] = p[:2, :2]
-    times = t_s + dt_s * np.arange(1, horizon_steps + 1)
-    return PredictedPath(track.track_id, times, means, covs, track.radius_m)
+    pxx, pxv, pvv = p[:2, :2], p[:2, 2:], p[2:, 2:]
+    means = pos[None, :] + tau[:, None] * vel[None, :]
+    # position block of F P F^T: Pxx + T (Pxv + Pxv^T) + T^2 Pvv
+    covs = pxx[None] + tau[:, None, None] * (pxv + pxv.T)[None] + (tau**2)[:, None, None] * pvv[None]
+    covs = covs + (accel_psd * tau**3 / 3.0)[:, None, None] * np.eye(2)[None]
+    return PredictedPath(track.track_id, t_s + tau, means, covs, track.radius_m)
 
 
 @dataclass

@@ -104,6 +104,22 @@ class StaticMap:
         boxes = [StaticBox(o.center, o.size, o.yaw_rad) for o in scenario.static_obstacles if o.shape == "box"]
         return cls(bounds, circles, boxes)
 
+    def signed_distance(self, points_m: np.ndarray) -> np.ndarray:
+        """(K,) signed distance from each point (K, 2) to the nearest static surface [m]; negative inside."""
+        p = np.asarray(points_m, dtype=float).reshape(-1, 2)
+        d = np.full(len(p), np.inf)
+        if self.bounds_m is not None:
+            x_lo, x_hi, y_lo, y_hi = self.bounds_m
+            d = np.minimum.reduce([p[:, 0] - x_lo, x_hi - p[:, 0], p[:, 1] - y_lo, y_hi - p[:, 1]])
+        for c in self.circles:
+            d = np.minimum(d, np.hypot(p[:, 0] - c.center_m[0], p[:, 1] - c.center_m[1]) - c.radius_m)
+        for b in self.boxes:
+            cos, sin = np.cos(b.yaw_rad), np.sin(b.yaw_rad)
+            dx, dy = p[:, 0] - b.center_m[0], p[:, 1] - b.center_m[1]
+            q = np.abs(np.stack([cos * dx + sin * dy, -sin * dx + cos * dy], axis=1)) - np.asarray(b.half_extents_m)
+            d = np.minimum(d, np.hypot(*np.maximum(q, 0.0).T) + np.minimum(q.max(axis=1), 0.0))
+        return d
+
     def signed_distance_point(self, x_m: float, y_m: float) -> float:
         """Signed distance from one point to the nearest static surface [m]: negative inside an obstacle or wall.
 

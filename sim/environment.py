@@ -145,22 +145,32 @@ class NavigationPhysics(mujoco.Physics):
     def step(self, nstep: int = 1) -> None:
         """Advance ``nstep`` physics steps, moving the obstacles and checking clearance at every one.
 
-        Steps MuJoCo directly (``mj_step``) rather than through ``Physics.step`` one step at a time, which costs
-        about twice as much per step; dm_control's divergence check wraps the whole loop and raises
-        ``PhysicsError`` as usual. A final ``mj_forward`` brings sensors up to date with the last state.
+        Obstacle positions for all ``nstep`` steps come from one vectorised schedule look-up, and the clearance
+        of every step is computed after the loop from the robot positions recorded in it, so the per-step
+        Python work is one array assignment. MuJoCo is stepped directly (``mj_step``): going through
+        ``Physics.step`` one step at a time costs about twice as much; dm_control's divergence check wraps the
+        loop and raises ``PhysicsError`` as usual. A final ``mj_forward`` brings sensors up to date.
         """
         model, data = self.model.ptr, self.data.ptr
         dt = model.opt.timestep
+        moving = self._schedule is not None and len(self._mocap_ids) > 0
+        centres = self._schedule.positions_at(data.time + dt * np.arange(1, nstep + 1)) if moving else None
+        robot_xy = np.empty((nstep, 2))
+        qpos, a, ids = data.qpos, self._root_qpos, self._mocap_ids
         with self.check_invalid_state():
-            for _ in range(nstep):
-                self.place_obstacles(data.time + dt)
+            for k in range(nstep):
+                if moving:
+                    data.mocap_pos[ids, :2] = centres[k]
                 _mujoco.mj_step(model, data)
-                gap = self.footprint_clearance()
-                if gap < self._window_clearance:
-                    self._window_clearance = gap
-                if gap < 0.0:
-                    self._window_collided = True
+                robot_xy[k] = qpos[a : a + 2]
             _mujoco.mj_forward(model, data)
+        gaps = self._static_map.signed_distance(robot_xy)
+        if moving:
+            d = centres - robot_xy[:, None, :]
+            gaps = np.minimum(gaps, np.min(np.hypot(d[..., 0], d[..., 1]) - self._obstacle_radii, axis=1))
+        gap = float(np.min(gaps)) - self._robot_radius_m
+        self._window_clearance = min(self._window_clearance, gap)
+        self._window_collided = self._window_collided or gap < 0.0
 
 
 class NavigationTask(base.Task):

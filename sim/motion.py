@@ -604,6 +604,19 @@ class MotionSchedule:
             return self._exact(t_s, 0)
         return self._pos[k] + (u - k) * self._dpos[k]
 
+    def positions_at(self, times_s: np.ndarray) -> np.ndarray:
+        """(T, N, 2) obstacle centres at each of ``times_s`` (T,) [m]: :meth:`positions` vectorised over time."""
+        times = np.asarray(times_s, dtype=float).reshape(-1)
+        u = np.maximum(times * self._inv_dt, 0.0)
+        k = u.astype(int)
+        inside = k < self._last_row
+        out = np.empty((len(times), len(self.motions), 2))
+        ki = k[inside]
+        out[inside] = self._pos[ki] + (u[inside] - ki)[:, None, None] * self._dpos[ki]
+        for i in np.flatnonzero(~inside):
+            out[i] = self._exact(float(times[i]), 0)
+        return out
+
     def velocities(self, t_s: float) -> np.ndarray:
         """(N, 2) obstacle velocities at time ``t_s`` [m/s]."""
         u = t_s * self._inv_dt

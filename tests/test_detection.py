@@ -184,3 +184,9 @@ def test_signed_point_distance_agrees_with_distance_and_is_negative_inside():
     assert smap.signed_distance_point(3.0, 3.2) == pytest.approx(-0.3)
     assert smap.signed_distance_point(7.0, 5.0) < 0
     assert smap.signed_distance_point(-0.5, 4.0) == pytest.approx(-0.5)
+
+
+def test_vectorised_signed_distance_matches_the_point_version():
+    smap = StaticMap((0.0, 10.0, 0.0, 8.0), [StaticCircle((3.0, 3.0), 0.5)], [StaticBox((7.0, 5.0), (1.0, 0.5), 0.4)])
+    pts = np.random.default_rng(1).uniform([-1.0, -1.0], [11.0, 9.0], (300, 2))
+    np.testing.assert_allclose(smap.signed_distance(pts), [smap.signed_distance_point(x, y) for x, y in pts])

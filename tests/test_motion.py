@@ -281,3 +281,23 @@ def test_schedule_matches_models_and_spawns_independent_generators(track_csv: Pa
     np.testing.assert_array_equal(more.positions(12.3)[:7], schedule.positions(12.3))
     other_seed = MotionSchedule.from_scenario(scenario, np.random.default_rng(6))
     assert np.abs(other_seed.positions(12.3)[0] - schedule.positions(12.3)[0]).max() > 1e-3
+
+
+def test_vectorised_schedule_lookup_matches_the_scalar_one():
+    from sim.scenario import scenario_from_dict
+
+    s = scenario_from_dict(
+        {
+            "name": "v",
+            "duration_s": 2.0,
+            "moving_obstacles": [
+                {"name": "a", "radius_m": 0.3, "motion": {"model": "unicycle", "start": [1.0, 1.0], "speed_mps": 0.7,
+                                                           "turn_rate_radps": 0.3}},
+                {"name": "b", "radius_m": 0.3, "motion": {"model": "random_acceleration", "start": [5.0, 5.0]}},
+            ],
+        },
+        "v",
+    )  # fmt: skip
+    sched = MotionSchedule.from_scenario(s, np.random.default_rng(0))
+    times = np.array([0.0, 0.0011, 0.5, 1.2345, 1.999, 2.7, 30.0])
+    np.testing.assert_allclose(sched.positions_at(times), [sched.positions(t) for t in times], atol=1e-12)
