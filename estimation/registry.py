@@ -1,13 +1,39 @@
-"""Estimators chosen by name (CLI ``--estimator`` and the scenario's ``[estimator] name``)."""
+"""Estimators chosen by name (CLI ``--estimator`` and the scenario's ``[estimator] name``).
+
+``ground-truth`` copies the simulation's truth. Every other name is the EKF tracker of
+:mod:`estimation.tracker` with that R estimator for its tracks (``fixed`` is the paper's conventional KF,
+``sdae`` the project's SDAE-tuned EKF, ``sdae-paper`` the paper's literal eq. 15, ...). Factories import their
+modules on first use, so listing names does not load torch.
+"""
 
 from __future__ import annotations
 
 from collections.abc import Callable
+from typing import Any
 
 from estimation.interfaces import GroundTruthEstimator, ObstacleEstimator
 
+#: R estimators whose tracker needs the SDAE/DAE networks (module ``estimation.sdae_r``)
+NETWORK_R_NAMES = ("sdae", "sdae-paper", "sdae-sgd", "dae", "dae-paper")
+#: classical R estimators (module ``estimation.r_estimators``)
+CLASSICAL_R_NAMES = ("fixed", "oracle", "sage-husa", "innovation", "vb")
+
+
+def _tracker_factory(r_name: str) -> Callable[..., ObstacleEstimator]:
+    def factory(r_settings: dict[str, Any] | None = None, **settings: Any) -> ObstacleEstimator:
+        """The EKF tracker with ``r_name`` R estimation; ``settings`` are TrackerSettings fields."""
+        if r_name in NETWORK_R_NAMES:
+            import estimation.sdae_r  # noqa: F401  (registers the network R estimators)
+        from estimation.tracker import make_tracker
+
+        return make_tracker(r_name, r_settings, **settings)
+
+    return factory
+
+
 _FACTORIES: dict[str, Callable[..., ObstacleEstimator]] = {
     "ground-truth": GroundTruthEstimator,
+    **{name: _tracker_factory(name) for name in CLASSICAL_R_NAMES + NETWORK_R_NAMES},
 }
 
 
@@ -21,7 +47,7 @@ def estimator_names() -> list[str]:
     return sorted(_FACTORIES)
 
 
-def make_estimator(name: str, **settings) -> ObstacleEstimator:
+def make_estimator(name: str, **settings: Any) -> ObstacleEstimator:
     """Build the estimator called ``name``; unknown names raise ``ValueError`` listing the known ones."""
     try:
         factory = _FACTORIES[name]

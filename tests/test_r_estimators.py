@@ -98,7 +98,10 @@ def settled_ratios(name, kw, step_data):
     return before, after
 
 
-@pytest.mark.parametrize(("name", "kw"), [v for v in VARIANTS if v[0] != "fixed"], ids=IDS[1:])
+ADAPTIVE = [(v, i) for v, i in zip(VARIANTS, IDS, strict=True) if v[0] != "fixed"]
+
+
+@pytest.mark.parametrize(("name", "kw"), [v for v, _ in ADAPTIVE], ids=[i for _, i in ADAPTIVE])
 def test_adaptive_estimators_follow_a_step_in_the_noise(name, kw, step_data):
     before, after = settled_ratios(name, kw, step_data)
     for ratios in (before, after):

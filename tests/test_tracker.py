@@ -83,7 +83,7 @@ measurement_rows = st.one_of(
 )
 
 
-@settings(max_examples=25, deadline=None)
+@settings(max_examples=25, deadline=None, database=None)
 @given(
     detections=st.lists(st.lists(measurement_rows, min_size=0, max_size=4), min_size=1, max_size=25),
     dts=st.lists(st.floats(0.0, 0.7), min_size=25, max_size=25),
@@ -118,23 +118,27 @@ def test_nan_detections_never_start_or_corrupt_tracks():
     assert after.covariance[0, 0] > est.covariance[0, 0]  # coasted, not updated
 
 
-def test_crossing_targets_keep_their_ids():
-    rng = np.random.default_rng(3)
-    speed = 1.0
-    v_a = speed * np.array([1.0, 1.0]) / np.sqrt(2)
-    v_b = speed * np.array([1.0, -1.0]) / np.sqrt(2)
-    start_a, start_b = np.array([-4.0, -4.0]), np.array([-4.0, 4.0])
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_crossing_targets_keep_their_ids(seed):
+    """Two obstacles on crossing (X) paths, 0.57 m apart at the closest approach (radius 0.3 m each)."""
+    rng = np.random.default_rng(seed)
+    v_a = np.array([1.0, 1.0]) / np.sqrt(2)
+    v_b = np.array([1.0, -1.0]) / np.sqrt(2)
+    start_a, start_b = np.array([-4.0, -4.0]), np.array([-4.0, 4.0]) - 0.8 * v_b  # B lags 0.8 m along its path
     tracker = make_tracker("fixed", accel_psd_m2ps3=0.1)
     seen: dict[int, set] = {}
-    for k in range(120):  # the two cross at (0, 0) at t ~ 5.7 s
+    gaps = []
+    for k in range(120):  # the paths cross at (0, 0) around t = 5.7-6.5 s
         t = k * DT_S
         pos = np.array([start_a + v_a * t, start_b + v_b * t])
+        gaps.append(np.linalg.norm(pos[0] - pos[1]))
         det = pos + 0.05 * rng.standard_normal(pos.shape)
         if k % 2:
             det = det[::-1]  # detection order carries no identity
         for est in tracker.step(tick(t, det, truth_at([10, 20], pos, [v_a, v_b]))):
             seen.setdefault(est.track_id, set()).add(est.truth_id)
-    assert len(seen) == 2
+    assert 0.5 < min(gaps) < 0.6
+    assert len(seen) == 2, seen
     assert sorted(next(iter(s)) for s in seen.values()) == [10, 20]
     assert all(len(s) == 1 for s in seen.values()), seen
 

@@ -1,0 +1,311 @@
+"""Classical measurement-noise (R) estimators: the peers the SDAE-tuned R is measured against.
+
+Each class is a :class:`~estimation.r_base.MeasurementNoiseEstimator` (one instance per track, built by a
+zero-argument factory) and is registered by name in :data:`R_ESTIMATORS`:
+
+* ``fixed``      R = sigma_nominal^2 I: the paper's "conventional Kalman filter".
+* ``oracle``     R = sigma_true^2 I where the simulation knows it (else nominal): the practical limit.
+* ``sage-husa``  Sage-Husa adaptive R with a forgetting factor b.
+* ``innovation`` Mohamed & Schwarz (1999) adaptive R from a sliding window of residuals (default) or innovations.
+* ``vb``         Sarkka & Nummenmaa (2009) variational-Bayes adaptive R (inverse-gamma per axis).
+
+Adaptive estimators start from the nominal sigma of the first :class:`~estimation.r_base.RContext` they see and
+never return anything below their floor (default (1e-4 m)^2 per axis), so every R is symmetric positive definite.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from collections.abc import Callable
+
+import numpy as np
+
+from estimation.r_base import MeasurementNoiseEstimator, RContext
+
+DEFAULT_FLOOR_M2 = 1e-8  # smallest variance any estimator returns, (1e-4 m)^2 [m^2]
+
+
+def clip_to_floor(r: np.ndarray, floor_m2: float) -> np.ndarray:
+    """Symmetrise ``r`` and raise its eigenvalues to at least ``floor_m2`` (projection onto the PD cone)."""
+    r = 0.5 * (np.asarray(r, dtype=float) + np.asarray(r, dtype=float).T)
+    if not np.all(np.isfinite(r)):
+        return floor_m2 * np.eye(2)
+    eigval, eigvec = np.linalg.eigh(r)
+    if eigval[0] >= floor_m2:
+        return r
+    clipped = (eigvec * np.maximum(eigval, floor_m2)) @ eigvec.T
+    return 0.5 * (clipped + clipped.T)
+
+
+def _isotropic(sigma_m: float, floor_m2: float) -> np.ndarray:
+    """sigma^2 I (2, 2), at least ``floor_m2`` on the diagonal."""
+    return max(float(sigma_m) ** 2, floor_m2) * np.eye(2)
+
+
+class FixedR(MeasurementNoiseEstimator):
+    """R = sigma^2 I with sigma the nominal (datasheet) sigma, or ``sigma_m`` when given: the conventional KF.
+
+    Args:
+        sigma_m: fixed sigma [m] overriding the nominal one from the context; ``None`` uses the nominal.
+        floor_m2: smallest variance returned [m^2].
+    """
+
+    name = "fixed"
+
+    def __init__(self, sigma_m: float | None = None, floor_m2: float = DEFAULT_FLOOR_M2):
+        self.sigma_m = sigma_m
+        self.floor_m2 = floor_m2
+
+    def reset(self) -> None:
+        """Nothing to forget."""
+
+    def estimate(self, ctx: RContext) -> np.ndarray:
+        """sigma^2 I."""
+        sigma = ctx.nominal_sigma_m if self.sigma_m is None else self.sigma_m
+        return _isotropic(sigma, self.floor_m2)
+
+
+class OracleR(MeasurementNoiseEstimator):
+    """R = sigma_true^2 I where the simulation knows the true noise level, else the nominal sigma^2 I.
+
+    Args:
+        floor_m2: smallest variance returned [m^2].
+    """
+
+    name = "oracle"
+
+    def __init__(self, floor_m2: float = DEFAULT_FLOOR_M2):
+        self.floor_m2 = floor_m2
+
+    def reset(self) -> None:
+        """Nothing to forget."""
+
+    def estimate(self, ctx: RContext) -> np.ndarray:
+        """True sigma^2 I (nominal when unknown)."""
+        sigma = ctx.nominal_sigma_m if ctx.true_sigma_m is None else ctx.true_sigma_m
+        return _isotropic(sigma, self.floor_m2)
+
+
+class SageHusaR(MeasurementNoiseEstimator):
+    """Sage-Husa adaptive R with forgetting factor b.
+
+    With the innovation e_k = z_k - H x_k^- (known before the update) and d_k = (1 - b) / (1 - b^(k+1))::
+
+        R_k = (1 - d_k) R_{k-1} + d_k (e_k e_k^T - H P_k^- H^T)
+
+    d_k starts at 1/(k+1)-like weights and tends to 1 - b (effective memory ~ 1/(1 - b) updates). The bracket can
+    be indefinite (a small innovation after a large H P^- H^T); the result is then projected back onto the
+    positive-definite cone by clipping its eigenvalues at the floor (:func:`clip_to_floor`), and the clipped
+    matrix is what is remembered. R_0 = sigma_nominal^2 I.
+
+    Args:
+        forgetting: b in (0, 1); 0.97 remembers ~33 updates.
+        floor_m2: smallest eigenvalue of R [m^2].
+    """
+
+    name = "sage-husa"
+
+    def __init__(self, forgetting: float = 0.97, floor_m2: float = DEFAULT_FLOOR_M2):
+        if not 0.0 < forgetting < 1.0:
+            raise ValueError(f"forgetting must be in (0, 1), got {forgetting}")
+        self.forgetting = forgetting
+        self.floor_m2 = floor_m2
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget R and the update count."""
+        self._r: np.ndarray | None = None
+        self._k = 0
+
+    def estimate(self, ctx: RContext) -> np.ndarray:
+        """Blend the previous R with this innovation's moment estimate."""
+        if self._r is None:
+            self._r = _isotropic(ctx.nominal_sigma_m, self.floor_m2)
+        b = self.forgetting
+        self._k += 1
+        d = (1.0 - b) / (1.0 - b ** (self._k + 1))
+        e = np.asarray(ctx.z, dtype=float) - np.asarray(ctx.z_pred, dtype=float)
+        candidate = (1.0 - d) * self._r + d * (np.outer(e, e) - np.asarray(ctx.hph, dtype=float))
+        self._r = clip_to_floor(candidate, self.floor_m2)
+        return self._r.copy()
+
+
+class InnovationR(MeasurementNoiseEstimator):
+    """Mohamed & Schwarz (1999) adaptive R from a sliding window of N updates.
+
+    ``variant="residual"`` (default) uses the residuals r_j = z_j - H x_j^+ of the last N updates::
+
+        R = C_r + H P^+ H^T,   C_r = (1/N) sum_j r_j r_j^T
+
+    which is positive definite by construction (C_r PSD, H P^+ H^T PD) and exact in expectation for an optimal
+    filter (E[r r^T] = R S^-1 R and R S^-1 R + H P^+ H^T = R). ``variant="innovation"`` uses the innovations
+    v_j = z_j - H x_j^- including the current one::
+
+        R = C_v - H P^- H^T,   C_v = (1/N) sum_j v_j v_j^T
+
+    which can go indefinite and is clipped at the floor. Until the window holds ``min_samples`` entries the
+    nominal sigma^2 I is returned.
+
+    Args:
+        window: N, the number of updates averaged.
+        variant: ``"residual"`` or ``"innovation"``.
+        min_samples: entries needed before the estimate replaces the nominal R.
+        floor_m2: smallest eigenvalue of R [m^2].
+    """
+
+    name = "innovation"
+
+    def __init__(
+        self, window: int = 30, variant: str = "residual", min_samples: int = 5, floor_m2: float = DEFAULT_FLOOR_M2
+    ):
+        if variant not in ("residual", "innovation"):
+            raise ValueError(f"variant must be 'residual' or 'innovation', got {variant!r}")
+        if window < 1:
+            raise ValueError(f"window must be >= 1, got {window}")
+        self.window = window
+        self.variant = variant
+        self.min_samples = max(1, min(min_samples, window))
+        self.floor_m2 = floor_m2
+        self.reset()
+
+    def reset(self) -> None:
+        """Empty the window."""
+        self._outer: deque[np.ndarray] = deque(maxlen=self.window)
+        self._last_hpph: np.ndarray | None = None
+
+    def estimate(self, ctx: RContext) -> np.ndarray:
+        """Windowed covariance estimate (nominal until the window has ``min_samples`` entries)."""
+        if self.variant == "innovation":
+            v = np.asarray(ctx.z, dtype=float) - np.asarray(ctx.z_pred, dtype=float)
+            self._outer.append(np.outer(v, v))
+            if len(self._outer) < self.min_samples:
+                return _isotropic(ctx.nominal_sigma_m, self.floor_m2)
+            return clip_to_floor(np.mean(self._outer, axis=0) - np.asarray(ctx.hph, dtype=float), self.floor_m2)
+        if len(self._outer) < self.min_samples or self._last_hpph is None:
+            return _isotropic(ctx.nominal_sigma_m, self.floor_m2)
+        return clip_to_floor(np.mean(self._outer, axis=0) + self._last_hpph, self.floor_m2)
+
+    def feedback(self, ctx: RContext, residual: np.ndarray, p_post: np.ndarray) -> None:
+        """Store the residual z - H x^+ and H P^+ H^T of the update just made (residual variant)."""
+        if self.variant != "residual":
+            return
+        r = np.asarray(residual, dtype=float)
+        if np.all(np.isfinite(r)) and np.all(np.isfinite(p_post)):
+            self._outer.append(np.outer(r, r))
+            self._last_hpph = np.asarray(p_post, dtype=float).copy()
+
+
+class VariationalBayesR(MeasurementNoiseEstimator):
+    """Sarkka & Nummenmaa (2009) variational-Bayes adaptive R: diagonal, inverse-gamma per axis.
+
+    Each variance sigma_i^2 ~ InvGamma(alpha_i, beta_i). Per update, from the prior measurement moments
+    (z_pred = H m^-, hph = H P^- H^T)::
+
+        alpha^- = rho alpha,  beta^- = rho beta                    # forgetting (dynamics of the variances)
+        alpha   = alpha^- + 1/2
+        repeat n times:
+            R     = diag(beta / alpha)
+            S     = hph + R;  G = hph S^-1                         # G = H K
+            Hm    = z_pred + G (z - z_pred)                         # H m^+
+            HPH+  = hph - G hph                                     # H P^+ H^T
+            beta  = beta^- + 1/2 (z - Hm)^2 + 1/2 diag(HPH+)
+
+    and the R returned (and used by the tracker's update) is diag(beta / alpha) of the last iteration. The prior is
+    alpha_0 = ``prior_strength``, beta_0 = alpha_0 sigma_nominal^2. The steady state alpha = 1/(2 (1 - rho)) sets
+    the memory (rho = 0.97: ~17 effective updates of evidence).
+
+    Args:
+        forgetting: rho in (0, 1].
+        iterations: fixed-point iterations per update.
+        prior_strength: alpha_0 (pseudo-observations worth of belief in the nominal sigma, halved).
+        floor_m2: smallest variance per axis [m^2].
+    """
+
+    name = "vb"
+
+    def __init__(
+        self,
+        forgetting: float = 0.97,
+        iterations: int = 5,
+        prior_strength: float = 1.0,
+        floor_m2: float = DEFAULT_FLOOR_M2,
+    ):
+        if not 0.0 < forgetting <= 1.0:
+            raise ValueError(f"forgetting must be in (0, 1], got {forgetting}")
+        self.forgetting = forgetting
+        self.iterations = max(1, int(iterations))
+        self.prior_strength = prior_strength
+        self.floor_m2 = floor_m2
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget the inverse-gamma parameters."""
+        self._alpha: np.ndarray | None = None
+        self._beta: np.ndarray | None = None
+
+    def estimate(self, ctx: RContext) -> np.ndarray:
+        """Run the VB fixed-point iterations for this measurement and return diag(beta / alpha)."""
+        if self._alpha is None:
+            var0 = max(ctx.nominal_sigma_m**2, self.floor_m2)
+            self._alpha = np.full(2, float(self.prior_strength))
+            self._beta = self._alpha * var0
+        alpha_prior = self.forgetting * self._alpha
+        beta_prior = self.forgetting * self._beta
+        alpha = alpha_prior + 0.5
+        beta = beta_prior.copy()
+        z = np.asarray(ctx.z, dtype=float)
+        z_pred = np.asarray(ctx.z_pred, dtype=float)
+        hph = np.asarray(ctx.hph, dtype=float)
+        for _ in range(self.iterations):
+            r = np.diag(np.maximum(beta / alpha, self.floor_m2))
+            gain = hph @ np.linalg.inv(hph + r)
+            hm = z_pred + gain @ (z - z_pred)
+            hph_post = hph - gain @ hph
+            beta = beta_prior + 0.5 * (z - hm) ** 2 + 0.5 * np.diag(hph_post)
+        self._alpha, self._beta = alpha, beta
+        return np.diag(np.maximum(beta / alpha, self.floor_m2))
+
+
+#: R estimators by name; each value is a factory taking the estimator's keyword settings (other modules, such as
+#: the SDAE estimators, add theirs with :func:`register_r_estimator`)
+R_ESTIMATORS: dict[str, Callable[..., MeasurementNoiseEstimator]] = {
+    "fixed": FixedR,
+    "oracle": OracleR,
+    "sage-husa": SageHusaR,
+    "innovation": InnovationR,
+    "vb": VariationalBayesR,
+}
+
+
+#: names of the classical estimators defined in this module (the contract test runs each of them)
+CLASSICAL_R_ESTIMATORS: tuple[str, ...] = tuple(R_ESTIMATORS)
+
+
+def register_r_estimator(name: str, factory: Callable[..., MeasurementNoiseEstimator]) -> None:
+    """Make ``factory`` (keyword settings -> estimator) available under ``name``."""
+    R_ESTIMATORS[name] = factory
+
+
+def r_estimator_names() -> list[str]:
+    """Names of every registered R estimator, sorted."""
+    return sorted(R_ESTIMATORS)
+
+
+def make_r_estimator(name: str, **settings) -> MeasurementNoiseEstimator:
+    """Build the R estimator ``name`` with ``settings``; unknown names raise ``ValueError`` listing the known ones."""
+    try:
+        factory = R_ESTIMATORS[name]
+    except KeyError:
+        raise ValueError(f"unknown R estimator {name!r}; expected one of: {', '.join(r_estimator_names())}") from None
+    return factory(**settings)
+
+
+def r_factory(name: str, **settings) -> Callable[[], MeasurementNoiseEstimator]:
+    """A zero-argument factory of fresh ``name`` estimators (what the tracker needs: one instance per track)."""
+    make_r_estimator(name, **settings)  # fail now, not at the first track, on a bad name or setting
+
+    def factory() -> MeasurementNoiseEstimator:
+        """A fresh estimator."""
+        return make_r_estimator(name, **settings)
+
+    return factory
