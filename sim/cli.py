@@ -13,6 +13,8 @@ from collections.abc import Sequence
 from dataclasses import replace
 from pathlib import Path
 
+import numpy as np
+
 SCENARIO_DIR = Path(__file__).resolve().parents[1] / "scenarios"
 EXIT_USAGE = 2
 
@@ -63,7 +65,134 @@ def _parser() -> argparse.ArgumentParser:
     view = sub.add_parser("view", help="open a recording in the Rerun viewer (or say how)")
     view.add_argument("file", type=Path, help="a recording.rrd, or an episode output directory")
     view.set_defaults(handler=cmd_view)
+    train = sub.add_parser("train", help="train the paper's SDAE (or the DAE baseline) and write a checkpoint")
+    train.add_argument("--out", type=Path, default=Path("checkpoints/sdae.pt"), metavar="FILE",
+                       help="checkpoint to write (default: checkpoints/sdae.pt)")  # fmt: skip
+    train.add_argument("--optimizer", choices=("adam", "sgd"), default="adam", help="Adam (Table 1) or SGD")
+    train.add_argument("--hidden", default="20,20", help="hidden layer widths, e.g. 20,20 (SDAE) or 20 (DAE)")
+    train.add_argument("--epochs", type=int, default=None, help="fine-tuning epochs (default 100)")
+    train.add_argument("--samples", type=int, default=None, help="training windows (default 5000)")
+    train.add_argument("--init", choices=("random", "ga"), default="random",
+                       help="initial weights: random or genetic-algorithm optimised (Fig. 7)")  # fmt: skip
+    train.add_argument("--seed", type=int, default=None, help="seed of data, weights and batches")
+    train.set_defaults(handler=cmd_train)
+
+    track = sub.add_parser("track", help="track the obstacles of a trajectory or sensor log with any estimator")
+    src = track.add_mutually_exclusive_group(required=True)
+    src.add_argument("--trajectory", type=Path, metavar="FILE", help="clean truth; noise added with --noise")
+    src.add_argument("--measurements", type=Path, metavar="FILE", help="already noisy positions (a sensor log)")
+    track.add_argument("--truth", type=Path, metavar="FILE", help="ground truth of --measurements, for metrics")
+    track.add_argument("--format", choices=("csv", "eth-ucy"), default="csv",
+                       help="csv (t,id,x,y) or eth-ucy (frame ped x y)")  # fmt: skip
+    track.add_argument("--frame-period", type=float, default=0.4, metavar="S",
+                       help="seconds per ETH/UCY row (0.4; 0.667 for biwi_eth)")  # fmt: skip
+    track.add_argument("--noise", default="white:0.1", metavar="KIND:SIGMA", help="noise added to --trajectory")
+    track.add_argument("--nominal-sigma", type=float, default=None, metavar="S",
+                       help="the sensor's datasheet sigma [m] (default: the --noise sigma, or 0.1)")  # fmt: skip
+    track.add_argument("--estimator", default="sdae", help="R estimator name or pf (default: sdae)")
+    track.add_argument("--model", choices=("cv", "unicycle"), default="cv", help="filter motion model")
+    track.add_argument("--seed", type=int, default=0, help="seed of the added noise and of the particle filter")
+    track.add_argument("--out", type=Path, default=Path("out/track"), metavar="DIR", help="output directory")
+    track.set_defaults(handler=cmd_track)
+
+    bench = sub.add_parser("bench", help="reproduce the paper's tables")
+    bench.add_argument("what", choices=("tracking",), help="tracking: Tables 2 and 3 with stronger peers")
+    bench.add_argument("--quick", action="store_true", help="fewer seeds (a quick look)")
+    bench.add_argument("--seeds", type=int, default=None, help="number of seeds per cell")
+    bench.add_argument("--out", type=Path, default=Path("out/bench_tracking"), metavar="DIR")
+    bench.set_defaults(handler=cmd_bench)
     return ap
+
+
+def cmd_train(args: argparse.Namespace) -> int:
+    """``sdaenav train``: train with progress and write a checkpoint."""
+    from estimation.sdae import TrainingConfig, save_checkpoint, train_sdae
+
+    try:
+        hidden = tuple(int(h) for h in args.hidden.split(","))
+    except ValueError:
+        raise CliError(f"--hidden: expected comma-separated layer widths such as 20,20, got {args.hidden!r}") from None
+    changes = {"optimizer": args.optimizer, "hidden": hidden, "init": args.init}
+    for key, value in (("epochs", args.epochs), ("n_samples", args.samples), ("seed", args.seed)):
+        if value is not None:
+            changes[key] = value
+    try:
+        config = TrainingConfig(**changes)
+    except ValueError as exc:
+        raise CliError(str(exc)) from None
+    model, history = train_sdae(config, progress=True)
+    path = save_checkpoint(args.out, model, config, history=history)
+    ratios = ", ".join(f"{k} {v:.2f}" for k, v in history.get("heldout_mse_ratio", {}).items())
+    print(f"trained {len(hidden)}-hidden-layer network in {history['train_seconds']:.1f} s; held-out output/input "
+          f"MSE: {ratios}")  # fmt: skip
+    print(f"checkpoint: {path}")
+    return 0
+
+
+def _read_tracks(path: Path, fmt: str, frame_period_s: float):
+    from sim.motion import read_eth_ucy, read_trajectory_csv
+
+    try:
+        if fmt == "eth-ucy":
+            return read_eth_ucy(path, frame_period_s)
+        return read_trajectory_csv(path)
+    except ValueError as exc:
+        raise CliError(str(exc)) from None
+
+
+def cmd_track(args: argparse.Namespace) -> int:
+    """``sdaenav track``: estimates.csv (and metrics.json when the truth is known)."""
+    from estimation.noise import parse_noise_arg
+    from estimation.offline import add_noise, offline_estimator_names, track_all, write_estimates, write_metrics
+
+    if args.estimator not in offline_estimator_names():
+        raise CliError(f"--estimator: unknown {args.estimator!r}; expected one of: "
+                       f"{', '.join(offline_estimator_names())}")  # fmt: skip
+    if args.frame_period <= 0:
+        raise CliError(f"--frame-period: expected a positive number of seconds, got {args.frame_period}")
+    true_sigma = None
+    if args.trajectory is not None:
+        truth = _read_tracks(args.trajectory, args.format, args.frame_period)
+        try:
+            kind, true_sigma = parse_noise_arg(args.noise)
+        except ValueError as exc:
+            raise CliError(f"--noise: {exc}") from None
+        measurements = add_noise(truth, kind, true_sigma, np.random.default_rng(args.seed))
+    else:
+        measurements = _read_tracks(args.measurements, args.format, args.frame_period)
+        truth = _read_tracks(args.truth, args.format, args.frame_period) if args.truth is not None else None
+    nominal = args.nominal_sigma if args.nominal_sigma is not None else (true_sigma or 0.1)
+    if not nominal > 0:
+        raise CliError(f"--nominal-sigma: expected a positive sigma in metres, got {nominal}")
+    output = track_all(measurements, args.estimator, nominal, truth=truth, true_sigma_m=true_sigma,
+                       model=args.model, seed=args.seed)  # fmt: skip
+    args.out.mkdir(parents=True, exist_ok=True)
+    write_estimates(args.out / "estimates.csv", output)
+    files = ["estimates.csv"]
+    if output.metrics:
+        config = {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items() if k != "handler"}
+        write_metrics(args.out / "metrics.json", output, config)
+        files.append("metrics.json")
+        m = output.metrics
+        ise, mae = m.get("mean_ise", float("nan")), m.get("mean_mae", float("nan"))
+        print(f"{args.estimator}: {m['num_tracks']} tracks, pooled RMSE {m['pooled_rmse']:.4f} m, "
+              f"mean ISE {ise:.4g}, mean MAE {mae:.4g} m")  # fmt: skip
+    else:
+        print(f"{args.estimator}: {len(output.estimates)} tracks filtered (no truth given: no metrics)")
+    print(f"outputs: {args.out}/ ({', '.join(files)})")
+    return 0
+
+
+def cmd_bench(args: argparse.Namespace) -> int:
+    """``sdaenav bench tracking``: the paper's Tables 2 and 3 beside stronger peers."""
+    from estimation.bench_tracking import run_tracking_benchmark
+
+    if args.seeds is not None and args.seeds < 2:
+        raise CliError(f"--seeds: expected at least 2 seeds (for an interval), got {args.seeds}")
+    report = run_tracking_benchmark(args.out, quick=args.quick, seeds=args.seeds, progress=True)
+    print(report.tables_markdown if hasattr(report, "tables_markdown") else report)
+    print(f"outputs: {args.out}/")
+    return 0
 
 
 def cmd_run(args: argparse.Namespace) -> int:
