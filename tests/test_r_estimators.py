@@ -3,12 +3,17 @@
 import numpy as np
 import pytest
 
+import estimation.sdae_r  # noqa: F401  (registers the SDAE/DAE estimators, so the contract covers them)
 from estimation.r_base import MeasurementNoiseEstimator, RContext
 from estimation.r_estimators import CLASSICAL_R_ESTIMATORS, R_ESTIMATORS, clip_to_floor, make_r_estimator, r_factory
+from estimation.registry import NETWORK_R_NAMES
 from estimation.tracker import TrackerSettings, filter_trajectory
 
 VARIANTS = [(name, {}) for name in CLASSICAL_R_ESTIMATORS] + [("innovation", {"variant": "innovation"})]
 IDS = [f"{n}-{kw.get('variant', 'default')}" if kw else n for n, kw in VARIANTS]
+#: the contract covers every registered estimator, the network ones included
+CONTRACT = VARIANTS + [(name, {}) for name in sorted(set(R_ESTIMATORS) - set(CLASSICAL_R_ESTIMATORS))]
+CONTRACT_IDS = IDS + [name for name, _ in CONTRACT[len(VARIANTS) :]]
 
 
 def context_sequence(seed=0, n=40):
@@ -38,7 +43,7 @@ def run_sequence(est: MeasurementNoiseEstimator, contexts):
     return np.array(rs)
 
 
-@pytest.mark.parametrize(("name", "kw"), VARIANTS, ids=IDS)
+@pytest.mark.parametrize(("name", "kw"), CONTRACT, ids=CONTRACT_IDS)
 def test_contract_symmetric_pd_and_deterministic(name, kw):
     est = make_r_estimator(name, **kw)
     assert isinstance(est, MeasurementNoiseEstimator)
@@ -58,6 +63,7 @@ def test_contract_symmetric_pd_and_deterministic(name, kw):
 def test_registry_lists_every_classical_estimator_and_rejects_unknown_names():
     assert set(CLASSICAL_R_ESTIMATORS) == {"fixed", "oracle", "sage-husa", "innovation", "vb"}
     assert set(CLASSICAL_R_ESTIMATORS) <= set(R_ESTIMATORS)
+    assert set(NETWORK_R_NAMES) <= set(R_ESTIMATORS)  # every name the CLI offers exists
     with pytest.raises(ValueError, match="unknown R estimator"):
         make_r_estimator("magic")
 

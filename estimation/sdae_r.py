@@ -1,0 +1,312 @@
+"""Measurement-noise (R) estimators driven by a trained (stacked) denoising autoencoder.
+
+Each estimator keeps the last W measurements of its own track (W = the network's window), denoises that
+window with the network (S_nf = net(S_n), Algorithm 2) and turns the residual d = S_nf - S_n into R:
+
+- ``sdae-paper`` / ``dae-paper``: eq. 15 literally, R = diag(dx^2, dy^2) from the newest sample alone.
+- ``sdae`` / ``dae``: a calibrated, time-averaged estimate (see :class:`SdaeR`); ``sdae`` is the project default.
+
+The network runs in numpy from weights copied out of the checkpoint once: a forward pass of a 20-wide MLP on a
+single window costs a few microseconds in numpy against tens in torch, whose per-call overhead dominates at
+this size. Loaded networks are cached per checkpoint file (path and modification time), so the eight
+estimators of eight tracks read the file once.
+"""
+
+from __future__ import annotations
+
+import bisect
+import functools
+import math
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+
+from estimation.r_base import MeasurementNoiseEstimator, RContext
+from estimation.r_estimators import register_r_estimator
+from estimation.sdae import default_checkpoint_path, load_checkpoint
+from estimation.training_data import Normalisation
+
+R_FLOOR_M2 = 1e-6  # smallest variance put on the diagonal of R, keeps it positive definite [m^2] (1 mm std)
+
+
+class WindowDenoiser:
+    """A trained denoiser ready for single-window inference in numpy, with its residual calibration.
+
+    The normalisation is folded into the weights once, so a residual costs three small matrix products:
+    with c = M s (s the flattened window, M subtracting the window mean or newest sample) and the identity
+    sigmoid(a) = (1 + tanh(a / 2)) / 2, every hidden layer becomes t_k = tanh(A_k t_{k-1} + a_k) and the
+    residual d = scale * net(c / scale) - c = A_out t_last + a_out - M s (same numbers as the torch model).
+
+    Args:
+        layers: (weight, bias) per layer, input to output (sigmoid on all but the last).
+        normalisation: input normalisation of the network.
+        window: positions per window W.
+        calibration_sigma_m: (K,) noise sigmas of the residual calibration [m], or ``None``.
+        calibration_mean_sq_m2: (K,) expected mean squared window residual at each sigma [m^2], or ``None``.
+        path: checkpoint file the network came from.
+    """
+
+    def __init__(
+        self,
+        layers: list[tuple[np.ndarray, np.ndarray]],
+        normalisation: Normalisation,
+        window: int,
+        calibration_sigma_m: np.ndarray | None = None,
+        calibration_mean_sq_m2: np.ndarray | None = None,
+        path: Path | None = None,
+    ):
+        self.layers = layers
+        self.normalisation = normalisation
+        self.window = window
+        self.path = path
+        self._fold(layers, normalisation, window)
+        self._log_var: list[float] | None = None
+        self._log_g: list[float] | None = None
+        if calibration_sigma_m is not None and calibration_mean_sq_m2 is not None:
+            g = np.maximum.accumulate(np.maximum(np.asarray(calibration_mean_sq_m2, float), 1e-30))
+            self._log_g = (np.log(g) + 1e-9 * np.arange(g.size)).tolist()  # strictly increasing
+            self._log_var = (2.0 * np.log(np.asarray(calibration_sigma_m, float))).tolist()
+
+    def _fold(self, layers, normalisation: Normalisation, window: int) -> None:
+        """Precompute the centring matrix M and the tanh-form weights (see the class docstring)."""
+        n = 2 * window
+        pick = np.zeros((n, n))
+        if normalisation.center == "last":
+            pick[:, -2:] = np.tile(np.eye(2), (window, 1))
+        else:
+            pick[:] = np.tile(np.eye(2), (window, window)) / window
+        self._center = np.eye(n) - pick
+        mat_in, bias_in = self._center / normalisation.scale_m, np.zeros(n)  # the layer's input is mat_in s + bias_in
+        self._hidden = []
+        for w, b in layers[:-1]:
+            self._hidden.append((0.5 * w @ mat_in, 0.5 * (w @ bias_in + b)))  # t = tanh(pre-activation / 2)
+            mat_in, bias_in = 0.5 * np.eye(w.shape[0]), np.full(w.shape[0], 0.5)  # h = t / 2 + 1 / 2
+        w, b = layers[-1]
+        self._out = (normalisation.scale_m * w @ mat_in, normalisation.scale_m * (w @ bias_in + b))
+
+    def residual(self, window_m: np.ndarray) -> np.ndarray:
+        """Residual d = S_nf - S_n (W, 2) [m] of one window of measured positions (W, 2), oldest first."""
+        s = window_m.reshape(-1)
+        t = s
+        for a, b in self._hidden:
+            t = np.tanh(a @ t + b)
+        a, b = self._out
+        return (a @ t + b - self._center @ s).reshape(self.window, 2)
+
+    def denoise(self, window_m: np.ndarray) -> np.ndarray:
+        """S_nf (W, 2) [m]: the denoised window of measured positions (W, 2)."""
+        return window_m + self.residual(window_m)
+
+    def variance_from_residual(self, mean_sq_m2: np.ndarray) -> np.ndarray:
+        """Noise variance [m^2] whose expected mean squared window residual is ``mean_sq_m2`` (calibrated).
+
+        Log-log interpolation of the checkpoint's white-noise curve E[d^2](sigma); beyond its ends the variance
+        scales in proportion. Without a calibration the residual is taken at face value.
+        """
+        return np.exp(self.log_variance_from_residual(np.log(np.maximum(mean_sq_m2, 1e-30))))
+
+    def log_variance_from_residual(self, log_mean_sq: np.ndarray) -> np.ndarray:
+        """:meth:`variance_from_residual` in log space: log sigma^2 from log E[d^2] (natural logs).
+
+        Scalar Python arithmetic per element: for the two axes of one update it is several times faster than
+        numpy's interp/clip, whose call overhead dominates on two numbers.
+        """
+        if self._log_g is None:
+            return np.asarray(log_mean_sq, float)
+        return np.array([self._log_variance(float(q)) for q in np.ravel(log_mean_sq)]).reshape(np.shape(log_mean_sq))
+
+    def log_variance(self, mean_sq_m2: float) -> float:
+        """Calibrated log sigma^2 [log m^2] for one mean squared residual (uncalibrated: its log)."""
+        q = math.log(max(mean_sq_m2, 1e-30))
+        return q if self._log_g is None else self._log_variance(q)
+
+    def _log_variance(self, q: float) -> float:
+        """Piecewise-linear log-log calibration curve, inverted at one log residual ``q``."""
+        g, v = self._log_g, self._log_var
+        if q <= g[0]:
+            return v[0] + q - g[0]
+        if q >= g[-1]:
+            return v[-1] + q - g[-1]
+        i = bisect.bisect_right(g, q)
+        return v[i - 1] + (v[i] - v[i - 1]) * (q - g[i - 1]) / (g[i] - g[i - 1])
+
+
+@functools.lru_cache(maxsize=16)
+def _cached_denoiser(path: str, mtime_ns: int) -> WindowDenoiser:
+    """Load a checkpoint into a :class:`WindowDenoiser` (cached per file path and modification time)."""
+    ckpt = load_checkpoint(path)
+    calib = ckpt.calibration
+    return WindowDenoiser(
+        ckpt.model.numpy_layers(),
+        ckpt.normalisation,
+        ckpt.config.window,
+        None if calib is None else np.asarray(calib.sigma_m),
+        None if calib is None else np.asarray(calib.mean_sq_residual_m2),
+        Path(path),
+    )
+
+
+def load_denoiser(checkpoint: str | Path | None = None, kind: str = "sdae") -> WindowDenoiser:
+    """The denoiser of ``checkpoint`` (default: the shipped checkpoint of ``kind``), loaded once per file."""
+    path = Path(checkpoint) if checkpoint is not None else default_checkpoint_path(kind)
+    try:
+        mtime = path.stat().st_mtime_ns
+    except OSError:
+        mtime = -1  # let load_checkpoint raise its CheckpointError
+    return _cached_denoiser(str(path.resolve()), mtime)
+
+
+class _WindowedR(MeasurementNoiseEstimator):
+    """Keeps the last W measurements of the track (fed by :meth:`estimate`)."""
+
+    default_kind = "sdae"
+
+    def __init__(self, checkpoint: str | Path | None = None):
+        self.denoiser = load_denoiser(checkpoint, self.default_kind)
+        self._buffer = np.zeros((self.denoiser.window, 2))
+        self._count = 0
+
+    def reset(self) -> None:
+        """Forget the measurement window (a new track)."""
+        self._count = 0
+
+    def _push(self, z: np.ndarray) -> np.ndarray | None:
+        """Append ``z``; return the full window (W, 2), oldest first, or ``None`` while fewer than W are known."""
+        self._buffer[:-1] = self._buffer[1:]
+        self._buffer[-1] = z
+        self._count += 1
+        return self._buffer if self._count >= self.denoiser.window else None
+
+
+class PaperSdaeR(_WindowedR):
+    """Eq. 15 / Algorithm 2 literally: d = S_nf - S_n at the newest sample, R = diag(dx^2, dy^2).
+
+    While fewer than W measurements are known, R = nominal_sigma^2 I. The diagonal is floored at
+    ``floor_m2`` so R stays positive definite.
+
+    Args:
+        checkpoint: checkpoint file (default: the shipped SDAE).
+        floor_m2: smallest diagonal entry of R [m^2].
+    """
+
+    name = "sdae-paper"
+
+    def __init__(self, checkpoint: str | Path | None = None, floor_m2: float = R_FLOOR_M2):
+        super().__init__(checkpoint)
+        self.floor_m2 = floor_m2
+
+    def estimate(self, ctx: RContext) -> np.ndarray:
+        """R from the squared residual of the newest measurement."""
+        window = self._push(ctx.z)
+        if window is None:
+            return np.eye(2) * ctx.nominal_sigma_m**2
+        d = self.denoiser.residual(window)[-1]
+        return np.diag(np.maximum(d * d, self.floor_m2))
+
+
+class PaperDaeR(PaperSdaeR):
+    """:class:`PaperSdaeR` with the one-hidden-layer DAE (the paper's "Kalman filter using DAE")."""
+
+    name = "dae-paper"
+    default_kind = "dae"
+
+
+class SdaeR(_WindowedR):
+    """Calibrated, time-averaged SDAE estimate of R (the project default, ``sdae``).
+
+    Why not eq. 15: one squared difference is a one-sample variance estimate (chi-square with 1 dof, spread
+    ~140 % of its mean), and the denoiser's residual is biased: low where the net fits part of the noise,
+    high at small noise where it leaves part of the motion. So, per axis:
+
+    1. q_t = mean over the W samples of the window of d^2 (W samples instead of one);
+    2. an exponentially forgetting average qbar_t = sum_i lambda^(t-i) q_i / sum_i lambda^(t-i) (memory
+       ~1 / (1 - lambda) updates), so R follows a drifting noise level with a lag of that order;
+    3. bias correction: sigma2_t = g^-1(qbar_t), where g(sigma) = E[q | sigma] is the net's residual curve
+       measured on held-out white-noise windows at train time and stored in the checkpoint;
+    4. a weak prior at the nominal sigma, worth ``prior_weight`` windows, combined in log space (a variance is
+       a scale, its uncertainty multiplicative): log R = (w0 log nominal^2 + N_t log sigma2_t) / (w0 + N_t),
+       N_t = sum_i lambda^(t-i) (<= 1 / (1 - lambda)). An arithmetic blend would let a nominal sigma 5x too
+       large double R at steady state; here it moves R by a factor (nominal^2 / sigma^2)^(w0 / (w0 + N)).
+
+    While fewer than W measurements are known, R = nominal_sigma^2 I. ``isotropic`` pools both axes (the
+    noise of a rangefinder's obstacle centre is rarely isotropic, so by default each axis has its own R).
+
+    Args:
+        checkpoint: checkpoint file (default: the shipped SDAE).
+        forgetting: lambda in (0, 1) of the time average.
+        prior_weight: weight of the nominal sigma, in windows (0 = no prior).
+        isotropic: one variance for both axes.
+        floor_m2: smallest diagonal entry of R [m^2].
+    """
+
+    name = "sdae"
+
+    def __init__(
+        self,
+        checkpoint: str | Path | None = None,
+        forgetting: float = 0.9,
+        prior_weight: float = 0.5,
+        isotropic: bool = False,
+        floor_m2: float = R_FLOOR_M2,
+    ):
+        if not 0.0 < forgetting < 1.0:
+            raise ValueError(f"forgetting must be in (0, 1), got {forgetting}")
+        if prior_weight < 0:
+            raise ValueError(f"prior_weight must be >= 0 windows, got {prior_weight}")
+        super().__init__(checkpoint)
+        self.forgetting = forgetting
+        self.prior_weight = prior_weight
+        self.isotropic = isotropic
+        self.floor_m2 = floor_m2
+        self._sum = np.zeros(2)
+        self._weight = 0.0
+
+    def reset(self) -> None:
+        """Forget the window and the time average (a new track)."""
+        super().reset()
+        self._sum = np.zeros(2)
+        self._weight = 0.0
+
+    def estimate(self, ctx: RContext) -> np.ndarray:
+        """R from the calibrated, forgetting average of the window residuals, shrunk to the nominal sigma."""
+        nominal_var = ctx.nominal_sigma_m**2
+        window = self._push(ctx.z)
+        if window is None:
+            return np.eye(2) * nominal_var
+        d = self.denoiser.residual(window)
+        q = np.einsum("ij,ij->j", d, d) / self.denoiser.window
+        if self.isotropic:
+            q[:] = q.mean()
+        self._sum = self.forgetting * self._sum + q
+        self._weight = n = self.forgetting * self._weight + 1.0
+        w0 = self.prior_weight
+        log_prior = w0 * math.log(max(nominal_var, self.floor_m2))
+        var = [
+            max(math.exp((log_prior + n * self.denoiser.log_variance(s / n)) / (w0 + n)), self.floor_m2)
+            for s in self._sum.tolist()
+        ]
+        return np.array([[var[0], 0.0], [0.0, var[1]]])
+
+
+class DaeR(SdaeR):
+    """:class:`SdaeR` with the one-hidden-layer DAE checkpoint (the paper's "Kalman filter using DAE")."""
+
+    name = "dae"
+    default_kind = "dae"
+
+
+class SgdSdaeR(SdaeR):
+    """:class:`SdaeR` with the SDAE trained by SGD with momentum (the paper's Fig. 10 comparison)."""
+
+    name = "sdae-sgd"
+    default_kind = "sdae-sgd"
+
+
+#: estimator name -> factory(**settings) of one track's estimator
+SDAE_R_ESTIMATORS: dict[str, Callable[..., MeasurementNoiseEstimator]] = {
+    cls.name: cls for cls in (SdaeR, PaperSdaeR, DaeR, PaperDaeR, SgdSdaeR)
+}
+
+for _name, _factory in SDAE_R_ESTIMATORS.items():
+    register_r_estimator(_name, _factory)

@@ -1,0 +1,260 @@
+"""SDAE/DAE: training data, denoising, deterministic training, checkpoints, SDAE-driven R estimators."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+import torch
+
+from estimation.r_base import RContext
+from estimation.sdae import (
+    CHECKPOINT_FORMAT_VERSION,
+    CheckpointError,
+    TrainingConfig,
+    default_checkpoint_path,
+    load_checkpoint,
+    numpy_forward,
+    save_checkpoint,
+    train_sdae,
+)
+from estimation.sdae_r import SDAE_R_ESTIMATORS, PaperSdaeR, SdaeR, load_denoiser
+from estimation.training_data import (
+    MOTION_MODELS,
+    Normalisation,
+    TrainingDataConfig,
+    clean_trajectories,
+    eth_ucy_frame_period_s,
+    fixed_noise_windows,
+    make_training_windows,
+    normalise_windows,
+    read_eth_ucy,
+)
+
+torch.set_num_threads(1)
+
+TINY = TrainingConfig(
+    epochs=3,
+    pretrain_epochs=2,
+    n_samples=300,
+    validation_samples=100,
+    calibration_samples=50,
+    ga_population=4,
+    ga_generations=2,
+    ga_eval_samples=100,
+    seed=7,
+)
+
+
+@pytest.fixture(scope="module")
+def tiny_trained():
+    return train_sdae(TINY, progress=False)
+
+
+@pytest.fixture(scope="module")
+def shipped():
+    return load_checkpoint(default_checkpoint_path("sdae"))
+
+
+# --- training data -------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("model", MOTION_MODELS)
+def test_motion_models_stay_within_the_speed_range(model):
+    traj = clean_trajectories(model, 20, 40, np.random.default_rng(0))
+    speed = np.linalg.norm(np.diff(traj, axis=1), axis=-1) / 0.1
+    assert traj.shape == (20, 40, 2)
+    assert speed.max() <= 1.5 + 1e-9
+    if model != "stop-and-go":
+        assert speed.min() >= 0.2 - 1e-9
+
+
+def test_windows_are_float32_labelled_and_translation_invariant():
+    data = make_training_windows(200, 10, TrainingDataConfig(), np.random.default_rng(1))
+    assert data.noisy.shape == data.clean.shape == (200, 20)
+    assert data.noisy.dtype == np.float32 and data.sigma_m.shape == data.kind.shape == (200,)
+    assert set(data.kind) <= {"white", "pink", "brown", "blue"}
+    assert np.all((data.sigma_m >= 0.01) & (data.sigma_m <= 0.5))
+    noisy = np.random.default_rng(2).normal(size=(3, 10, 2))
+    norm = Normalisation("mean", 0.3)
+    a, _ = normalise_windows(noisy, None, norm)
+    b, _ = normalise_windows(noisy + np.array([5.0, -2.0]), None, norm)
+    np.testing.assert_allclose(a, b, atol=1e-5)
+
+
+def test_eth_ucy_reader(tmp_path):
+    path = tmp_path / "biwi_eth.txt"
+    path.write_text("10\t1\t0.0\t1.0\n0\t1\t0.5\t0.5\n0\t2\t3.0\t3.0\n")
+    tracks = read_eth_ucy(path)
+    assert eth_ucy_frame_period_s(path) == pytest.approx(0.667)
+    assert eth_ucy_frame_period_s(tmp_path / "students001.txt") == pytest.approx(0.4)
+    times, xy = tracks[1]
+    np.testing.assert_allclose(times, [0.0, 0.667])
+    np.testing.assert_allclose(xy, [[0.5, 0.5], [0.0, 1.0]])
+
+
+# --- denoising quality (shipped checkpoint) --------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("kind, bound", [("white", 0.5), ("pink", 0.8), ("brown", 1.0), ("blue", 0.5)])
+def test_shipped_sdae_lowers_the_error_of_held_out_noisy_windows(shipped, kind, bound):
+    rng = np.random.default_rng(12345)  # not the training seed
+    ratios = []
+    for sigma in (0.03, 0.1, 0.3):
+        data = fixed_noise_windows(
+            400, shipped.config.window, sigma, kind, shipped.config.data, rng, shipped.normalisation
+        )
+        with torch.no_grad():
+            out = shipped.model(torch.from_numpy(data.noisy)).numpy()
+        ratios.append(np.mean((out - data.clean) ** 2) / np.mean((data.noisy - data.clean) ** 2))
+    assert max(ratios) < bound, ratios
+
+
+def test_numpy_inference_matches_torch(shipped):
+    window = np.cumsum(np.random.default_rng(3).normal(0.05, 0.1, size=(10, 2)), axis=0) + 4.0
+    norm = shipped.normalisation
+    x = ((window - window.mean(axis=0)) / norm.scale_m).ravel()
+    with torch.no_grad():
+        ref = shipped.model(torch.from_numpy(x.astype(np.float32))).numpy()
+    np.testing.assert_allclose(numpy_forward(shipped.model.numpy_layers(), x), ref, atol=1e-5)
+    residual = (ref - x).reshape(10, 2) * norm.scale_m
+    np.testing.assert_allclose(load_denoiser().residual(window), residual, atol=1e-6)
+
+
+# --- training ----------------------------------------------------------------------------------------------------
+
+
+def test_training_is_deterministic_for_a_seed(tiny_trained):
+    model, history = tiny_trained
+    again, history_again = train_sdae(TINY, progress=False)
+    for (name, a), b in zip(model.state_dict().items(), again.state_dict().values(), strict=True):
+        assert torch.equal(a, b), name
+    assert history["train_loss"] == history_again["train_loss"]
+    other, _ = train_sdae(dataclasses.replace(TINY, seed=8), progress=False)
+    assert not torch.equal(model.output.weight, other.output.weight)
+    assert len(history["pretrain_loss"]) == 2 and len(history["train_loss"]) == 3
+
+
+def test_ga_initialisation_runs_on_a_tiny_config():
+    model, history = train_sdae(dataclasses.replace(TINY, init="ga"), progress=False)
+    assert len(history["ga_best_loss"]) == 2  # one GA per pre-trained layer
+    for best in history["ga_best_loss"]:
+        assert len(best) == TINY.ga_generations + 1
+        assert all(b2 <= b1 for b1, b2 in zip(best, best[1:], strict=False))  # elitism: never worse
+    assert np.isfinite(history["train_loss"][-1])
+
+
+# --- checkpoints -------------------------------------------------------------------------------------------------
+
+
+def test_checkpoint_round_trip(tiny_trained, tmp_path):
+    model, history = tiny_trained
+    path = save_checkpoint(tmp_path / "m.pt", model, TINY, history=history)
+    loaded = load_checkpoint(path)
+    assert loaded.config == TINY
+    assert loaded.normalisation == model.normalisation
+    assert loaded.calibration == model.calibration
+    assert loaded.history["train_loss"] == history["train_loss"]
+    x = torch.randn(5, 20, generator=torch.Generator().manual_seed(0))
+    with torch.no_grad():
+        assert torch.equal(loaded.model(x), model(x))
+
+
+def _payload(tiny_trained, tmp_path):
+    model, history = tiny_trained
+    return torch.load(save_checkpoint(tmp_path / "ok.pt", model, TINY, history=history), weights_only=True)
+
+
+def _corrupt(kind, payload, path):
+    if kind == "garbage":
+        path.write_bytes(b"not a torch file at all")
+        return
+    if kind == "no-marker":
+        payload = {"state_dict": payload["state_dict"]}
+    elif kind == "version":
+        payload["format_version"] = CHECKPOINT_FORMAT_VERSION + 1
+    elif kind == "shape":
+        payload["state_dict"]["encoders.1.weight"] = torch.zeros(20, 7)
+    torch.save(payload, path)
+
+
+@pytest.mark.parametrize(
+    "kind, message",
+    [
+        ("missing", "file not found"),
+        ("garbage", "not an sdaenav SDAE checkpoint"),
+        ("no-marker", "not an sdaenav SDAE checkpoint"),
+        ("version", f"format version {CHECKPOINT_FORMAT_VERSION + 1}, this sdaenav reads version"),
+        ("shape", "weight 'encoders.1.weight' has shape (20, 7), the architecture expects (20, 20)"),
+    ],
+)
+def test_checkpoint_errors_have_clear_one_line_messages(tiny_trained, tmp_path, kind, message):
+    path = tmp_path / "bad.pt"
+    if kind != "missing":
+        _corrupt(kind, _payload(tiny_trained, tmp_path), path)
+    with pytest.raises(CheckpointError) as err:
+        load_checkpoint(path)
+    assert message in str(err.value)
+    assert "\n" not in str(err.value) and str(path) in str(err.value)
+
+
+def test_default_checkpoints_exist_and_unknown_kind_is_refused():
+    for kind in ("sdae", "dae", "sdae-sgd"):
+        ckpt = load_checkpoint(default_checkpoint_path(kind))
+        assert ckpt.calibration is not None
+        assert ckpt.path.stat().st_size < 50_000
+    assert load_checkpoint(default_checkpoint_path("dae")).model.hidden == (20,)
+    with pytest.raises(ValueError, match="unknown checkpoint kind"):
+        default_checkpoint_path("lstm")
+
+
+# --- R estimators ------------------------------------------------------------------------------------------------
+
+
+def _ctx(z, nominal=0.1):
+    return RContext(
+        t_s=0.0, z=np.asarray(z, float), z_pred=np.asarray(z, float), hph=np.eye(2) * 0.01, nominal_sigma_m=nominal
+    )
+
+
+def test_sdae_paper_is_eq_15_on_a_hand_made_window(shipped):
+    window = np.array([[0.1 * k, 0.05 * k] for k in range(10)]) + np.array(
+        [[0.02, -0.01], [-0.03, 0.02], [0.01, 0.0], [0.0, 0.03], [-0.02, -0.02]] * 2
+    )
+    est = PaperSdaeR()
+    for z in window[:-1]:
+        np.testing.assert_allclose(est.estimate(_ctx(z, nominal=0.2)), 0.04 * np.eye(2))
+    r = est.estimate(_ctx(window[-1]))
+    norm = shipped.normalisation
+    x = ((window - window.mean(axis=0)) / norm.scale_m).ravel().astype(np.float32)
+    with torch.no_grad():
+        s_nf = shipped.model(torch.from_numpy(x)).numpy().reshape(10, 2) * norm.scale_m + window.mean(axis=0)
+    d = s_nf[-1] - window[-1]
+    np.testing.assert_allclose(r, np.diag(d**2), rtol=1e-4, atol=1e-9)
+    est.reset()
+    np.testing.assert_allclose(est.estimate(_ctx(window[-1], nominal=0.2)), 0.04 * np.eye(2))
+
+
+@pytest.mark.parametrize("sigma", [0.02, 0.1, 0.3])
+def test_sdae_r_tracks_the_true_variance_on_white_noise(sigma):
+    rng = np.random.default_rng(int(sigma * 1000))
+    truth = clean_trajectories("constant-velocity", 1, 200, rng)[0]
+    measured = truth + sigma * rng.standard_normal(truth.shape)
+    est = SdaeR()
+    rs = np.array([np.diag(est.estimate(_ctx(z, nominal=0.1))) for z in measured])
+    ratio = np.median(rs[100:], axis=0) / sigma**2
+    assert np.all((ratio > 0.5) & (ratio < 2.0)), ratio
+
+
+def test_sdae_estimators_are_registered_positive_definite_and_share_one_model():
+    assert {"sdae", "sdae-paper", "dae", "dae-paper", "sdae-sgd"} <= set(SDAE_R_ESTIMATORS)
+    rng = np.random.default_rng(4)
+    for name, factory in SDAE_R_ESTIMATORS.items():
+        a, b = factory(), factory()
+        assert a.name == name and a.denoiser is b.denoiser
+        for z in rng.normal(size=(15, 2)):
+            r = a.estimate(_ctx(z))
+            assert r.shape == (2, 2) and np.allclose(r, r.T) and np.all(np.linalg.eigvalsh(r) > 0)
+    with pytest.raises(ValueError, match="forgetting"):
+        SdaeR(forgetting=1.0)
