@@ -105,6 +105,8 @@ def settled_ratios(name, kw, step_data):
 
 
 ADAPTIVE = [(v, i) for v, i in zip(VARIANTS, IDS, strict=True) if v[0] != "fixed"]
+# the network estimators with a proper variance estimate (the paper-literal ones are one-sample estimates)
+ADAPTIVE += [((name, {}), name) for name in ("sdae", "dae", "sdae-sgd")]
 
 
 @pytest.mark.parametrize(("name", "kw"), [v for v, _ in ADAPTIVE], ids=[i for _, i in ADAPTIVE])
