@@ -53,12 +53,12 @@ class TrackOutput:
     metrics: dict[str, Any] = field(default_factory=dict)
 
 
-def _r_estimator(name: str):
+def _r_estimator(name: str, r_settings: dict[str, Any] | None = None):
     from estimation.r_estimators import make_r_estimator
 
     if name in NETWORK_R_NAMES:
         import estimation.sdae_r  # noqa: F401  (registers the network R estimators)
-    return make_r_estimator("fixed" if name == "pf" else name)
+    return make_r_estimator("fixed" if name == "pf" else name, **(r_settings or {}))
 
 
 def _truth_at(truth: Tracks, track_id: int, times: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
@@ -86,14 +86,19 @@ def track_all(
     model: str = "cv",
     seed: int = 0,
     min_samples: int = 2,
+    r_settings: dict[str, Any] | None = None,
 ) -> TrackOutput:
-    """Filter every id of ``measurements`` with ``estimator``; add metrics for ids present in ``truth``."""
+    """Filter every id of ``measurements`` with ``estimator``; add metrics for ids present in ``truth``.
+
+    ``r_settings`` go to the R estimator (e.g. ``{"checkpoint": "my_sdae.pt"}`` for the network ones).
+    """
     from estimation.metrics import tracking_metrics
     from estimation.pf import PfSettings
     from estimation.tracker import filter_trajectory
 
     if estimator not in offline_estimator_names():
         raise ValueError(f"unknown estimator {estimator!r}; expected one of: {', '.join(offline_estimator_names())}")
+    _r_estimator(estimator, r_settings)  # fail before any work on a bad name, setting or checkpoint
     out = TrackOutput(estimator)
     per_id: dict[int, dict[str, float]] = {}
     children = np.random.SeedSequence(seed).spawn(len(measurements))
@@ -101,9 +106,9 @@ def track_all(
         if len(t) < min_samples:
             continue
         res = filter_trajectory(
-            t, z, model, _r_estimator(estimator), nominal_sigma_m=nominal_sigma_m, true_sigma_m=true_sigma_m,
-            method="pf" if estimator == "pf" else "ekf", pf_settings=PfSettings(n_particles=500),
-            rng=np.random.default_rng(child),
+            t, z, model, _r_estimator(estimator, r_settings), nominal_sigma_m=nominal_sigma_m,
+            true_sigma_m=true_sigma_m, method="pf" if estimator == "pf" else "ekf",
+            pf_settings=PfSettings(n_particles=500), rng=np.random.default_rng(child),
         )  # fmt: skip
         out.estimates[i] = res
         known = _truth_at(truth, i, t) if truth else None

@@ -53,6 +53,8 @@ def _parser() -> argparse.ArgumentParser:
                      help="write a Rerun recording (recording.rrd) into DIR (default: on)")  # fmt: skip
     run.add_argument("--estimator", default=None, help="obstacle estimator by name (default: the scenario's)")
     run.add_argument("--planner", default=None, help="planner by name (default: the scenario's)")
+    run.add_argument("--checkpoint", type=Path, default=None, metavar="FILE",
+                     help="SDAE/DAE checkpoint for the network estimators (default: the shipped one)")  # fmt: skip
     run.add_argument("--stop-on-collision", action=argparse.BooleanOptionalAction, default=True,
                      help="end the episode at the first collision (default: on)")  # fmt: skip
     run.add_argument("--progress", action=argparse.BooleanOptionalAction, default=None,
@@ -91,6 +93,8 @@ def _parser() -> argparse.ArgumentParser:
                        help="the sensor's datasheet sigma [m] (default: the --noise sigma, or 0.1)")  # fmt: skip
     track.add_argument("--estimator", default="sdae", help="R estimator name or pf (default: sdae)")
     track.add_argument("--model", choices=("cv", "unicycle"), default="cv", help="filter motion model")
+    track.add_argument("--checkpoint", type=Path, default=None, metavar="FILE",
+                       help="SDAE/DAE checkpoint for the network estimators (default: the shipped one)")  # fmt: skip
     track.add_argument("--seed", type=int, default=0, help="seed of the added noise and of the particle filter")
     track.add_argument("--out", type=Path, default=Path("out/track"), metavar="DIR", help="output directory")
     track.set_defaults(handler=cmd_track)
@@ -164,8 +168,9 @@ def cmd_track(args: argparse.Namespace) -> int:
     nominal = args.nominal_sigma if args.nominal_sigma is not None else (true_sigma or 0.1)
     if not nominal > 0:
         raise CliError(f"--nominal-sigma: expected a positive sigma in metres, got {nominal}")
-    output = track_all(measurements, args.estimator, nominal, truth=truth, true_sigma_m=true_sigma,
-                       model=args.model, seed=args.seed)  # fmt: skip
+    r_settings = _network_settings(args.estimator, args.checkpoint)
+    output = _checked(lambda: track_all(measurements, args.estimator, nominal, truth=truth, true_sigma_m=true_sigma,
+                                        model=args.model, seed=args.seed, r_settings=r_settings))  # fmt: skip
     args.out.mkdir(parents=True, exist_ok=True)
     write_estimates(args.out / "estimates.csv", output)
     files = ["estimates.csv"]
@@ -193,6 +198,31 @@ def cmd_bench(args: argparse.Namespace) -> int:
     print(report.tables_markdown if hasattr(report, "tables_markdown") else report)
     print(f"outputs: {args.out}/")
     return 0
+
+
+def _network_settings(estimator: str, checkpoint: Path | None) -> dict:
+    """R-estimator settings for ``--checkpoint`` (only the network estimators take one)."""
+    from estimation.registry import NETWORK_R_NAMES
+
+    if checkpoint is None:
+        return {}
+    if estimator not in NETWORK_R_NAMES:
+        raise CliError(f"--checkpoint: only the network estimators ({', '.join(NETWORK_R_NAMES)}) take a checkpoint")
+    if not checkpoint.is_file():
+        raise CliError(f"--checkpoint: {checkpoint}: no such file")
+    return {"checkpoint": str(checkpoint)}
+
+
+def _checked(build):
+    """Call ``build()``; a bad setting or checkpoint becomes a one-line :class:`CliError`."""
+    try:
+        return build()
+    except ValueError as exc:
+        raise CliError(str(exc)) from None
+    except Exception as exc:
+        if type(exc).__name__ == "CheckpointError":  # estimation.sdae.CheckpointError (not imported: torch is slow)
+            raise CliError(str(exc)) from None
+        raise
 
 
 def cmd_run(args: argparse.Namespace) -> int:
@@ -226,11 +256,20 @@ def cmd_run(args: argparse.Namespace) -> int:
         raise CliError(f"--estimator: unknown {args.estimator!r}; expected one of: {', '.join(estimator_names())}")
     if args.planner is not None and args.planner not in planner_names():
         raise CliError(f"--planner: unknown {args.planner!r}; expected one of: {', '.join(planner_names())}")
+    est_name = args.estimator or scenario.estimator.name
+    est_settings = dict(scenario.estimator.settings) if est_name == scenario.estimator.name else {}
+    r_settings = _network_settings(est_name, args.checkpoint)
+    if r_settings:
+        est_settings["r_settings"] = {**est_settings.get("r_settings", {}), **r_settings}
+    from estimation.registry import make_estimator
+
+    _checked(lambda: make_estimator(est_name, **est_settings))
     out = args.out or Path("runs") / f"{scenario.name}_seed{seed}"
     progress = sys.stderr.isatty() if args.progress is None else args.progress
     settings = EpisodeSettings(
         seed=seed,
-        estimator=args.estimator,
+        estimator=est_name,
+        estimator_settings=est_settings,
         planner=args.planner,
         out_dir=out,
         record=args.record,

@@ -39,6 +39,7 @@ class EpisodeSettings:
     Attributes:
         seed: seed of every random draw of the episode.
         estimator: estimator name (``None``: the scenario's).
+        estimator_settings: settings of that estimator (``None``: the scenario's when the name is the scenario's).
         planner: planner name (``None``: the scenario's).
         out_dir: where outputs go (``None``: write nothing).
         record: write ``recording.rrd`` into ``out_dir``.
@@ -49,6 +50,7 @@ class EpisodeSettings:
 
     seed: int = 0
     estimator: str | None = None
+    estimator_settings: dict[str, Any] | None = None
     planner: str | None = None
     out_dir: Path | None = None
     record: bool = False
@@ -124,7 +126,9 @@ class EpisodeRunner:
         self.physics: NavigationPhysics = self.env.physics
         self.task: NavigationTask = self.env.task
         est_name = settings.estimator or scenario.estimator.name
-        est_cfg = scenario.estimator.settings if est_name == scenario.estimator.name else {}
+        est_cfg = settings.estimator_settings
+        if est_cfg is None:
+            est_cfg = scenario.estimator.settings if est_name == scenario.estimator.name else {}
         self.estimator: ObstacleEstimator = make_estimator(est_name, **est_cfg)
         plan_name = settings.planner or scenario.planner.name
         plan_cfg = scenario.planner.settings if plan_name == scenario.planner.name else {}

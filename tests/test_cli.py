@@ -76,3 +76,29 @@ def test_view_summarises_and_explains_when_headless(tmp_path, capsys, monkeypatc
     assert main(["view", str(out)]) == 0
     text = capsys.readouterr().out
     assert "entities" in text and "rerun" in text
+
+
+def test_train_writes_a_checkpoint_that_run_and_track_accept(tmp_path, capsys):
+    ckpt = tmp_path / "mine.pt"
+    assert main(["train", "--epochs", "2", "--samples", "300", "--seed", "1", "--out", str(ckpt)]) == 0
+    assert "checkpoint:" in capsys.readouterr().out
+    traj = tmp_path / "traj.csv"
+    traj.write_text("t,id,x,y\n" + "\n".join(f"{0.1 * k:.1f},0,{0.05 * k:.3f},0" for k in range(60)) + "\n")
+    assert main(["track", "--trajectory", str(traj), "--estimator", "sdae", "--checkpoint", str(ckpt), "--out",
+                 str(tmp_path / "t")]) == 0  # fmt: skip
+    assert main(["run", "paper_scenario3", "--duration", "0.5", "--estimator", "dae", "--checkpoint", str(ckpt),
+                 "--no-record", "--out", str(tmp_path / "r")]) == 0  # fmt: skip
+
+
+@pytest.mark.parametrize("command", ["track", "run"])
+def test_a_bad_checkpoint_is_one_line_and_exit_2(tmp_path, capsys, command):
+    bad = tmp_path / "bad.pt"
+    bad.write_text("not a checkpoint")
+    traj = tmp_path / "traj.csv"
+    traj.write_text("t,id,x,y\n0,0,0,0\n0.1,0,0.1,0\n")
+    argv = {"track": ["track", "--trajectory", str(traj)], "run": ["run", "paper_scenario3", "--duration", "0.5"]}
+    assert main([*argv[command], "--estimator", "sdae", "--checkpoint", str(bad), "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "bad.pt" in err[0]
+    assert main([*argv[command], "--estimator", "fixed", "--checkpoint", str(bad), "--out", str(tmp_path / "o")]) == 2
+    assert "only the network estimators" in capsys.readouterr().err
