@@ -20,6 +20,7 @@ from collections.abc import Callable
 
 import numpy as np
 
+from estimation.factories import FactoryRegistry
 from estimation.r_base import MeasurementNoiseEstimator, RContext
 
 DEFAULT_FLOOR_M2 = 1e-8  # smallest variance any estimator returns, (1e-4 m)^2 [m^2]
@@ -268,36 +269,19 @@ class VariationalBayesR(MeasurementNoiseEstimator):
 
 #: R estimators by name; each value is a factory taking the estimator's keyword settings (other modules, such as
 #: the SDAE estimators, add theirs with :func:`register_r_estimator`)
-R_ESTIMATORS: dict[str, Callable[..., MeasurementNoiseEstimator]] = {
-    "fixed": FixedR,
-    "oracle": OracleR,
-    "sage-husa": SageHusaR,
-    "innovation": InnovationR,
-    "vb": VariationalBayesR,
-}
-
+R_REGISTRY: FactoryRegistry[MeasurementNoiseEstimator] = FactoryRegistry(
+    "R estimator",
+    {"fixed": FixedR, "oracle": OracleR, "sage-husa": SageHusaR, "innovation": InnovationR, "vb": VariationalBayesR},
+)
+#: the name -> factory dict of :data:`R_REGISTRY` (the same object: later registrations show here)
+R_ESTIMATORS: dict[str, Callable[..., MeasurementNoiseEstimator]] = R_REGISTRY.factories
 
 #: names of the classical estimators defined in this module (the contract test runs each of them)
 CLASSICAL_R_ESTIMATORS: tuple[str, ...] = tuple(R_ESTIMATORS)
 
-
-def register_r_estimator(name: str, factory: Callable[..., MeasurementNoiseEstimator]) -> None:
-    """Make ``factory`` (keyword settings -> estimator) available under ``name``."""
-    R_ESTIMATORS[name] = factory
-
-
-def r_estimator_names() -> list[str]:
-    """Names of every registered R estimator, sorted."""
-    return sorted(R_ESTIMATORS)
-
-
-def make_r_estimator(name: str, **settings) -> MeasurementNoiseEstimator:
-    """Build the R estimator ``name`` with ``settings``; unknown names raise ``ValueError`` listing the known ones."""
-    try:
-        factory = R_ESTIMATORS[name]
-    except KeyError:
-        raise ValueError(f"unknown R estimator {name!r}; expected one of: {', '.join(r_estimator_names())}") from None
-    return factory(**settings)
+register_r_estimator = R_REGISTRY.register
+r_estimator_names = R_REGISTRY.names
+make_r_estimator = R_REGISTRY.make
 
 
 def r_factory(name: str, **settings) -> Callable[[], MeasurementNoiseEstimator]:

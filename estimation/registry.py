@@ -11,6 +11,7 @@ from __future__ import annotations
 from collections.abc import Callable
 from typing import Any
 
+from estimation.factories import FactoryRegistry
 from estimation.interfaces import GroundTruthEstimator, ObstacleEstimator
 
 #: R estimators whose tracker needs the SDAE/DAE networks (module ``estimation.sdae_r``)
@@ -31,26 +32,10 @@ def _tracker_factory(r_name: str) -> Callable[..., ObstacleEstimator]:
     return factory
 
 
-_FACTORIES: dict[str, Callable[..., ObstacleEstimator]] = {
-    "ground-truth": GroundTruthEstimator,
-    **{name: _tracker_factory(name) for name in CLASSICAL_R_NAMES + NETWORK_R_NAMES},
-}
-
-
-def register_estimator(name: str, factory: Callable[..., ObstacleEstimator]) -> None:
-    """Make ``factory`` available under ``name``."""
-    _FACTORIES[name] = factory
-
-
-def estimator_names() -> list[str]:
-    """Names of every available estimator, sorted."""
-    return sorted(_FACTORIES)
-
-
-def make_estimator(name: str, **settings: Any) -> ObstacleEstimator:
-    """Build the estimator called ``name``; unknown names raise ``ValueError`` listing the known ones."""
-    try:
-        factory = _FACTORIES[name]
-    except KeyError:
-        raise ValueError(f"unknown estimator {name!r}; expected one of: {', '.join(estimator_names())}") from None
-    return factory(**settings)
+ESTIMATORS: FactoryRegistry[ObstacleEstimator] = FactoryRegistry(
+    "estimator",
+    {"ground-truth": GroundTruthEstimator, **{n: _tracker_factory(n) for n in CLASSICAL_R_NAMES + NETWORK_R_NAMES}},
+)
+register_estimator = ESTIMATORS.register
+estimator_names = ESTIMATORS.names
+make_estimator = ESTIMATORS.make
