@@ -52,12 +52,12 @@ def env_steps_per_second(scenario, n_ticks: int = 200) -> float:
     return n_ticks * sub / (time.perf_counter() - t)
 
 
-def episode(scenario, record: bool, repeats: int) -> dict:
-    """Median real-time factor and stage costs of full episodes (go-to-goal, ground-truth estimator)."""
+def episode(scenario, record: bool, repeats: int, estimator: str | None = None) -> dict:
+    """Median real-time factor and stage costs of full episodes (go-to-goal; the scenario's estimator by default)."""
     rtf, stages = [], []
     for _ in range(repeats):
         with tempfile.TemporaryDirectory() as tmp:
-            res = run_episode(scenario, EpisodeSettings(seed=1, out_dir=Path(tmp), record=record,
+            res = run_episode(scenario, EpisodeSettings(seed=1, out_dir=Path(tmp), record=record, estimator=estimator,
                                                         end_on_collision=False))  # fmt: skip
         rtf.append(res.metrics["real_time_factor"])
         stages.append(res.metrics["stage_ms_per_tick"])
@@ -83,20 +83,23 @@ def main() -> None:
     print(f"raw mj_step (robot scene):              {raw_steps_per_second():10.0f} steps/s")
     print(f"environment physics step (scenario 1):  {env_steps_per_second(base):10.0f} steps/s")
 
-    print("\nscenario 1, go-to-goal + ground-truth estimator, full 30 s horizon (collisions do not stop it)")
+    print("\nscenario 1, go-to-goal planner, until the goal (collisions do not stop it)")
     rows = {}
-    for record in (False, True):
-        r = episode(base, record, repeats)
-        rows[record] = r
-        print(f"  recording {'on ' if record else 'off'}: {r['rtf']:6.1f}x real time over {r['ticks']} ticks")
-    print("  cost of one control tick by stage [ms] (recording on):")
+    for est in ("ground-truth", base.estimator.name):
+        for record in (False, True):
+            r = episode(base, record, repeats, estimator=est)
+            rows[(est, record)] = r
+            print(f"  estimator {est:<13} recording {'on ' if record else 'off'}: {r['rtf']:6.1f}x real time "
+                  f"over {r['ticks']} ticks")  # fmt: skip
+    rows[True] = rows[(base.estimator.name, True)]
+    print(f"  cost of one control tick by stage [ms] ({base.estimator.name}, recording on):")
     for k, v in rows[True]["stages"].items():
         print(f"    {k:<22}{v:8.3f}")
     print(f"    {'total':<22}{sum(rows[True]['stages'].values()):8.3f}")
     verdict = "meets" if rows[True]["rtf"] >= RT_BAR else "MISSES"
     print(f"  bar: >= {RT_BAR:.0f}x real time with recording: {verdict} ({rows[True]['rtf']:.1f}x)")
 
-    print("\nscaling (recording on): real-time factor and tick cost [ms]")
+    print(f"\nscaling ({base.estimator.name} estimator, recording on): real-time factor and tick cost [ms]")
     rays = (8, 36, 360)
     obstacles = (3, 10) if args.quick else (3, 10, 30)
     print("  rays \\ obstacles " + "".join(f"{n:>18}" for n in obstacles))

@@ -12,7 +12,7 @@ from sim.recording import recording_summary
 def test_run_writes_outputs_and_a_recording_with_one_row_per_tick(tmp_path, capsys):
     out = tmp_path / "ep"
     code = main(["run", "paper_scenario1", "--seed", "3", "--duration", "2", "--noise", "pink:0.03", "--out",
-                 str(out)])  # fmt: skip
+                 str(out), "--estimator", "ground-truth"])  # fmt: skip
     assert code == 0
     text = capsys.readouterr().out
     assert "paper_scenario1 seed 3" in text and "recording.rrd" in text

@@ -31,7 +31,7 @@ def read_csv(path):
 
 def test_outputs_have_documented_columns_and_one_row_per_tick(tmp_path):
     s = short("paper_scenario1", duration=12.0)
-    res = run_episode(s, EpisodeSettings(seed=1, out_dir=tmp_path, end_on_collision=False))
+    res = run_episode(s, EpisodeSettings(seed=1, out_dir=tmp_path, end_on_collision=False, estimator="ground-truth"))
     robot = read_csv(tmp_path / "robot.csv")
     obstacles = read_csv(tmp_path / "obstacles.csv")
     assert tuple(robot[0]) == ROBOT_COLUMNS
@@ -110,3 +110,22 @@ def test_go_to_goal_reaches_an_empty_goal():
     assert res.status == "reached"
     assert res.metrics["path_length_m"] == pytest.approx(12.0, abs=0.5)
     assert res.metrics["time_to_goal_s"] < 16.0
+
+
+def test_sdae_tracker_follows_the_obstacles_from_rangefinder_detections(tmp_path):
+    s = short("paper_scenario1", duration=12.0)
+    res = run_episode(s, EpisodeSettings(seed=1, estimator="sdae", out_dir=tmp_path, record=True,
+                                         end_on_collision=False))  # fmt: skip
+    assert res.metrics["tracking_rmse_m"] < 0.3
+    rows = [r for r in read_csv(tmp_path / "obstacles.csv") if r["est_x"] != ""]
+    assert len(rows) > 50
+    for r in rows:
+        assert float(r["R_xx"]) > 0 and float(r["P_xx"]) > 0
+    from sim.recording import recording_summary
+
+    ents = recording_summary(tmp_path / "recording.rrd")["entities"]
+    tracks = {p.split("/")[2] for p in ents if p.startswith("world/tracks/")}
+    assert tracks
+    for tid in tracks:
+        for leaf in ("estimate", "covariance", "prediction"):
+            assert f"world/tracks/{tid}/{leaf}" in ents
