@@ -51,6 +51,8 @@ def _parser() -> argparse.ArgumentParser:
                      help="output directory (default: runs/<scenario>_seed<N>)")  # fmt: skip
     run.add_argument("--record", action=argparse.BooleanOptionalAction, default=True,
                      help="write a Rerun recording (recording.rrd) into DIR (default: on)")  # fmt: skip
+    run.add_argument("--plot", action=argparse.BooleanOptionalAction, default=True,
+                     help="write a top-down picture (episode.png) into DIR (default: on)")  # fmt: skip
     run.add_argument("--estimator", default=None, help="obstacle estimator by name (default: the scenario's)")
     run.add_argument("--planner", default=None, help="planner by name (default: the scenario's)")
     run.add_argument("--checkpoint", type=Path, default=None, metavar="FILE",
@@ -273,6 +275,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         planner=args.planner,
         out_dir=out,
         record=args.record,
+        plot=args.plot,
         progress=progress,
         end_on_collision=args.stop_on_collision,
     )
@@ -285,7 +288,10 @@ def cmd_run(args: argparse.Namespace) -> int:
         f"goal distance {m.get('final_goal_dist_m', float('nan')):.2f} m, "
         f"min clearance {'n/a' if clearance is None else f'{clearance:.2f} m'}"
     )
-    print(f"outputs: {out}/ (episode.json, robot.csv, obstacles.csv{', recording.rrd' if args.record else ''})")
+    files = (
+        ["episode.json", "robot.csv", "obstacles.csv"] + ["episode.png"] * args.plot + ["recording.rrd"] * args.record
+    )
+    print(f"outputs: {out}/ ({', '.join(files)})")
     if args.record:
         print(f"inspect: sdaenav view {out / 'recording.rrd'}")
     return 0 if result.status != "physics_diverged" else 1

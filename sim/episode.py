@@ -43,6 +43,7 @@ class EpisodeSettings:
         planner: planner name (``None``: the scenario's).
         out_dir: where outputs go (``None``: write nothing).
         record: write ``recording.rrd`` into ``out_dir``.
+        plot: write ``episode.png`` (a top-down picture) into ``out_dir``.
         progress: show a progress bar.
         end_on_collision: stop at the first collision.
         detection: rangefinder detection settings (``None``: defaults for the scenario's obstacles).
@@ -54,6 +55,7 @@ class EpisodeSettings:
     planner: str | None = None
     out_dir: Path | None = None
     record: bool = False
+    plot: bool = False
     progress: bool = False
     end_on_collision: bool = True
     detection: DetectionSettings | None = None
@@ -282,6 +284,10 @@ class EpisodeRunner:
         n = max(len(ticks), 1)
         metrics["stage_ms_per_tick"] = {k: 1e3 * v / n for k, v in sorted(self.stage_s.items())}
         result = EpisodeResult(status, metrics, ticks, self.settings.out_dir)
+        if self.writer is not None and self.settings.plot:
+            from sim.plots import plot_episode
+
+            plot_episode(ticks, self.scenario, status, Path(self.settings.out_dir) / "episode.png")
         if self.writer is not None:
             self.writer.write_summary(
                 {

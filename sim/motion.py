@@ -547,7 +547,13 @@ class MotionSchedule:
         names: list[str],
         horizon_s: float,
         table_dt_s: float,
+        bounds_m: tuple[float, float, float, float] | None = None,
     ) -> None:
+        """Tabulate ``motions``; with ``bounds_m`` (x_min, x_max, y_min, y_max) obstacles stay inside the arena.
+
+        An obstacle whose model would take it through a wall stops at the wall (its centre is clamped to the
+        arena inset by its radius) and the clamped velocity component is zero: walls stop kinematic obstacles.
+        """
         if not (len(motions) == len(radii_m) == len(names)):
             raise ValueError("motions, radii and names must have the same length")
         self.motions = list(motions)
@@ -565,6 +571,12 @@ class MotionSchedule:
         vel = np.zeros((num_rows, len(motions), 2))
         for j, motion in enumerate(self.motions):
             pos[:, j], vel[:, j] = motion.states(times)
+        self._lo = self._hi = None
+        if bounds_m is not None:
+            x_lo, x_hi, y_lo, y_hi = bounds_m
+            self._lo = np.column_stack([x_lo + self.radii, y_lo + self.radii])  # (N, 2)
+            self._hi = np.column_stack([x_hi - self.radii, y_hi - self.radii])
+            pos, vel = self._clamp(pos, vel)
         self._pos, self._dpos = pos[:-1], np.diff(pos, axis=0)
         self._vel, self._dvel = vel[:-1], np.diff(vel, axis=0)
         self._last_row = num_rows - 1
@@ -580,19 +592,30 @@ class MotionSchedule:
         children = rng.spawn(len(specs)) if specs else []
         motions = [make_motion(o.motion, scenario, o.radius_m, c) for o, c in zip(specs, children, strict=True)]
         dt = scenario.physics_timestep_s if table_dt_s is None else table_dt_s
+        a = scenario.arena
+        bounds = (a.x_min, a.x_max, a.y_min, a.y_max) if a.walls else None
         return cls(
-            motions, [o.radius_m for o in specs], [o.name for o in specs], scenario.duration_s + HORIZON_MARGIN_S, dt
-        )
+            motions, [o.radius_m for o in specs], [o.name for o in specs], scenario.duration_s + HORIZON_MARGIN_S, dt,
+            bounds,
+        )  # fmt: skip
 
     def __len__(self) -> int:
         """Number of moving obstacles."""
         return len(self.motions)
 
+    def _clamp(self, pos: np.ndarray, vel: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Clamp positions (..., N, 2) into the arena; zero the velocity components that were clamped."""
+        if self._lo is None:
+            return pos, vel
+        clamped = np.clip(pos, self._lo, self._hi)
+        return clamped, np.where(clamped != pos, 0.0, vel)
+
     def _exact(self, t_s: float, which: int) -> np.ndarray:
-        out = np.zeros((len(self.motions), 2))
+        pos = np.zeros((len(self.motions), 2))
+        vel = np.zeros((len(self.motions), 2))
         for j, motion in enumerate(self.motions):
-            out[j] = motion.state(t_s)[which]
-        return out
+            pos[j], vel[j] = motion.state(t_s)
+        return self._clamp(pos, vel)[which]
 
     def positions(self, t_s: float) -> np.ndarray:
         """(N, 2) obstacle centres at time ``t_s`` [m]."""

@@ -16,6 +16,7 @@ def test_run_writes_outputs_and_a_recording_with_one_row_per_tick(tmp_path, caps
     assert code == 0
     text = capsys.readouterr().out
     assert "paper_scenario1 seed 3" in text and "recording.rrd" in text
+    assert (out / "episode.png").stat().st_size > 10_000
     summary = json.loads((out / "episode.json").read_text())
     assert summary["scenario"]["noise"]["kind"] == "pink"
     assert summary["scenario"]["duration_s"] == 2.0

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import numpy as np
@@ -261,6 +262,8 @@ def test_schedule_matches_models_and_spawns_independent_generators(track_csv: Pa
     specs = {name: spec for name, (spec, _) in model_specs(track_csv).items()}
     walk = specs.pop("random_acceleration")
     scenario = scenario_with(walk, *specs.values())
+    # without walls the table must reproduce the models exactly (walls would stop some of them)
+    scenario = dataclasses.replace(scenario, arena=dataclasses.replace(scenario.arena, walls=False))
     schedule = MotionSchedule.from_scenario(scenario, np.random.default_rng(5))
     assert len(schedule) == 7 and list(schedule.ids) == list(range(7))
     assert schedule.names[0] == "obstacle0" and schedule.radii.shape == (7,)
@@ -301,3 +304,29 @@ def test_vectorised_schedule_lookup_matches_the_scalar_one():
     sched = MotionSchedule.from_scenario(s, np.random.default_rng(0))
     times = np.array([0.0, 0.0011, 0.5, 1.2345, 1.999, 2.7, 30.0])
     np.testing.assert_allclose(sched.positions_at(times), [sched.positions(t) for t in times], atol=1e-12)
+
+
+def test_walls_stop_kinematic_obstacles():
+    from sim.scenario import scenario_from_dict
+
+    s = scenario_from_dict(
+        {
+            "name": "w",
+            "duration_s": 20.0,
+            "arena": {"x_min": 0.0, "x_max": 10.0, "y_min": 0.0, "y_max": 10.0},
+            "robot": {"start": [1.0, 1.0], "goal": [9.0, 9.0]},
+            "moving_obstacles": [
+                {"name": "a", "radius_m": 0.5, "motion": {"model": "constant_velocity", "start": [5.0, 5.0],
+                                                           "velocity": [1.0, 0.2]}},
+            ],
+        },
+        "w",
+    )  # fmt: skip
+    sched = MotionSchedule.from_scenario(s, np.random.default_rng(0))
+    times = np.arange(0.0, 25.0, 0.05)
+    pos = sched.positions_at(times)[:, 0]
+    assert pos[:, 0].max() == pytest.approx(9.5)  # stopped at the east wall, one radius inside
+    assert pos[:, 1].max() <= 9.5
+    np.testing.assert_allclose(sched.velocities(10.0)[0], [0.0, 0.2])  # slides along the wall in y
+    np.testing.assert_allclose(sched.positions(30.0)[0], [9.5, 9.5])  # beyond the table, clamped too
+    np.testing.assert_allclose(sched.velocities(30.0)[0], [0.0, 0.0])

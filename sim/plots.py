@@ -1,0 +1,79 @@
+"""A top-down picture of an episode (``episode.png``): paths, obstacles, detections, tracks and clearance.
+
+For a first look without a Rerun viewer; the recording holds the full detail.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from sim.records import TickRecord
+from sim.scenario import Scenario
+
+
+def plot_episode(ticks: list[TickRecord], scenario: Scenario, status: str, path: Path) -> Path:
+    """Write a two-panel PNG: the map (left) and clearance / tracking error over time (right)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.patches import Circle, Rectangle
+
+    fig, (ax, ax_t) = plt.subplots(1, 2, figsize=(12, 5.2), gridspec_kw={"width_ratios": [1.3, 1]})
+    a = scenario.arena
+    ax.add_patch(Rectangle((a.x_min, a.y_min), a.x_max - a.x_min, a.y_max - a.y_min, fill=False, lw=1.5))
+    for o in scenario.static_obstacles:
+        if o.shape == "box":
+            box = Rectangle((o.center[0] - o.size[0], o.center[1] - o.size[1]), 2 * o.size[0], 2 * o.size[1],
+                            angle=np.degrees(o.yaw_rad), rotation_point="center", color="0.55")  # fmt: skip
+            ax.add_patch(box)
+        else:
+            ax.add_patch(Circle(o.center, o.radius_m, color="0.55"))
+    if ticks:
+        robot = np.array([r.pose[:2] for r in ticks])
+        obstacles = np.array([r.obstacle_xy_m for r in ticks])  # (T, N, 2)
+        for k in range(obstacles.shape[1]):
+            ax.plot(obstacles[:, k, 0], obstacles[:, k, 1], color="tab:blue", lw=1, alpha=0.7)
+            ax.add_patch(Circle(obstacles[-1, k], ticks[-1].obstacle_radii_m[k], color="tab:blue", alpha=0.35))
+        dets = np.concatenate([r.detections_m for r in ticks if len(r.detections_m)] or [np.zeros((0, 2))])
+        ax.scatter(dets[:, 0], dets[:, 1], s=3, color="tab:orange", label="detections", zorder=3)
+        est = np.array([t.position_m for r in ticks for t in r.tracks]).reshape(-1, 2)
+        ax.scatter(est[:, 0], est[:, 1], s=3, color="tab:green", label="track estimates", zorder=4)
+        ax.plot(robot[:, 0], robot[:, 1], color="tab:red", lw=2, label="robot", zorder=5)
+        ax.add_patch(Circle(robot[-1], 0.23, color="tab:red", alpha=0.5))
+    ax.plot(*scenario.robot.start, "ks", ms=6)
+    ax.plot(*scenario.robot.goal, "k*", ms=12, label="goal")
+    ax.set_aspect("equal")
+    ax.set_xlim(a.x_min - 0.5, a.x_max + 0.5)
+    ax.set_ylim(a.y_min - 0.5, a.y_max + 0.5)
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+    ax.set_title(f"{scenario.name}: {status}")
+    ax.legend(loc="upper left", fontsize=8)
+
+    t = np.array([r.t_s for r in ticks])
+    clear = np.array([r.min_clearance_m for r in ticks])
+    ax_t.plot(t, clear, color="tab:red", label="min clearance [m]")
+    ax_t.axhline(0.0, color="k", lw=0.8)
+    errs = [_tracking_error(r) for r in ticks]
+    ax_t.plot(t, errs, color="tab:green", label="mean tracking error [m]")
+    ax_t.set_xlabel("t [s]")
+    ax_t.set_ylim(bottom=min(-0.2, float(np.nanmin(clear, initial=0.0))))
+    ax_t.grid(alpha=0.3)
+    ax_t.legend(fontsize=8)
+    fig.tight_layout()
+    path = Path(path)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def _tracking_error(rec: TickRecord) -> float:
+    """Mean distance from each true obstacle to its track this tick (NaN when none is tracked)."""
+    from sim.outputs import match_tracks
+
+    matched = match_tracks(rec.tracks, rec.obstacle_ids, rec.obstacle_xy_m)
+    errs = [np.linalg.norm(tr.position_m - rec.obstacle_xy_m[k]) for k, tr in enumerate(matched) if tr is not None]
+    return float(np.mean(errs)) if errs else float("nan")
