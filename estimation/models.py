@@ -139,19 +139,20 @@ def unicycle_motion(x: np.ndarray, dt_s: float) -> np.ndarray:
         omega_{k+1} = omega
     """
     x = np.asarray(x, dtype=float)
-    theta, v, omega = x[..., 2], x[..., 3], x[..., 4]
     if x.ndim == 1:  # one state: scalar math is ~10x faster than the masked array form
-        s, c, _, _ = _turn_terms_scalar(float(omega) * dt_s)
+        px, py, theta, v, omega = x.tolist()
+        s, c, _, _ = _turn_terms_scalar(omega * dt_s)
         cos_t, sin_t = math.cos(theta), math.sin(theta)
         return np.array(
             [
-                x[0] + v * dt_s * (cos_t * s - sin_t * c),
-                x[1] + v * dt_s * (sin_t * s + cos_t * c),
+                px + v * dt_s * (cos_t * s - sin_t * c),
+                py + v * dt_s * (sin_t * s + cos_t * c),
                 (theta + omega * dt_s + math.pi) % (2.0 * math.pi) - math.pi,
                 v,
                 omega,
             ]
         )
+    theta, v, omega = x[..., 2], x[..., 3], x[..., 4]
     s, c = _turn_terms(omega * dt_s)
     cos_t, sin_t = np.cos(theta), np.sin(theta)
     out = x.copy()
@@ -178,11 +179,16 @@ def unicycle_jacobian(x: np.ndarray, dt_s: float) -> np.ndarray:
     cos_t, sin_t = math.cos(theta), math.sin(theta)
     a = cos_t * s - sin_t * c
     b = sin_t * s + cos_t * c
-    f = np.eye(5)
-    f[0, 2], f[0, 3], f[0, 4] = -v * dt_s * b, dt_s * a, v * dt_s**2 * (cos_t * ds - sin_t * dc)
-    f[1, 2], f[1, 3], f[1, 4] = v * dt_s * a, dt_s * b, v * dt_s**2 * (sin_t * ds + cos_t * dc)
-    f[2, 4] = dt_s
-    return f
+    vdt2 = v * dt_s**2
+    return np.array(  # one nested-list build: several times cheaper than np.eye plus item assignments
+        [
+            [1.0, 0.0, -v * dt_s * b, dt_s * a, vdt2 * (cos_t * ds - sin_t * dc)],
+            [0.0, 1.0, v * dt_s * a, dt_s * b, vdt2 * (sin_t * ds + cos_t * dc)],
+            [0.0, 0.0, 1.0, 0.0, dt_s],
+            [0.0, 0.0, 0.0, 1.0, 0.0],
+            [0.0, 0.0, 0.0, 0.0, 1.0],
+        ]
+    )
 
 
 def unicycle_process_noise(
@@ -200,15 +206,70 @@ def unicycle_process_noise(
     which is positive semi-definite (a sum of two Kronecker-style products of PSD matrices).
     """
     theta = float(x[2])
-    u = np.array([math.cos(theta), math.sin(theta)])
-    q = np.zeros((5, 5))
-    q[:2, :2] = accel_psd_m2ps3 * dt_s**3 / 3.0 * np.outer(u, u)
-    q[:2, 3] = q[3, :2] = accel_psd_m2ps3 * dt_s**2 / 2.0 * u
-    q[3, 3] = accel_psd_m2ps3 * dt_s
-    q[2, 2] = yaw_accel_psd_rad2ps3 * dt_s**3 / 3.0
-    q[2, 4] = q[4, 2] = yaw_accel_psd_rad2ps3 * dt_s**2 / 2.0
-    q[4, 4] = yaw_accel_psd_rad2ps3 * dt_s
-    return q
+    ux, uy = math.cos(theta), math.sin(theta)
+    qa, qy = accel_psd_m2ps3, yaw_accel_psd_rad2ps3
+    a3, a2, a1 = qa * dt_s**3 / 3.0, qa * dt_s**2 / 2.0, qa * dt_s
+    y3, y2, y1 = qy * dt_s**3 / 3.0, qy * dt_s**2 / 2.0, qy * dt_s
+    pxy = a3 * (ux * uy)
+    return np.array(  # one nested-list build: several times cheaper than np.zeros, np.outer and slice assignments
+        [
+            [a3 * (ux * ux), pxy, 0.0, a2 * ux, 0.0],
+            [pxy, a3 * (uy * uy), 0.0, a2 * uy, 0.0],
+            [0.0, 0.0, y3, 0.0, y2],
+            [a2 * ux, a2 * uy, 0.0, a1, 0.0],
+            [0.0, 0.0, y2, 0.0, y1],
+        ]
+    )
+
+
+_EYE5_FLAT = np.eye(5).ravel()
+_F_FLAT = np.array([2, 3, 4, 7, 8, 9, 14])  # flat indices of the unicycle Jacobian's entries besides I
+_Q_FLAT = np.array([0, 1, 5, 6, 3, 15, 8, 16, 18, 12, 14, 22, 24])  # flat indices of the non-zero Q entries
+
+
+def unicycle_predict_batch(
+    x: np.ndarray, dt_s, accel_psd_m2ps3: float, yaw_accel_psd_rad2ps3: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`unicycle_motion`, :func:`unicycle_jacobian` and :func:`unicycle_process_noise` of N states at once.
+
+    Returns f(x) (N, 5), F (N, 5, 5) and Q (N, 5, 5) for states ``x`` (N, 5) and one ``dt_s`` or one per state, with
+    the same numbers as the single-state functions (the same scalar arithmetic, one turn-term evaluation per state).
+    For a handful of states scalar Python beats numpy's masked array form, whose per-call overhead dominates.
+    """
+    x = np.asarray(x, dtype=float).reshape(-1, 5)
+    n = len(x)
+    dts = [float(dt_s)] * n if np.ndim(dt_s) == 0 else np.asarray(dt_s, dtype=float).tolist()
+    qa, qy = accel_psd_m2ps3, yaw_accel_psd_rad2ps3
+    rows = []  # per state: f(x) (5), the Jacobian entries at _F_FLAT (7), the Q entries at _Q_FLAT (13)
+    for (px, py, theta, v, omega), dt in zip(x.tolist(), dts, strict=True):
+        s, c, ds, dc = _turn_terms_scalar(omega * dt)
+        cos_t, sin_t = math.cos(theta), math.sin(theta)
+        a = cos_t * s - sin_t * c
+        b = sin_t * s + cos_t * c
+        vdt, vdt2 = v * dt, v * dt**2
+        a3, a2, y2 = qa * dt**3 / 3.0, qa * dt**2 / 2.0, qy * dt**2 / 2.0
+        pxy = a3 * (cos_t * sin_t)
+        rows.append(
+            [px + vdt * a, py + vdt * b, (theta + omega * dt + math.pi) % (2.0 * math.pi) - math.pi, v, omega]
+            + [
+                -vdt * b,
+                dt * a,
+                vdt2 * (cos_t * ds - sin_t * dc),
+                vdt * a,
+                dt * b,
+                vdt2 * (sin_t * ds + cos_t * dc),
+                dt,
+            ]
+            + [a3 * (cos_t * cos_t), pxy, pxy, a3 * (sin_t * sin_t), a2 * cos_t, a2 * cos_t, a2 * sin_t, a2 * sin_t]
+            + [qa * dt, qy * dt**3 / 3.0, y2, y2, qy * dt]
+        )
+    vals = np.array(rows).reshape(n, 25)
+    f = np.empty((n, 25))
+    f[:] = _EYE5_FLAT
+    f[:, _F_FLAT] = vals[:, 5:12]
+    q = np.zeros((n, 25))
+    q[:, _Q_FLAT] = vals[:, 12:]
+    return vals[:, :5], f.reshape(n, 5, 5), q.reshape(n, 5, 5)
 
 
 # --------------------------------------------------------------------------------------------------------------

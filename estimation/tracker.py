@@ -19,10 +19,17 @@ are returned. :func:`filter_trajectory` runs the same per-track filter (or the p
 
 A unicycle track starts life as a constant-velocity filter: its heading and speed are unobservable from a single
 position, so after ``unicycle_init_updates`` updates the CV state is converted (``models.cv_to_unicycle``).
+
+Speed: a step costs well under a millisecond for a handful of tracks because nothing runs per track that can run
+on all of them at once: the filters are predicted and updated as stacked batches per motion model
+(:func:`predict_filters`, :func:`update_filters`), gating is one (tracks x detections) array expression, and
+:meth:`EkfTracker.predict_paths` propagates every held track together (closed form over the horizon for CV).
 """
 
 from __future__ import annotations
 
+import functools
+import math
 from collections.abc import Callable
 from dataclasses import dataclass, field, fields, replace
 
@@ -88,20 +95,56 @@ class TrackerSettings:
 
 
 def _safe_r(r: np.ndarray, fallback: np.ndarray) -> np.ndarray:
-    """The estimator's R made symmetric PD; a malformed or non-finite R falls back to ``fallback``."""
+    """The estimator's R made symmetric PD; a malformed or non-finite R falls back to ``fallback``.
+
+    Same result as ``clip_to_floor(r, DEFAULT_FLOOR_M2)``, whose eigen-decomposition is skipped when the closed-form
+    smallest eigenvalue of the symmetrised 2x2 R is clearly above the floor (the R is then returned symmetrised).
+    """
     r = np.asarray(r, dtype=float)
-    if r.shape != (2, 2) or not np.all(np.isfinite(r)):
+    if r.shape != (2, 2):
         return fallback.copy()
+    (r00, r01), (r10, r11) = r.tolist()
+    if not (math.isfinite(r00) and math.isfinite(r01) and math.isfinite(r10) and math.isfinite(r11)):
+        return fallback.copy()
+    off = 0.5 * (r01 + r10)
+    mid, half = 0.5 * (r00 + r11), 0.5 * (r00 - r11)
+    lam_min = mid - math.sqrt(half * half + off * off)
+    margin = 1e-9 * (abs(r00) + abs(r11) + abs(off)) + 1e-6 * DEFAULT_FLOOR_M2  # >> closed-form rounding error
+    if lam_min > DEFAULT_FLOOR_M2 + margin:
+        return np.array([[0.5 * (r00 + r00), off], [off, 0.5 * (r11 + r11)]])  # clip_to_floor's 0.5 (R + R^T)
     return clip_to_floor(r, DEFAULT_FLOOR_M2)
+
+
+@functools.lru_cache(maxsize=32)
+def _cv_f_q(dt_s: float, accel_psd_m2ps3: float) -> tuple[np.ndarray, np.ndarray]:
+    """Read-only F and Q of the constant-velocity model over ``dt_s`` (cached: every track of a tick shares dt)."""
+    f, q = models.cv_transition(dt_s), models.cv_process_noise(dt_s, accel_psd_m2ps3)
+    f.setflags(write=False)
+    q.setflags(write=False)
+    return f, q
+
+
+_ADJ_SIGN = np.array([[1.0, -1.0], [-1.0, 1.0]])
+
+
+def _inv_2x2(s: np.ndarray) -> np.ndarray:
+    """Closed-form inverse of a stack (..., 2, 2) of 2x2 matrices (``np.linalg.inv`` costs several times more)."""
+    det = s[..., 0, 0] * s[..., 1, 1] - s[..., 0, 1] * s[..., 1, 0]
+    return s[..., ::-1, ::-1].swapaxes(-1, -2) * _ADJ_SIGN / det[..., None, None]  # adjugate / det
 
 
 class KalmanTrackFilter:
     """The (extended) Kalman filter of one target, held in a ``filterpy.kalman.KalmanFilter`` (x, P, F, Q, R, H).
 
-    Prediction: for ``"cv"`` filterpy's linear ``predict``; for the unicycle the EKF prediction is done here,
-    x = f(x, dt), P = F P F^T + Q with F the Jacobian, because filterpy propagates the mean with F x. Update:
-    filterpy's ``update`` (H is linear for both models), which uses the Joseph form
-    P = (I - KH) P (I - KH)^T + K R K^T so P stays symmetric PSD even with an adaptive, suboptimal R.
+    Prediction: x = f(x, dt), P = F P F^T + Q with F the (CV: exact, unicycle: Jacobian) transition. Update: the
+    standard Kalman update in the Joseph form P = (I - KH) P (I - KH)^T + K R K^T, so P stays symmetric PSD even
+    with an adaptive, suboptimal R (H is linear for both models).
+
+    Both are written out (:func:`predict_filters`, :func:`update_filters`) on the filterpy container rather than
+    calling ``KalmanFilter.predict`` / ``update``: with 4x4 and 2x2 matrices filterpy's generic machinery (reshaping
+    z, ``np.linalg.inv`` of S, prior and posterior copies, ``deepcopy(z)``) costs several times the arithmetic, and a
+    tracker step runs it for every track; written out, the tracker also runs all its tracks in one stacked batch.
+    The equations and the attributes they leave behind (x, P, F, Q, R, y, S, SI, K) are filterpy's.
     """
 
     def __init__(self, z: np.ndarray, t_s: float, pos_var_m2: float, settings: TrackerSettings):
@@ -137,24 +180,11 @@ class KalmanTrackFilter:
 
     def predict(self, t_s: float) -> None:
         """Predict to ``t_s`` (no-op when ``t_s`` is not after the filter's time)."""
-        dt = float(t_s) - self.t_s
-        if dt <= 0.0:
-            return
-        s = self.settings
-        x = self.x
-        self.kf.F = models.motion_jacobian(self.model, x, dt)
-        self.kf.Q = models.process_noise(self.model, x, dt, s.accel_psd_m2ps3, s.yaw_accel_psd_rad2ps3)
-        if self.model == "cv":
-            self.kf.predict()
-        else:
-            self.kf.x = models.motion(self.model, x, dt).reshape(-1, 1)
-            self.kf.P = self.kf.F @ self.kf.P @ self.kf.F.T + self.kf.Q
-        self.t_s = float(t_s)
+        predict_filters([self], t_s)
 
     def predicted_measurement(self) -> tuple[np.ndarray, np.ndarray]:
-        """z_pred = H x (2,) and H P H^T (2, 2) at the current (prior) state."""
-        h = self.kf.H
-        return (h @ self.kf.x).ravel(), h @ self.kf.P @ h.T
+        """z_pred = H x (2,) and H P H^T (2, 2) at the current (prior) state (H picks the position)."""
+        return self.kf.x[:2, 0].copy(), self.kf.P[:2, :2].copy()
 
     def update(self, z: np.ndarray, r: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
         """Kalman update with measurement ``z`` and covariance ``r``; returns (y, S), or ``None`` if rejected.
@@ -162,52 +192,198 @@ class KalmanTrackFilter:
         A non-finite result (which a finite z and PD R cannot produce, but a pathological P could) leaves the
         filter at its prior, so a bad update never corrupts the track.
         """
-        x_prior, p_prior = self.kf.x.copy(), self.kf.P.copy()
-        self.kf.update(np.asarray(z, dtype=float), R=r)
-        if not (np.all(np.isfinite(self.kf.x)) and np.all(np.isfinite(self.kf.P))):
-            self.kf.x, self.kf.P = x_prior, p_prior
-            return None
-        self.kf.P = 0.5 * (self.kf.P + self.kf.P.T)
+        return update_filters([self], [z], [r])[0]
+
+    def _after_update(self, r: np.ndarray) -> None:
+        """Bookkeeping of an accepted update: wrap the heading, keep R, count; start the unicycle filter when due."""
         if self.model == "unicycle":
-            self.kf.x[2, 0] = models.wrap_angle(self.kf.x[2, 0])
-        self.kf.R = np.asarray(r, dtype=float)
+            self.kf.x[2, 0] = (self.kf.x[2, 0] + math.pi) % (2.0 * math.pi) - math.pi  # models.wrap_angle
+        self.kf.R = r
         self.n_updates += 1
-        y, s_mat = self.kf.y.ravel().copy(), self.kf.S.copy()
         if self.settings.motion_model == "unicycle" and self.model == "cv":
             if self.n_updates >= self.settings.unicycle_init_updates:
                 x5, p5 = models.cv_to_unicycle(self.x, self.P, self.settings.init_yaw_rate_sigma_radps)
                 self.kf = self._new_kf("unicycle", x5, p5, float(np.mean(np.diag(r))))
                 self.model = "unicycle"
-        return y, s_mat
 
     def position_velocity(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Position (2,), velocity (2,) and the (4, 4) covariance of [x, y, vx, vy]."""
-        return models.to_position_velocity(self.model, self.x, self.P)
+        return filter_states([self])[0]
 
     def predict_path(self, horizon_steps: int, dt_s: float, t_s: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Times (K,), means (K, 2) and position covariances (K, 2, 2) at t_s + k dt_s, k = 1..K (with Q)."""
-        if horizon_steps < 1:
-            raise ValueError(f"horizon_steps must be >= 1, got {horizon_steps}")
-        s = self.settings
-        times = t_s + dt_s * np.arange(1, horizon_steps + 1)
-        steps = np.full(horizon_steps, float(dt_s))
-        steps[0] = max(float(times[0]) - self.t_s, 0.0)  # the filter may sit before t_s (coasting track)
-        x, p = self.x.copy(), self.P.copy()
-        means = np.empty((horizon_steps, 2))
-        covs = np.empty((horizon_steps, 2, 2))
-        f = q = None
-        for k, dt in enumerate(steps):
-            if self.model == "cv":  # linear: F and Q depend on dt only, so reuse them along the horizon
-                if k <= 1:
-                    f, q = models.cv_transition(dt), models.cv_process_noise(dt, s.accel_psd_m2ps3)
-                x = f @ x
+        times, means, covs = predict_filter_paths([self], horizon_steps, dt_s, t_s)
+        return times, means[0], covs[0]
+
+
+def _groups(filters: list[KalmanTrackFilter]) -> list[list[int]]:
+    """Indices of ``filters`` grouped by motion model and settings (each group runs as one stacked batch)."""
+    groups: dict[tuple[str, int], list[int]] = {}
+    for i, flt in enumerate(filters):
+        groups.setdefault((flt.model, id(flt.settings)), []).append(i)
+    return list(groups.values())
+
+
+def predict_filters(filters: list[KalmanTrackFilter], t_s: float) -> None:
+    """Predict every filter to ``t_s`` (those not before ``t_s`` stay): x = f(x, dt), P = F P F^T + Q, stacked.
+
+    Constant velocity: filterpy's linear predict (alpha = 1) with F and Q cached per dt. Unicycle: the EKF
+    prediction, the mean through f itself and P through its Jacobian F (filterpy would propagate the mean with F x).
+    """
+    t = float(t_s)
+    todo = [flt for flt in filters if t - flt.t_s > 0.0]
+    for idx in _groups(todo):
+        group = [todo[i] for i in idx]
+        s = group[0].settings
+        dts = [t - flt.t_s for flt in group]
+        x = np.array([flt.kf.x for flt in group])  # (N, n, 1)
+        if group[0].model == "cv":
+            fq = [_cv_f_q(dt, s.accel_psd_m2ps3) for dt in dict.fromkeys(dts)]
+            if len(fq) == 1:  # the usual case: every track was last predicted at the previous tick
+                F, Q = fq[0]  # filterpy's names; read-only, shared by the group
+                Fs, Qs = [F] * len(group), [Q] * len(group)
             else:
-                f = models.unicycle_jacobian(x, dt)
-                q = models.unicycle_process_noise(x, dt, s.accel_psd_m2ps3, s.yaw_accel_psd_rad2ps3)
-                x = models.unicycle_motion(x, dt)
-            p = f @ p @ f.T + q
-            means[k], covs[k] = x[:2], 0.5 * (p[:2, :2] + p[:2, :2].T)
-        return times, means, covs
+                Fs, Qs = zip(*(_cv_f_q(dt, s.accel_psd_m2ps3) for dt in dts), strict=True)
+                F, Q = np.array(Fs), np.array(Qs)
+            x = F @ x
+        else:
+            x, F, Q = models.unicycle_predict_batch(x[:, :, 0], dts, s.accel_psd_m2ps3, s.yaw_accel_psd_rad2ps3)
+            x, Fs, Qs = x[:, :, None], list(F), list(Q)
+        P = F @ np.array([flt.kf.P for flt in group]) @ F.swapaxes(-1, -2) + Q
+        for flt, f, q, xi, pi in zip(group, Fs, Qs, x, P, strict=True):
+            flt.kf.F, flt.kf.Q, flt.kf.x, flt.kf.P = f, q, xi, pi
+            flt.t_s = t
+
+
+def update_filters(filters: list[KalmanTrackFilter], zs, rs) -> list[tuple[np.ndarray, np.ndarray] | None]:
+    """Kalman-update each filter with its measurement z (2,) and covariance R (2, 2), stacked per model.
+
+    Per filter, (y, S) of the update, or ``None`` where the result was non-finite (that filter keeps its prior).
+    """
+    results: list[tuple[np.ndarray, np.ndarray] | None] = [None] * len(filters)
+    z_all = np.asarray(zs, dtype=float).reshape(-1, 2, 1)
+    r_all = np.asarray(rs, dtype=float).reshape(-1, 2, 2)
+    for idx in _groups(filters):
+        group = [filters[i] for i in idx]
+        kf0 = group[0].kf
+        R = r_all[idx]
+        x = np.array([flt.kf.x for flt in group])
+        P = np.array([flt.kf.P for flt in group])
+        y, S, SI, K, x_post, P_post = _joseph_update(x, P, z_all[idx], R, kf0.H, kf0._I)
+        ok = (np.isfinite(x_post).all(axis=(1, 2)) & np.isfinite(P_post).all(axis=(1, 2))).tolist()
+        P_post = 0.5 * (P_post + P_post.swapaxes(-1, -2))
+        for n, (i, flt) in enumerate(zip(idx, group, strict=True)):
+            if ok[n]:
+                kf = flt.kf
+                kf.y, kf.S, kf.SI, kf.K, kf.x, kf.P = y[n], S[n], SI[n], K[n], x_post[n], P_post[n]
+                results[i] = y[n, :, 0], S[n]
+                flt._after_update(R[n])
+    return results
+
+
+def _joseph_update(x, P, z, R, H, I):  # noqa: E741 - textbook names
+    """Stacked Kalman update (filterpy's equations): y, S, S^-1, K, x_post, P_post (Joseph form, not symmetrised).
+
+    y = z - H x, S = H P H^T + R, K = P H^T S^-1, x_post = x + K y, P_post = (I - KH) P (I - KH)^T + K R K^T,
+    with H x = x[:2] and P H^T = P[:, :2] (H picks the position) and the closed-form 2x2 inverse of S.
+    """
+    y = z - x[:, :2]
+    PHT = P[:, :, :2]
+    S = PHT[:, :2] + R
+    SI = _inv_2x2(S)
+    K = PHT @ SI
+    I_KH = I - K @ H
+    P_post = I_KH @ P @ I_KH.swapaxes(-1, -2) + K @ R @ K.swapaxes(-1, -2)
+    return y, S, SI, K, x + K @ y, P_post
+
+
+def filter_states(filters: list[KalmanTrackFilter]) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """Per filter: position (2,), velocity (2,) and the (4, 4) covariance of [x, y, vx, vy]."""
+    x4, p4 = _stacked_states(filters)
+    return list(zip(x4[:, :2], x4[:, 2:], p4, strict=True))
+
+
+def _stacked_states(filters: list[KalmanTrackFilter]) -> tuple[np.ndarray, np.ndarray]:
+    """States [x, y, vx, vy] (N, 4) and their covariances (N, 4, 4) of N filters, computed per model in one batch.
+
+    For the unicycle the covariance is first-order, J P J^T (as :func:`estimation.models.to_position_velocity`).
+    """
+    x4, p4 = np.empty((len(filters), 4)), np.empty((len(filters), 4, 4))
+    for idx in _groups(filters):
+        group = [filters[i] for i in idx]
+        x = np.array([flt.kf.x[:, 0] for flt in group])
+        p = np.array([flt.kf.P for flt in group])
+        if group[0].model == "unicycle":
+            x, p = _unicycle_states_to_cv(x, p)
+        x4[idx], p4[idx] = x, p
+    return x4, 0.5 * (p4 + p4.swapaxes(-1, -2))
+
+
+def _unicycle_states_to_cv(x: np.ndarray, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`estimation.models.unicycle_to_cv` and J P J^T of a batch of unicycle states (N, 5), (N, 5, 5)."""
+    theta, v = x[:, 2], x[:, 3]
+    cos_t, sin_t = np.cos(theta), np.sin(theta)
+    j = np.zeros((len(x), 4, 5))
+    j[:, 0, 0] = j[:, 1, 1] = 1.0
+    j[:, 2, 2], j[:, 2, 3], j[:, 3, 2], j[:, 3, 3] = -v * sin_t, cos_t, v * cos_t, sin_t
+    x4 = np.empty((len(x), 4))
+    x4[:, :2], x4[:, 2], x4[:, 3] = x[:, :2], v * cos_t, v * sin_t
+    return x4, j @ p @ j.swapaxes(-1, -2)
+
+
+def predict_filter_paths(
+    filters: list[KalmanTrackFilter], horizon_steps: int, dt_s: float, t_s: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Times (K,), means (N, K, 2) and position covariances (N, K, 2, 2) of N filters at t_s + k dt_s, k = 1..K.
+
+    Every filter is first predicted from its own time to t_s + dt_s (no step when it is already there or later),
+    then by dt_s per point, adding Q at every step. The filters are processed in one batch per motion model.
+    """
+    if horizon_steps < 1:
+        raise ValueError(f"horizon_steps must be >= 1, got {horizon_steps}")
+    times = t_s + dt_s * np.arange(1, horizon_steps + 1)
+    means = np.empty((len(filters), horizon_steps, 2))
+    covs = np.empty((len(filters), horizon_steps, 2, 2))
+    for idx in _groups(filters):
+        group = [filters[i] for i in idx]
+        x = np.array([flt.kf.x[:, 0] for flt in group])
+        p = np.array([flt.kf.P for flt in group])
+        first = np.maximum(float(times[0]) - np.array([flt.t_s for flt in group]), 0.0)  # may sit before t_s
+        predict = _cv_paths if group[0].model == "cv" else _unicycle_paths
+        means[idx], covs[idx] = predict(x, p, first, horizon_steps, dt_s, group[0].settings)
+    covs = 0.5 * (covs + covs.swapaxes(-1, -2))
+    return times, means, covs
+
+
+def _cv_paths(x, p, first, horizon_steps, dt_s, settings):
+    """Constant-velocity paths of a batch, in closed form over the horizon.
+
+    With T the time from the filter to a point, k one-step predictions compose exactly (white acceleration):
+    x(T) = F(T) x, P(T) = F(T) P F(T)^T + Q(T), whose position block is
+    Pxx + T (Pxv + Pvx) + T^2 Pvv + q T^3/3 I.
+    """
+    tau = first[:, None] + dt_s * np.arange(horizon_steps)[None, :]  # (N, K)
+    means = x[:, None, :2] + tau[..., None] * x[:, None, 2:]
+    cross = p[:, :2, 2:] + p[:, 2:, :2]
+    covs = (
+        p[:, None, :2, :2]
+        + tau[..., None, None] * cross[:, None]
+        + (tau**2)[..., None, None] * p[:, None, 2:, 2:]
+        + (settings.accel_psd_m2ps3 * tau**3 / 3.0)[..., None, None] * np.eye(2)
+    )
+    return means, covs
+
+
+def _unicycle_paths(x, p, first, horizon_steps, dt_s, settings):
+    """Unicycle paths of a batch: EKF propagation step by step (F and Q at each step's prior state)."""
+    means = np.empty((len(x), horizon_steps, 2))
+    covs = np.empty((len(x), horizon_steps, 2, 2))
+    qa, qy = settings.accel_psd_m2ps3, settings.yaw_accel_psd_rad2ps3
+    for k in range(horizon_steps):
+        x, f, q = models.unicycle_predict_batch(x, first if k == 0 else dt_s, qa, qy)
+        p = f @ p @ f.swapaxes(-1, -2) + q
+        means[:, k], covs[:, k] = x[:, :2], p[:, :2, :2]
+    return means, covs
 
 
 # --------------------------------------------------------------------------------------------------------------
@@ -243,17 +419,25 @@ class ObstacleTrack:
         return self.track_id is not None
 
 
-def _gate_costs(tracks: list[ObstacleTrack], detections: np.ndarray, gate_d2: float) -> np.ndarray:
-    """(n_tracks, n_detections) negative log-likelihood costs; pairs outside the gate get OUT_OF_GATE_COST."""
-    costs = np.full((len(tracks), len(detections)), OUT_OF_GATE_COST)
-    for i, tr in enumerate(tracks):
-        z_pred, hph = tr.filter.predicted_measurement()
-        s_mat = hph + tr.last_r
-        y = detections - z_pred
-        d2 = np.einsum("ij,ij->i", y @ np.linalg.inv(s_mat), y)
-        inside = d2 <= gate_d2
-        costs[i, inside] = d2[inside] + np.log(np.linalg.det(s_mat))
-    return costs
+def _track_priors(tracks: list[ObstacleTrack]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Stacked z_pred = H x (T, 2), H P H^T (T, 2, 2) and gate covariance S = H P H^T + last R (T, 2, 2)."""
+    z_pred = np.array([tr.filter.kf.x[:2, 0] for tr in tracks]).reshape(-1, 2)
+    hph = np.array([tr.filter.kf.P[:2, :2] for tr in tracks]).reshape(-1, 2, 2)
+    return z_pred, hph, hph + np.array([tr.last_r for tr in tracks]).reshape(-1, 2, 2)
+
+
+def _stacked_gate_costs(z_pred: np.ndarray, s_mat: np.ndarray, detections: np.ndarray, gate_d2: float) -> np.ndarray:
+    """(T, M) negative log-likelihood costs of T tracks and M detections; pairs outside the gate: OUT_OF_GATE_COST.
+
+    From stacked z_pred (T, 2) and S = H P H^T + R (T, 2, 2): d2_ij = y_ij^T S_i^-1 y_ij with y_ij = z_j - z_pred_i
+    and the closed-form 2x2 inverse, cost d2_ij + ln det S_i; computed as (M, T) on per-track vectors, transposed.
+    """
+    a, b, c, d = s_mat.reshape(-1, 4).T.copy()  # S = [[a, b], [c, d]] per track, (T,) each
+    det = a * d - b * c
+    y0 = detections[:, 0, None] - z_pred[:, 0]  # (M, T)
+    y1 = detections[:, 1, None] - z_pred[:, 1]
+    d2 = (y0 * y0 * d - y0 * y1 * (b + c) + y1 * y1 * a) / det
+    return np.where(d2 <= gate_d2, d2 + np.log(det), OUT_OF_GATE_COST).T
 
 
 def associate(
@@ -262,17 +446,29 @@ def associate(
     """Gate and assign (GNN); returns (track index, detection index) pairs and the unassigned detection indices."""
     if not tracks or len(detections) == 0:
         return [], list(range(len(detections)))
-    costs = _gate_costs(tracks, detections, gate_d2)
+    z_pred, _, s_mat = _track_priors(tracks)
+    return _assign(z_pred, s_mat, detections, gate_d2)
+
+
+def _assign(
+    z_pred: np.ndarray, s_mat: np.ndarray, detections: np.ndarray, gate_d2: float
+) -> tuple[list[tuple[int, int]], list[int]]:
+    """:func:`associate` from stacked track priors (see :func:`_stacked_gate_costs`)."""
+    if len(z_pred) == 0 or len(detections) == 0:
+        return [], list(range(len(detections)))
+    costs = _stacked_gate_costs(z_pred, s_mat, detections, gate_d2)
     rows, cols = linear_sum_assignment(costs)
-    pairs = [(int(i), int(j)) for i, j in zip(rows, cols, strict=True) if costs[i, j] < OUT_OF_GATE_COST]
+    inside = (costs[rows, cols] < OUT_OF_GATE_COST).tolist()
+    pairs = [(i, j) for i, j, ok in zip(rows.tolist(), cols.tolist(), inside, strict=True) if ok]
     used = {j for _, j in pairs}
     return pairs, [j for j in range(len(detections)) if j not in used]
 
 
 def _finite_detections(detections_m) -> np.ndarray:
     """Detections as an (M, 2) float array with every non-finite row dropped."""
-    det = np.asarray(detections_m, dtype=float).reshape(-1, 2)
-    return det[np.all(np.isfinite(det), axis=1)]
+    det = np.array(detections_m, dtype=float).reshape(-1, 2)
+    finite = np.isfinite(det)
+    return det if finite.all() else det[finite.all(axis=1)]
 
 
 class EkfTracker(ObstacleEstimator):
@@ -304,43 +500,70 @@ class EkfTracker(ObstacleEstimator):
         """Predict to ``tick.t_s``, associate and update with its detections; return the confirmed tracks."""
         t = float(tick.t_s)
         detections = _finite_detections(tick.detections_m)
-        for tr in self.tracks:
-            tr.filter.predict(t)
-        confirmed = [tr for tr in self.tracks if tr.confirmed]
-        tentative = [tr for tr in self.tracks if not tr.confirmed]
-        pairs, free = associate(confirmed, detections, self.gate_d2)
-        assigned = {id(confirmed[i]): detections[j] for i, j in pairs}
-        pairs_t, free_t = associate(tentative, detections[free], self.gate_d2)
-        assigned.update({id(tentative[i]): detections[free][j] for i, j in pairs_t})
-        for tr in self.tracks:
-            z = assigned.get(id(tr))
-            if z is not None:
-                self._update_track(tr, z, tick)
+        predict_filters([tr.filter for tr in self.tracks], t)
+        z_pred, hph, s_gate = _track_priors(self.tracks)
+        confirmed = [i for i, tr in enumerate(self.tracks) if tr.confirmed]
+        tentative = [i for i, tr in enumerate(self.tracks) if not tr.confirmed]
+        pairs, free = _assign(z_pred[confirmed], s_gate[confirmed], detections, self.gate_d2)
+        assigned = {confirmed[i]: j for i, j in pairs}  # track index -> detection index
+        pairs_t, free_t = _assign(z_pred[tentative], s_gate[tentative], detections[free], self.gate_d2)
+        assigned.update({tentative[i]: free[j] for i, j in pairs_t})
+        self._update_tracks(sorted(assigned.items()), detections, z_pred, hph, tick)
+        for i, tr in enumerate(self.tracks):
             if not tr.confirmed:
-                tr.hits.append(z is not None)
+                tr.hits.append(i in assigned)
         self._confirm_and_delete(t)
         for j in free_t:
-            self._birth(detections[free][j], tick)
+            self._birth(detections[free[j]], tick)
         self._confirm_and_delete(t)
         return self.estimates(tick)
 
-    def _context(self, tr: ObstacleTrack, z: np.ndarray, tick: EstimatorInput) -> RContext:
-        """The R context of updating ``tr`` with ``z`` at ``tick``."""
-        z_pred, hph = tr.filter.predicted_measurement()
+    def _contexts(self, z: np.ndarray, z_pred: np.ndarray, hph: np.ndarray, tick: EstimatorInput) -> list[RContext]:
+        """The R contexts of updates with measurements ``z`` (U, 2) of tracks at priors z_pred (U, 2), hph (U, 2, 2)."""
         robot = np.asarray(tick.robot_xy_m, dtype=float).ravel()
-        range_m = float(np.hypot(*(z - robot[:2]))) if robot.size >= 2 and np.all(np.isfinite(robot[:2])) else None
-        return RContext(tick.t_s, z.copy(), z_pred, hph, tick.nominal_sigma_m, tick.true_sigma_m, range_m)
+        if robot.size >= 2 and np.all(np.isfinite(robot[:2])):
+            ranges = np.hypot(z[:, 0] - robot[0], z[:, 1] - robot[1]).tolist()
+        else:
+            ranges = [None] * len(z)
+        t, nominal, true_sigma = tick.t_s, tick.nominal_sigma_m, tick.true_sigma_m
+        return [
+            RContext(t, zu, zp, hp, nominal, true_sigma, rng)
+            for zu, zp, hp, rng in zip(z, z_pred, hph, ranges, strict=True)
+        ]
 
-    def _update_track(self, tr: ObstacleTrack, z: np.ndarray, tick: EstimatorInput) -> None:
-        """Update one track with its estimator's R, then feed the residual back to the estimator."""
-        ctx = self._context(tr, z, tick)
-        r = _safe_r(tr.r_estimator.estimate(ctx), tr.last_r)
-        if tr.filter.update(z, r) is None:
+    def _update_tracks(
+        self,
+        updates: list[tuple[int, int]],
+        detections: np.ndarray,
+        z_pred: np.ndarray,
+        hph: np.ndarray,
+        tick: EstimatorInput,
+    ) -> None:
+        """Update each (track index, detection index) with the track's own R, then feed the residual back.
+
+        ``z_pred`` (N, 2) and ``hph`` (N, 2, 2) are the priors of all N tracks, H x and H P H^T.
+
+        Each track has its own estimator, so asking all of them for R first, then updating all filters in one
+        batch, then feeding back gives each estimator the same calls as a track-by-track loop. Contexts get
+        their own copies of z, z_pred and H P H^T (rows of arrays made for this tick).
+        """
+        if not updates:
             return
-        hx_post, hph_post = tr.filter.predicted_measurement()
-        tr.r_estimator.feedback(ctx, z - hx_post, hph_post)
-        tr.last_r = r
-        tr.last_update_s = float(tick.t_s)
+        tracks = [self.tracks[i] for i, _ in updates]
+        rows, cols = [i for i, _ in updates], [j for _, j in updates]
+        ctxs = self._contexts(detections[cols], z_pred[rows], hph[rows], tick)
+        rs = [_safe_r(tr.r_estimator.estimate(ctx), tr.last_r) for tr, ctx in zip(tracks, ctxs, strict=True)]
+        filters = [tr.filter for tr in tracks]
+        results = update_filters(filters, detections[cols], rs)
+        residual = detections[cols] - np.array([flt.kf.x[:2, 0] for flt in filters])  # z - H x_post
+        hph_post = np.array([flt.kf.P[:2, :2] for flt in filters])
+        t = float(tick.t_s)
+        for u, (tr, ctx, r, result) in enumerate(zip(tracks, ctxs, rs, results, strict=True)):
+            if result is None:
+                continue
+            tr.r_estimator.feedback(ctx, residual[u], hph_post[u])
+            tr.last_r = r
+            tr.last_update_s = t
 
     def _birth(self, z: np.ndarray, tick: EstimatorInput) -> None:
         """Start a tentative track at detection ``z`` (position variance = nominal sigma^2)."""
@@ -365,22 +588,25 @@ class EkfTracker(ObstacleEstimator):
 
     def estimates(self, tick: EstimatorInput | None = None) -> list[TrackEstimate]:
         """The confirmed tracks as :class:`TrackEstimate` (truth ids matched by distance when ``tick`` has truth)."""
-        out = []
-        for tr in self.tracks:
-            if not tr.confirmed:
-                continue
-            pos, vel, cov = tr.filter.position_velocity()
-            truth_id = self._match_truth(pos, tick)
-            out.append(TrackEstimate(tr.track_id, pos, vel, cov, tr.last_r.copy(), self.settings.radius_m, truth_id))
-        return out
+        confirmed = [tr for tr in self.tracks if tr.confirmed]
+        x4, p4 = _stacked_states([tr.filter for tr in confirmed])
+        truth_ids = self._match_truth(x4[:, :2], tick)
+        radius = self.settings.radius_m
+        return [
+            TrackEstimate(tr.track_id, pos, vel, cov, tr.last_r.copy(), radius, truth_id)
+            for tr, pos, vel, cov, truth_id in zip(confirmed, x4[:, :2], x4[:, 2:], p4, truth_ids, strict=True)
+        ]
 
-    def _match_truth(self, pos: np.ndarray, tick: EstimatorInput | None) -> int | None:
-        """Id of the true obstacle nearest ``pos`` within ``truth_match_m``, else ``None``."""
-        if tick is None or tick.truth is None or len(tick.truth.ids) == 0:
-            return None
-        dist = np.linalg.norm(np.asarray(tick.truth.positions_m, dtype=float) - pos, axis=1)
-        k = int(np.argmin(dist))
-        return int(tick.truth.ids[k]) if dist[k] <= self.settings.truth_match_m else None
+    def _match_truth(self, positions: np.ndarray, tick: EstimatorInput | None) -> list[int | None]:
+        """Per position (N, 2), the id of the nearest true obstacle within ``truth_match_m``, else ``None``."""
+        if len(positions) == 0 or tick is None or tick.truth is None or len(tick.truth.ids) == 0:
+            return [None] * len(positions)
+        truth = np.asarray(tick.truth.positions_m, dtype=float)
+        dx, dy = truth[:, 0] - positions[:, 0, None], truth[:, 1] - positions[:, 1, None]
+        dist = np.sqrt(dx * dx + dy * dy)  # (tracks, truths), np.linalg.norm's arithmetic
+        inside = (dist.min(axis=1) <= self.settings.truth_match_m).tolist()
+        ids = np.asarray(tick.truth.ids).tolist()
+        return [int(ids[k]) if ok else None for k, ok in zip(dist.argmin(axis=1).tolist(), inside, strict=True)]
 
     def predict_paths(
         self, tracks: list[TrackEstimate], horizon_steps: int, dt_s: float, t_s: float
@@ -388,17 +614,20 @@ class EkfTracker(ObstacleEstimator):
         """Predicted means and position covariances of ``tracks`` over the horizon, with this tracker's model and Q.
 
         Tracks this tracker does not hold (e.g. made elsewhere) fall back to the constant-velocity prediction
-        with the same acceleration PSD.
+        with the same acceleration PSD. The held ones are predicted in one batch (:func:`predict_filter_paths`).
         """
         by_id = {tr.track_id: tr for tr in self.tracks if tr.confirmed}
-        paths = []
-        for est in tracks:
-            tr = by_id.get(est.track_id)
-            if tr is None:
-                paths.append(constant_velocity_prediction(est, horizon_steps, dt_s, t_s, self.settings.accel_psd_m2ps3))
-                continue
-            times, means, covs = tr.filter.predict_path(horizon_steps, dt_s, t_s)
-            paths.append(PredictedPath(est.track_id, times, means, covs, est.radius_m))
+        held = [k for k, est in enumerate(tracks) if est.track_id in by_id]
+        paths: list[PredictedPath | None] = [None] * len(tracks)
+        if held:
+            filters = [by_id[tracks[k].track_id].filter for k in held]
+            times, means, covs = predict_filter_paths(filters, horizon_steps, dt_s, t_s)
+            for n, k in enumerate(held):
+                est = tracks[k]
+                paths[k] = PredictedPath(est.track_id, times.copy(), means[n], covs[n], est.radius_m)
+        for k, est in enumerate(tracks):
+            if paths[k] is None:
+                paths[k] = constant_velocity_prediction(est, horizon_steps, dt_s, t_s, self.settings.accel_psd_m2ps3)
         return paths
 
 

@@ -123,3 +123,16 @@ def test_cv_to_unicycle_caps_heading_variance_of_slow_targets():
 def test_unknown_model_is_rejected():
     with pytest.raises(ValueError, match="unknown motion model"):
         models.measurement_matrix("bicycle")
+
+
+def test_batched_unicycle_prediction_equals_the_single_state_functions():
+    rng = np.random.default_rng(11)
+    omega = np.concatenate([rng.normal(0, 1, 150), np.zeros(50)])  # turning and straight
+    states = np.column_stack([rng.normal(0, 5, 200), rng.normal(0, 5, 200), rng.uniform(-np.pi, np.pi, 200),
+                              rng.uniform(0, 2, 200), omega])  # fmt: skip
+    dts = rng.uniform(0.01, 0.5, 200)
+    fx, f_jac, q = models.unicycle_predict_batch(states, dts, 0.7, 0.3)
+    for k in range(len(states)):
+        np.testing.assert_allclose(fx[k], models.unicycle_motion(states[k], dts[k]), rtol=0, atol=1e-12)
+        np.testing.assert_allclose(f_jac[k], models.unicycle_jacobian(states[k], dts[k]), rtol=0, atol=1e-12)
+        np.testing.assert_allclose(q[k], models.unicycle_process_noise(states[k], dts[k], 0.7, 0.3), atol=1e-12)

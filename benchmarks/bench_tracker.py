@@ -1,0 +1,132 @@
+"""Tracker speed: one ``EkfTracker.step`` and one ``predict_paths`` call with 8 confirmed tracks.
+
+Run: ``.venv/bin/python benchmarks/bench_tracker.py [--ticks 500] [--repeats 1] [--save out.npz]``.
+
+Scenario: 8 obstacles in parallel lanes 3 m apart, each at its own constant velocity, detected every tick
+(0.1 s) with white noise of 0.05 m and in a shuffled order; the tracker (``fixed`` and ``sdae`` R, motion models
+``cv`` and ``unicycle``) warms up 20 ticks so all 8 tracks are confirmed, then ``step`` and
+``predict_paths(tracks, 10, 0.1, t)`` are timed per call over ``--ticks`` ticks (median and p90 in microseconds).
+Prints its figures and a PASS/FAIL line for the bar "one tracker update with SDAE R estimation for 8 tracks costs
+under 1 ms" (median ``step`` of ``sdae``, each motion model); asserts nothing.
+
+``--save`` writes every tracker output of the run (track ids, positions, velocities, covariances, R, predicted
+paths per tick) to an ``.npz``, so two versions of the tracker can be compared number for number.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import time
+
+os.environ.setdefault("MUJOCO_GL", "disable")
+
+import numpy as np  # noqa: E402
+
+import estimation.sdae_r  # noqa: E402, F401 - registers the "sdae" R estimator
+from estimation.interfaces import EstimatorInput, ObstacleTruth  # noqa: E402
+from estimation.tracker import make_tracker  # noqa: E402
+
+N_OBSTACLES = 8
+DT_S = 0.1
+NOISE_SIGMA_M = 0.05
+WARMUP_TICKS = 20
+HORIZON_STEPS = 10
+BAR_US = 1000.0
+R_NAMES = ("fixed", "sdae")
+MODELS = ("cv", "unicycle")
+
+
+def scenario(n_ticks: int, seed: int = 0):
+    """Per tick: (time, shuffled noisy detections (8, 2), truth) for 8 constant-velocity obstacles."""
+    rng = np.random.default_rng(seed)
+    p0 = np.column_stack([rng.uniform(-5.0, 5.0, N_OBSTACLES), 3.0 * np.arange(N_OBSTACLES)])
+    speed = rng.uniform(0.5, 1.5, N_OBSTACLES) * rng.choice([-1.0, 1.0], N_OBSTACLES)
+    vel = np.column_stack([speed, rng.uniform(-0.02, 0.02, N_OBSTACLES)])
+    ids = np.arange(N_OBSTACLES)
+    radii = np.full(N_OBSTACLES, 0.3)
+    ticks = []
+    for k in range(n_ticks):
+        t = (k + 1) * DT_S
+        pos = p0 + t * vel
+        det = pos + NOISE_SIGMA_M * rng.standard_normal(pos.shape)
+        det = det[rng.permutation(N_OBSTACLES)]
+        ticks.append((t, det, ObstacleTruth(ids, pos.copy(), vel.copy(), radii)))
+    return ticks
+
+
+def run(r_name: str, model: str, ticks, record: dict | None = None) -> tuple[np.ndarray, np.ndarray, int]:
+    """Per-call times [us] of ``step`` and ``predict_paths`` after the warm-up; also the confirmed-track count."""
+    tracker = make_tracker(r_name, motion_model=model)
+    tracker.reset()
+    robot = np.zeros(2)
+    t_step, t_pred = [], []
+    n_confirmed = 0
+    for k, (t, det, truth) in enumerate(ticks):
+        tick = EstimatorInput(t, det, robot, NOISE_SIGMA_M, truth, NOISE_SIGMA_M)
+        a = time.perf_counter_ns()
+        tracks = tracker.step(tick)
+        b = time.perf_counter_ns()
+        paths = tracker.predict_paths(tracks, HORIZON_STEPS, DT_S, t)
+        c = time.perf_counter_ns()
+        if k >= WARMUP_TICKS:
+            t_step.append((b - a) / 1e3)
+            t_pred.append((c - b) / 1e3)
+            n_confirmed = len(tracks)
+        if record is not None:
+            _record(record, f"{r_name}/{model}/{k}", tracks, paths)
+    return np.array(t_step), np.array(t_pred), n_confirmed
+
+
+def _record(record: dict, key: str, tracks, paths) -> None:
+    """Store one tick's outputs under ``key``."""
+    record[key + "/ids"] = np.array([tr.track_id for tr in tracks])
+    record[key + "/truth_ids"] = np.array([-1 if tr.truth_id is None else tr.truth_id for tr in tracks])
+    record[key + "/pos"] = np.array([tr.position_m for tr in tracks]).reshape(-1, 2)
+    record[key + "/vel"] = np.array([tr.velocity_mps for tr in tracks]).reshape(-1, 2)
+    record[key + "/cov"] = np.array([tr.covariance for tr in tracks]).reshape(-1, 4, 4)
+    record[key + "/R"] = np.array([tr.measurement_cov for tr in tracks]).reshape(-1, 2, 2)
+    record[key + "/path_ids"] = np.array([p.track_id for p in paths])
+    record[key + "/path_t"] = np.array([p.times_s for p in paths]).reshape(-1, HORIZON_STEPS)
+    record[key + "/path_mean"] = np.array([p.means_m for p in paths]).reshape(-1, HORIZON_STEPS, 2)
+    record[key + "/path_cov"] = np.array([p.covariances for p in paths]).reshape(-1, HORIZON_STEPS, 2, 2)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--ticks", type=int, default=500, help="timed ticks per run (after the warm-up)")
+    parser.add_argument("--repeats", type=int, default=1, help="runs per configuration (times are pooled)")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--save", default=None, help="write every output of the first run to this .npz")
+    args = parser.parse_args()
+    ticks = scenario(WARMUP_TICKS + args.ticks, args.seed)
+    record = {} if args.save else None
+    print(f"8 obstacles, {args.ticks} timed ticks x {args.repeats}, predict_paths horizon {HORIZON_STEPS} x {DT_S} s")
+    print(f"{'R':>6} {'model':>9} {'tracks':>6} | {'step med':>9} {'p90':>8} | {'predict med':>11} {'p90':>8}  [us]")
+    verdicts = []
+    for r_name in R_NAMES:
+        for model in MODELS:
+            steps, preds = [], []
+            for rep in range(args.repeats):
+                s, p, n = run(r_name, model, ticks, record if rep == 0 else None)
+                steps.append(s)
+                preds.append(p)
+            s, p = np.concatenate(steps), np.concatenate(preds)
+            s_med, p_med = np.median(s), np.median(p)
+            print(
+                f"{r_name:>6} {model:>9} {n:>6} | {s_med:9.0f} {np.percentile(s, 90):8.0f} |"
+                f" {p_med:11.0f} {np.percentile(p, 90):8.0f}"
+            )
+            if r_name == "sdae":
+                verdicts.append((model, s_med, n))
+    for model, s_med, n in verdicts:
+        ok = s_med < BAR_US and n == N_OBSTACLES
+        verdict = "PASS" if ok else "FAIL"
+        print(f"{verdict}: sdae/{model} step with {n} tracks, median {s_med:.0f} us vs bar {BAR_US:.0f} us")
+    if args.save:
+        np.savez(args.save, **record)
+        print(f"outputs saved to {args.save}")
+
+
+if __name__ == "__main__":
+    main()
