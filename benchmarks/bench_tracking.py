@@ -1,0 +1,115 @@
+"""Tracking benchmark (the paper's Tables 2-3 with honest peers), tracker tick cost and SDAE training time.
+
+Run: ``.venv/bin/python benchmarks/bench_tracking.py [--quick] [--out DIR] [--no-train]`` (or ``sdaenav bench
+tracking``). Writes ``tables.md``, ``results.csv`` and the figures into ``--out`` (default ``out/bench_tracking``)
+and prints the tables and the PASS/FAIL line of every bar. Asserts nothing: the bars are measured and reported.
+
+Timing: one :class:`estimation.tracker.EkfTracker` tick with 8 confirmed tracks, for the ``fixed`` and ``sdae``
+R estimators (median over 500 ticks after 50 warm-up ticks; the bar is < 1 ms per tick for ``sdae``), and the
+wall time of training the paper's SDAE configuration once (``train_sdae(TrainingConfig())``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+from pathlib import Path
+
+import numpy as np
+
+from estimation.bench_tracking import BenchmarkSettings, r_estimator_factory, run_tracking_benchmark
+from estimation.interfaces import EstimatorInput
+from estimation.r_estimators import R_ESTIMATORS
+from estimation.tracker import EkfTracker, TrackerSettings, make_tracker
+
+REPO = Path(__file__).resolve().parents[1]
+TICK_BAR_US = 1000.0  # one sdae tracker tick with 8 tracks must take less than this [us]
+N_TRACKS = 8
+DT_S = 0.1  # control tick [s]
+
+
+def tracker_for(name: str) -> tuple[EkfTracker, str]:
+    """``make_tracker(name)``; an SDAE estimator not (yet) registered is built from ``estimation.sdae_r`` directly."""
+    try:
+        import estimation.sdae_r  # noqa: F401  (registers the network R estimators, once it does)
+    except ImportError:
+        pass
+    if name in R_ESTIMATORS:
+        return make_tracker(name), ""
+    factory = r_estimator_factory(name)  # KeyError when nowhere to be found
+    return EkfTracker(TrackerSettings(), factory), f" ({name!r} not registered: built from estimation.sdae_r)"
+
+
+def tick_cost_us(name: str, n_ticks: int = 500, warmup: int = 50, sigma_m: float = 0.05) -> tuple[float, int, str]:
+    """Median wall time [us] of one tick with ``N_TRACKS`` obstacles; also the confirmed tracks at the end, a note."""
+    tracker, note = tracker_for(name)
+    rng = np.random.default_rng(7)
+    start = np.column_stack([np.arange(N_TRACKS) * 4.0, np.zeros(N_TRACKS)])  # 4 m apart: no ambiguity
+    vel = rng.uniform(-0.8, 0.8, size=(N_TRACKS, 2))
+    times = []
+    tracks = []
+    for k in range(warmup + n_ticks):
+        t = k * DT_S
+        det = start + vel * t + sigma_m * rng.standard_normal((N_TRACKS, 2))
+        tick = EstimatorInput(t, det, np.zeros(2), sigma_m)
+        t0 = time.perf_counter()
+        tracks = tracker.step(tick)
+        if k >= warmup:
+            times.append(time.perf_counter() - t0)
+    return 1e6 * statistics.median(times), len(tracks), note
+
+
+def training_seconds() -> str:
+    """Wall time of one ``train_sdae(TrainingConfig())`` (the paper's Table 1 configuration)."""
+    try:
+        from estimation.sdae import TrainingConfig, train_sdae
+    except ImportError as exc:
+        return f"training skipped: {exc}"
+    t0 = time.perf_counter()
+    _, history = train_sdae(TrainingConfig(), progress=False)
+    wall = time.perf_counter() - t0
+    return f"train_sdae(TrainingConfig()): {wall:.1f} s wall ({history.get('train_seconds', wall):.1f} s inside)"
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run the benchmark, print its tables and bars, then the timing section."""
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true", help="5 seeds, shorter runs, one noise level")
+    parser.add_argument("--out", type=Path, default=REPO / "out" / "bench_tracking", help="output folder")
+    parser.add_argument("--seeds", type=int, default=None, help="seeds per cell (default 20; 5 with --quick)")
+    parser.add_argument("--workers", type=int, default=None, help="worker processes (default min(2, CPUs))")
+    parser.add_argument("--no-train", action="store_true", help="skip timing the SDAE training")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    args = parser.parse_args(argv)
+
+    overrides = {} if args.workers is None else {"workers": args.workers}
+    settings = BenchmarkSettings.quick(**overrides) if args.quick else BenchmarkSettings(**overrides)
+    report = run_tracking_benchmark(args.out, seeds=args.seeds, progress=not args.no_progress, settings=settings)
+    print(report.tables_md)
+    cpu = report.cell_cpu_seconds
+    print(f"benchmark: {report.elapsed_s:.0f} s wall, {sum(cpu.values()):.0f} s CPU in cells;",
+          "CPU by experiment [s]:", ", ".join(f"{k} {v:.0f}" for k, v in cpu.items()))  # fmt: skip
+    if report.missing_rows:
+        print("MISSING ROWS (R estimator not available):", report.missing_rows)
+    print("\n## Bars")
+    for bar in report.bars:
+        print(bar.line())
+
+    print(f"\n## Timing (one tracker tick, {N_TRACKS} tracks, median of 500 after 50 warm-up)")
+    for name in ("fixed", "sdae"):
+        try:
+            us, n_confirmed, note = tick_cost_us(name)
+        except KeyError:
+            print(f"{name}: not available")
+            continue
+        bar = f"  [{'PASS' if us < TICK_BAR_US else 'FAIL'} < {TICK_BAR_US:.0f} us]" if name == "sdae" else ""
+        print(f"{name}: {us:.0f} us per tick ({us / N_TRACKS:.0f} us per track, {n_confirmed} confirmed){bar}{note}")
+    if not args.no_train:
+        print(training_seconds())
+    print(f"\nwrote {', '.join(str(p) for p in report.paths.values())}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
