@@ -95,9 +95,11 @@ class SageHusaR(MeasurementNoiseEstimator):
         R_k = (1 - d_k) R_{k-1} + d_k (e_k e_k^T - H P_k^- H^T)
 
     d_k starts at 1/(k+1)-like weights and tends to 1 - b (effective memory ~ 1/(1 - b) updates). The bracket can
-    be indefinite (a small innovation after a large H P^- H^T); the result is then projected back onto the
-    positive-definite cone by clipping its eigenvalues at the floor (:func:`clip_to_floor`), and the clipped
-    matrix is what is remembered. R_0 = sigma_nominal^2 I.
+    be indefinite (a small innovation after a large H P^- H^T, typical of the first updates while the prior is
+    wide). Such an update is skipped and the previous R kept: clipping its eigenvalues instead would drive R to
+    the floor on the first updates, after which the filter trusts single measurements blindly (ANEES in the
+    thousands). Skipping the non-positive-definite update is the usual safeguard of practical Sage-Husa filters.
+    R_0 = sigma_nominal^2 I.
 
     Args:
         forgetting: b in (0, 1); 0.97 remembers ~33 updates.
@@ -127,7 +129,9 @@ class SageHusaR(MeasurementNoiseEstimator):
         d = (1.0 - b) / (1.0 - b ** (self._k + 1))
         e = np.asarray(ctx.z, dtype=float) - np.asarray(ctx.z_pred, dtype=float)
         candidate = (1.0 - d) * self._r + d * (np.outer(e, e) - np.asarray(ctx.hph, dtype=float))
-        self._r = clip_to_floor(candidate, self.floor_m2)
+        candidate = 0.5 * (candidate + candidate.T)
+        if np.linalg.eigvalsh(candidate)[0] >= self.floor_m2:
+            self._r = candidate
         return self._r.copy()
 
 
