@@ -191,14 +191,21 @@ def cmd_track(args: argparse.Namespace) -> int:
 
 
 def cmd_bench(args: argparse.Namespace) -> int:
-    """``sdaenav bench tracking``: the paper's Tables 2 and 3 beside stronger peers."""
+    """``sdaenav bench tracking``: the paper's Tables 2 and 3 beside stronger peers, with the bar verdicts."""
     from estimation.bench_tracking import run_tracking_benchmark
 
     if args.seeds is not None and args.seeds < 2:
         raise CliError(f"--seeds: expected at least 2 seeds (for an interval), got {args.seeds}")
     report = run_tracking_benchmark(args.out, quick=args.quick, seeds=args.seeds, progress=True)
-    print(report.tables_markdown if hasattr(report, "tables_markdown") else report)
-    print(f"outputs: {args.out}/")
+    for bar in report.bars:
+        print(bar.line())
+    if report.missing_rows:
+        print(
+            "rows skipped (R estimator not available): "
+            + "; ".join(f"{k} ({v})" for k, v in report.missing_rows.items())
+        )
+    print(f"{len(report.rows)} rows in {report.elapsed_s:.0f} s; tables: {report.paths['tables']}")
+    print(f"outputs: {args.out}/ ({', '.join(sorted(p.name for p in report.paths.values()))})")
     return 0
 
 
