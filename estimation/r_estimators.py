@@ -88,22 +88,25 @@ class OracleR(MeasurementNoiseEstimator):
 
 
 class SageHusaR(MeasurementNoiseEstimator):
-    """Sage-Husa adaptive R with forgetting factor b.
+    """Sage-Husa adaptive R with forgetting factor b, per axis (R diagonal, as for every estimator here).
 
-    With the innovation e_k = z_k - H x_k^- (known before the update) and d_k = (1 - b) / (1 - b^(k+1))::
+    With the innovation e_k = z_k - H x_k^- (known before the update) and d_k = (1 - b) / (1 - b^(k+1)), for
+    each axis i::
 
-        R_k = (1 - d_k) R_{k-1} + d_k (e_k e_k^T - H P_k^- H^T)
+        r_k,i = (1 - d_k) r_k-1,i + d_k (e_k,i^2 - [H P_k^- H^T]_ii)
 
-    d_k starts at 1/(k+1)-like weights and tends to 1 - b (effective memory ~ 1/(1 - b) updates). The bracket can
-    be indefinite (a small innovation after a large H P^- H^T, typical of the first updates while the prior is
-    wide). Such an update is skipped and the previous R kept: clipping its eigenvalues instead would drive R to
-    the floor on the first updates, after which the filter trusts single measurements blindly (ANEES in the
-    thousands). Skipping the non-positive-definite update is the usual safeguard of practical Sage-Husa filters.
+    d_k starts at 1/(k+1)-like weights and tends to 1 - b (effective memory ~ 1/(1 - b) updates). The bracket is
+    negative when an innovation is small next to the prior spread (typical of the first updates, while the prior
+    is wide); an axis whose update would fall below the floor keeps its previous value. Two other safeguards were
+    measured and rejected (seeds 1000-1009, disjoint from the benchmark's): the full-matrix update with its
+    eigenvalues clipped at the floor drives R to the floor at the first update (ANEES in the thousands), and
+    skipping the whole full-matrix update whenever it is indefinite (e e^T is rank one, so e e^T - H P H^T is
+    indefinite whenever H P H^T is large) freezes R for long when the nominal sigma is too low.
     R_0 = sigma_nominal^2 I.
 
     Args:
         forgetting: b in (0, 1); 0.97 remembers ~33 updates.
-        floor_m2: smallest eigenvalue of R [m^2].
+        floor_m2: smallest diagonal entry of R [m^2].
     """
 
     name = "sage-husa"
@@ -121,18 +124,16 @@ class SageHusaR(MeasurementNoiseEstimator):
         self._k = 0
 
     def estimate(self, ctx: RContext) -> np.ndarray:
-        """Blend the previous R with this innovation's moment estimate."""
+        """Blend the previous R with this innovation's moment estimate, axis by axis."""
         if self._r is None:
-            self._r = _isotropic(ctx.nominal_sigma_m, self.floor_m2)
+            self._r = np.full(2, max(ctx.nominal_sigma_m**2, self.floor_m2))
         b = self.forgetting
         self._k += 1
         d = (1.0 - b) / (1.0 - b ** (self._k + 1))
         e = np.asarray(ctx.z, dtype=float) - np.asarray(ctx.z_pred, dtype=float)
-        candidate = (1.0 - d) * self._r + d * (np.outer(e, e) - np.asarray(ctx.hph, dtype=float))
-        candidate = 0.5 * (candidate + candidate.T)
-        if np.linalg.eigvalsh(candidate)[0] >= self.floor_m2:
-            self._r = candidate
-        return self._r.copy()
+        candidate = (1.0 - d) * self._r + d * (e * e - np.diag(np.asarray(ctx.hph, dtype=float)))
+        self._r = np.where(candidate >= self.floor_m2, candidate, self._r)
+        return np.diag(self._r)
 
 
 class InnovationR(MeasurementNoiseEstimator):
