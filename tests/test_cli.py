@@ -103,3 +103,14 @@ def test_a_bad_checkpoint_is_one_line_and_exit_2(tmp_path, capsys, command):
     assert len(err) == 1 and "bad.pt" in err[0]
     assert main([*argv[command], "--estimator", "fixed", "--checkpoint", str(bad), "--out", str(tmp_path / "o")]) == 2
     assert "only the network estimators" in capsys.readouterr().err
+
+
+def test_bench_tracking_runs_a_small_case(tmp_path, capsys):
+    out = tmp_path / "bench"
+    assert main(["bench", "tracking", "--quick", "--seeds", "2", "--out", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert text.count("PASS") + text.count("FAIL") == 3  # one verdict per bar
+    for name in ("tables.md", "results.csv", "fig9c_sdae_vs_dae.png", "fig10_adam_vs_sgd.png", "fig12_uncertainty.png",
+                 "drift.png"):  # fmt: skip
+        assert (out / name).stat().st_size > 0, name
+    assert "Table 2" in (out / "tables.md").read_text()
