@@ -149,7 +149,8 @@ class NavigationPhysics(mujoco.Physics):
         of every step is computed after the loop from the robot positions recorded in it, so the per-step
         Python work is one array assignment. MuJoCo is stepped directly (``mj_step``): going through
         ``Physics.step`` one step at a time costs about twice as much; dm_control's divergence check wraps the
-        loop and raises ``PhysicsError`` as usual. A final ``mj_forward`` brings sensors up to date.
+        loop and raises ``PhysicsError`` as usual. Sensor evaluation is off inside the loop; a final
+        ``mj_forward`` computes the sensors once for the state the tick ends in.
         """
         model, data = self.model.ptr, self.data.ptr
         dt = model.opt.timestep
@@ -157,12 +158,20 @@ class NavigationPhysics(mujoco.Physics):
         centres = self._schedule.positions_at(data.time + dt * np.arange(1, nstep + 1)) if moving else None
         robot_xy = np.empty((nstep, 2))
         qpos, a, ids = data.qpos, self._root_qpos, self._mocap_ids
+        sensor_bit = int(_mujoco.mjtDisableBit.mjDSBL_SENSOR)
+        flags = model.opt.disableflags
         with self.check_invalid_state():
-            for k in range(nstep):
-                if moving:
-                    data.mocap_pos[ids, :2] = centres[k]
-                _mujoco.mj_step(model, data)
-                robot_xy[k] = qpos[a : a + 2]
+            # Sensors are read once per tick: casting every ray at every physics step would cost more than the
+            # physics itself (36 rays x 50 steps per tick), so they are off in the loop and on for mj_forward.
+            model.opt.disableflags = flags | sensor_bit
+            try:
+                for k in range(nstep):
+                    if moving:
+                        data.mocap_pos[ids, :2] = centres[k]
+                    _mujoco.mj_step(model, data)
+                    robot_xy[k] = qpos[a : a + 2]
+            finally:
+                model.opt.disableflags = flags
             _mujoco.mj_forward(model, data)
         gaps = self._static_map.signed_distance(robot_xy)
         if moving:
