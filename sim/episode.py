@@ -24,7 +24,7 @@ from planning.interfaces import Planner, PlanningProblem, RobotState, StaticBox,
 from planning.registry import make_planner
 from sim.detection import DetectionSettings, detect_obstacles
 from sim.environment import NavigationPhysics, NavigationTask, make_environment
-from sim.outputs import EpisodeWriter, match_to_truth, match_tracks
+from sim.outputs import EpisodeWriter
 from sim.records import ScanRecord, TickRecord
 from sim.scenario import Scenario
 
@@ -200,7 +200,6 @@ class EpisodeRunner:
         self.stage_s["detection"] += t0 - td
         self.stage_s["estimator"] += t1 - t0
         self.stage_s["planner"] += t2 - t1
-        det_match = match_to_truth(truth.positions_m, dets.centers_m) if len(dets.centers_m) else np.zeros(0, int)
         return TickRecord(
             t_s=t,
             pose=pose.copy(),
@@ -216,7 +215,6 @@ class EpisodeRunner:
             obstacle_radii_m=truth.radii_m,
             scan=scan,
             detections_m=dets.centers_m,
-            detection_truth_ids=np.where(det_match >= 0, det_match, -1),
             tracks=tracks,
             predictions=predictions,
             planned_path_m=cmd.planned_path_m,
@@ -317,10 +315,8 @@ def episode_metrics(ticks: list[TickRecord], scenario: Scenario, collided: bool,
     xy = np.array([r.pose[:2] for r in ticks])
     sim_t = ticks[-1].t_s
     clear = np.array([r.min_clearance_m for r in ticks])
-    errs = []
-    for r in ticks:
-        matched = match_tracks(r.tracks, r.obstacle_ids, r.obstacle_xy_m)
-        errs += [np.linalg.norm(tr.position_m - r.obstacle_xy_m[k]) for k, tr in enumerate(matched) if tr is not None]
+    errs = np.concatenate([r.tracking_errors_m() for r in ticks])
+    errs = errs[np.isfinite(errs)]
     goal_d = ticks[-1].goal_dist_m
     return {
         "ticks": len(ticks),
@@ -335,7 +331,7 @@ def episode_metrics(ticks: list[TickRecord], scenario: Scenario, collided: bool,
         "collided": bool(collided),
         "mean_estimator_ms": float(np.mean([r.estimator_ms for r in ticks])),
         "mean_planner_ms": float(np.mean([r.planner_ms for r in ticks])),
-        "tracking_rmse_m": float(np.sqrt(np.mean(np.square(errs)))) if errs else None,
+        "tracking_rmse_m": float(np.sqrt(np.mean(np.square(errs)))) if len(errs) else None,
         "detections_per_tick": float(np.mean([len(r.detections_m) for r in ticks])),
     }
 

@@ -20,9 +20,7 @@ from pathlib import Path
 from typing import IO, Any
 
 import numpy as np
-from scipy.optimize import linear_sum_assignment
 
-from estimation.interfaces import TrackEstimate
 from sim.records import TickRecord
 
 ROBOT_COLUMNS = ("t", "x", "y", "theta", "v", "omega", "goal_dist", "min_clearance", "estimator_ms", "planner_ms")
@@ -30,7 +28,6 @@ OBSTACLE_COLUMNS = (
     "t", "id", "true_x", "true_y", "det_x", "det_y", "est_x", "est_y", "est_vx", "est_vy",
     "P_xx", "P_xy", "P_yy", "R_xx", "R_yy",
 )  # fmt: skip
-MATCH_GATE_M = 1.0  # a detection or track counts for an obstacle only within this distance [m]
 
 
 def _fmt(value: float | None) -> str:
@@ -38,28 +35,6 @@ def _fmt(value: float | None) -> str:
     if value is None or not math.isfinite(value):
         return ""
     return f"{value:.6g}"
-
-
-def match_to_truth(points: np.ndarray, truth_xy: np.ndarray, gate_m: float = MATCH_GATE_M) -> np.ndarray:
-    """For every true obstacle, the index of its matched point (-1 if none), one-to-one within ``gate_m``."""
-    out = -np.ones(len(truth_xy), dtype=int)
-    if len(points) == 0 or len(truth_xy) == 0:
-        return out
-    cost = np.linalg.norm(truth_xy[:, None, :] - points[None, :, :], axis=2)
-    rows, cols = linear_sum_assignment(cost)
-    ok = cost[rows, cols] <= gate_m
-    out[rows[ok]] = cols[ok]
-    return out
-
-
-def match_tracks(tracks: list[TrackEstimate], ids: np.ndarray, truth_xy: np.ndarray) -> list[TrackEstimate | None]:
-    """The track of every true obstacle: by ``truth_id`` where the estimator knows it, else nearest in the gate."""
-    by_truth = {t.truth_id: t for t in tracks if t.truth_id is not None}
-    if by_truth:
-        return [by_truth.get(int(i)) for i in ids]
-    pts = np.array([t.position_m for t in tracks]).reshape(-1, 2)
-    idx = match_to_truth(pts, truth_xy)
-    return [tracks[j] if j >= 0 else None for j in idx]
 
 
 class EpisodeWriter:
@@ -83,11 +58,10 @@ class EpisodeWriter:
             [_fmt(v) for v in (rec.t_s, x, y, th, rec.v_mps, rec.omega_radps, rec.goal_dist_m, rec.min_clearance_m,
                                rec.estimator_ms, rec.planner_ms)]
         )  # fmt: skip
-        det_idx = match_to_truth(rec.detections_m, rec.obstacle_xy_m)
-        tracks = match_tracks(rec.tracks, rec.obstacle_ids, rec.obstacle_xy_m)
+        det_idx = rec.obstacle_detection
         for k, oid in enumerate(rec.obstacle_ids):
             det = rec.detections_m[det_idx[k]] if det_idx[k] >= 0 else (None, None)
-            tr = tracks[k]
+            tr = rec.obstacle_tracks[k]
             est = [None] * 9
             if tr is not None:
                 p = tr.covariance

@@ -57,7 +57,7 @@ def plot_episode(ticks: list[TickRecord], scenario: Scenario, status: str, path:
     clear = np.array([r.min_clearance_m for r in ticks])
     ax_t.plot(t, clear, color="tab:red", label="min clearance [m]")
     ax_t.axhline(0.0, color="k", lw=0.8)
-    errs = [_tracking_error(r) for r in ticks]
+    errs = [np.nanmean(e) if np.isfinite(e).any() else np.nan for e in (r.tracking_errors_m() for r in ticks)]
     ax_t.plot(t, errs, color="tab:green", label="mean tracking error [m]")
     ax_t.set_xlabel("t [s]")
     ax_t.set_ylim(bottom=min(-0.2, float(np.nanmin(clear, initial=0.0))))
@@ -68,12 +68,3 @@ def plot_episode(ticks: list[TickRecord], scenario: Scenario, status: str, path:
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
-
-
-def _tracking_error(rec: TickRecord) -> float:
-    """Mean distance from each true obstacle to its track this tick (NaN when none is tracked)."""
-    from sim.outputs import match_tracks
-
-    matched = match_tracks(rec.tracks, rec.obstacle_ids, rec.obstacle_xy_m)
-    errs = [np.linalg.norm(tr.position_m - rec.obstacle_xy_m[k]) for k, tr in enumerate(matched) if tr is not None]
-    return float(np.mean(errs)) if errs else float("nan")

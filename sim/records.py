@@ -5,8 +5,33 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
+from scipy.optimize import linear_sum_assignment
 
 from estimation.interfaces import PredictedPath, TrackEstimate
+
+MATCH_GATE_M = 1.0  # a detection or track counts for an obstacle only within this distance [m]
+
+
+def match_to_truth(points: np.ndarray, truth_xy: np.ndarray, gate_m: float = MATCH_GATE_M) -> np.ndarray:
+    """For every true obstacle, the index of its matched point (-1 if none), one-to-one within ``gate_m``."""
+    out = -np.ones(len(truth_xy), dtype=int)
+    if len(points) == 0 or len(truth_xy) == 0:
+        return out
+    cost = np.linalg.norm(truth_xy[:, None, :] - points[None, :, :], axis=2)
+    rows, cols = linear_sum_assignment(cost)
+    ok = cost[rows, cols] <= gate_m
+    out[rows[ok]] = cols[ok]
+    return out
+
+
+def match_tracks(tracks: list[TrackEstimate], ids: np.ndarray, truth_xy: np.ndarray) -> list[TrackEstimate | None]:
+    """The track of every true obstacle: by ``truth_id`` where the estimator knows it, else nearest in the gate."""
+    by_truth = {t.truth_id: t for t in tracks if t.truth_id is not None}
+    if by_truth:
+        return [by_truth.get(int(i)) for i in ids]
+    pts = np.array([t.position_m for t in tracks]).reshape(-1, 2)
+    idx = match_to_truth(pts, truth_xy)
+    return [tracks[j] if j >= 0 else None for j in idx]
 
 
 @dataclass(frozen=True)
@@ -52,12 +77,14 @@ class TickRecord:
         obstacle_radii_m: (N,) obstacle radii [m].
         scan: the scan of this tick.
         detections_m: (M, 2) detected obstacle centres [m].
-        detection_truth_ids: (M,) id of the true obstacle nearest to each detection (-1 if none within 1 m).
         tracks: estimator output.
         predictions: predicted paths over the planner horizon.
         planned_path_m: (K, 2) planned path, or ``None``.
         command: (2,) commanded v [m/s] and omega [rad/s].
         planner_status: the planner's status word.
+        obstacle_detection: (N,) derived: index into ``detections_m`` of the detection matched to each obstacle
+            (-1: none within 1 m), one-to-one.
+        obstacle_tracks: derived: the track following each obstacle (``None``: untracked), see :func:`match_tracks`.
     """
 
     t_s: float
@@ -74,9 +101,23 @@ class TickRecord:
     obstacle_radii_m: np.ndarray
     scan: ScanRecord
     detections_m: np.ndarray
-    detection_truth_ids: np.ndarray
     tracks: list[TrackEstimate] = field(default_factory=list)
     predictions: list[PredictedPath] = field(default_factory=list)
     planned_path_m: np.ndarray | None = None
     command: np.ndarray = field(default_factory=lambda: np.zeros(2))
     planner_status: str = "ok"
+    obstacle_detection: np.ndarray = field(init=False, repr=False)
+    obstacle_tracks: tuple[TrackEstimate | None, ...] = field(init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        """Match detections and tracks to the true obstacles once, for the outputs, metrics and plots."""
+        object.__setattr__(self, "obstacle_detection", match_to_truth(self.detections_m, self.obstacle_xy_m))
+        matched = match_tracks(self.tracks, self.obstacle_ids, self.obstacle_xy_m)
+        object.__setattr__(self, "obstacle_tracks", tuple(matched))
+
+    def tracking_errors_m(self) -> np.ndarray:
+        """(N,) distance from each true obstacle to its track [m] (NaN where untracked)."""
+        return np.array(
+            [np.nan if tr is None else float(np.linalg.norm(tr.position_m - xy))
+             for tr, xy in zip(self.obstacle_tracks, self.obstacle_xy_m, strict=True)]
+        )  # fmt: skip

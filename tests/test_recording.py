@@ -82,7 +82,6 @@ def _tick(k: int, rng: np.random.Generator) -> TickRecord:
         obstacle_radii_m=np.array([0.3, 0.4]),
         scan=ScanRecord(pose[:2].copy(), angles, ranges, hit, 5.0),
         detections_m=obstacles + rng.normal(0.0, 0.05, obstacles.shape) if k != 3 else np.empty((0, 2)),
-        detection_truth_ids=np.array([0, 1]) if k != 3 else np.empty(0, dtype=int),
         tracks=tracks,
         predictions=predictions,
         planned_path_m=plan,
