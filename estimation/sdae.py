@@ -68,7 +68,7 @@ DEFAULT_CHECKPOINT_FILES: dict[str, str] = {
 CALIBRATION_SIGMAS_M: tuple[float, ...] = tuple(float(s) for s in np.geomspace(0.002, 1.0, 19))
 
 
-class CheckpointError(Exception):
+class CheckpointError(ValueError):
     """A checkpoint file is missing, is not a checkpoint, or does not match what this version reads."""
 
 

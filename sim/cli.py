@@ -223,15 +223,11 @@ def _network_settings(estimator: str, checkpoint: Path | None) -> dict:
 
 
 def _checked(build):
-    """Call ``build()``; a bad setting or checkpoint becomes a one-line :class:`CliError`."""
+    """Call ``build()``; a bad setting or checkpoint (``ValueError``, ``CheckpointError``) is a one-line error."""
     try:
         return build()
     except ValueError as exc:
         raise CliError(str(exc)) from None
-    except Exception as exc:
-        if type(exc).__name__ == "CheckpointError":  # estimation.sdae.CheckpointError (not imported: torch is slow)
-            raise CliError(str(exc)) from None
-        raise
 
 
 def cmd_run(args: argparse.Namespace) -> int:
