@@ -617,15 +617,20 @@ class MotionSchedule:
             pos[j], vel[j] = motion.state(t_s)
         return self._clamp(pos, vel)[which]
 
-    def positions(self, t_s: float) -> np.ndarray:
-        """(N, 2) obstacle centres at time ``t_s`` [m]."""
+    def _lookup(self, t_s: float, which: int) -> np.ndarray:
+        """Row blend of the position (``which`` 0) or velocity (1) table at ``t_s``; the models beyond it."""
+        table, step = (self._pos, self._dpos) if which == 0 else (self._vel, self._dvel)
         u = t_s * self._inv_dt
         if u < 0.0:
-            return self._pos[0].copy()
+            return table[0].copy()
         k = int(u)
         if k >= self._last_row:
-            return self._exact(t_s, 0)
-        return self._pos[k] + (u - k) * self._dpos[k]
+            return self._exact(t_s, which)
+        return table[k] + (u - k) * step[k]
+
+    def positions(self, t_s: float) -> np.ndarray:
+        """(N, 2) obstacle centres at time ``t_s`` [m]."""
+        return self._lookup(t_s, 0)
 
     def positions_at(self, times_s: np.ndarray) -> np.ndarray:
         """(T, N, 2) obstacle centres at each of ``times_s`` (T,) [m]: :meth:`positions` vectorised over time."""
@@ -642,13 +647,7 @@ class MotionSchedule:
 
     def velocities(self, t_s: float) -> np.ndarray:
         """(N, 2) obstacle velocities at time ``t_s`` [m/s]."""
-        u = t_s * self._inv_dt
-        if u < 0.0:
-            return self._vel[0].copy()
-        k = int(u)
-        if k >= self._last_row:
-            return self._exact(t_s, 1)
-        return self._vel[k] + (u - k) * self._dvel[k]
+        return self._lookup(t_s, 1)
 
     def truth(self, t_s: float) -> ObstacleTruth:
         """Ground truth of every obstacle at ``t_s`` for the estimators and the metrics."""
