@@ -1,7 +1,8 @@
 <!--
   Pioneer-class differential-drive robot (about the size of a Pioneer 3-DX).
 
-  Chassis: a cylinder of 0.22 m radius (0.23 m footprint with the bumper), 8 kg. Two driven wheels of
+  Chassis: a cylinder of 0.22 m radius inside a 0.265 m bumper ring, 8 kg; the bumper is the footprint (it
+  encloses the wheels, so nothing else of the robot touches an obstacle first). Two driven wheels of
   0.0975 m radius, 0.33 m apart, on hinge joints with velocity actuators (max 12 rad/s, about 1.2 m/s).
   A frictionless passive caster at the back. A ring of rangefinder sites at 0.30 m height, ray 0 along +x
   (the heading), counter-clockwise; the simulation replaces the ring when a scenario asks for another ray
@@ -46,10 +47,10 @@
     <body name="chassis" pos="0 0 0.0975" childclass="pioneer">
       <freejoint name="root"/>
       <inertial pos="-0.06 0 0.06" mass="8.0" diaginertia="0.12 0.12 0.2"/>
-      <geom name="chassis_collision" class="collision" type="cylinder" size="0.23 0.075" pos="0 0 0.1" mass="0"/>
+      <geom name="chassis_collision" class="collision" type="cylinder" size="0.265 0.075" pos="0 0 0.1" mass="0"/>
       <geom name="chassis_visual" class="visual" type="cylinder" size="0.22 0.075" pos="0 0 0.1"
             rgba="0.75 0.12 0.1 1"/>
-      <geom name="bumper_visual" class="visual" type="cylinder" size="0.23 0.02" pos="0 0 0.05"
+      <geom name="bumper_visual" class="visual" type="cylinder" size="0.265 0.02" pos="0 0 0.05"
             rgba="0.15 0.15 0.15 1"/>
       <geom name="heading_visual" class="visual" type="box" size="0.08 0.015 0.005" pos="0.12 0 0.18"
             rgba="1 1 1 1"/>

@@ -65,6 +65,7 @@ from planning.interfaces import (
     stop_command,
 )
 from planning.prm import NoPathError, Roadmap, RoadmapSettings, path_conflict
+from planning.shield import CommandShield, ShieldSettings
 from planning.unicycle import rk4_step
 
 FAR_AWAY_M = 1.0e3  # where unused obstacle slots are parked [m]
@@ -117,6 +118,8 @@ class MpcSettings:
         replan_hold_s: after a re-plan for a track, that track triggers no other for this long [s].
         replan_min_lead_s: a conflict predicted sooner than this is left to the MPC (no global re-plan) [s].
         roadmap: settings of the PRM the global path comes from.
+        shield: the collision shield every command passes (:mod:`planning.shield`): ``True`` (default settings),
+            a table of :class:`ShieldSettings` fields, or ``False`` (commands go out unchecked).
     """
 
     horizon_steps: int = 20
@@ -150,6 +153,7 @@ class MpcSettings:
     replan_hold_s: float = 1.0
     replan_min_lead_s: float = 0.5
     roadmap: RoadmapSettings = field(default_factory=RoadmapSettings)
+    shield: ShieldSettings | bool = True
 
     def __post_init__(self) -> None:
         """Reject settings that cannot work, naming the field."""
@@ -176,6 +180,12 @@ class MpcSettings:
             raise ValueError(f"invalid MPC settings: {', '.join(f'{b}={getattr(self, b)!r}' for b in bad)}")
         if isinstance(self.roadmap, dict):  # from a scenario file's [planner.roadmap] table
             object.__setattr__(self, "roadmap", RoadmapSettings(**self.roadmap))
+        if isinstance(self.shield, dict):  # from a [planner.shield] table
+            object.__setattr__(self, "shield", ShieldSettings(**self.shield))
+        elif self.shield is True:
+            object.__setattr__(self, "shield", ShieldSettings())
+        elif self.shield is not False and not isinstance(self.shield, ShieldSettings):
+            raise ValueError(f"invalid MPC settings: shield={self.shield!r} (true, false or a table)")
 
 
 # ==============================================================================================================
@@ -367,6 +377,11 @@ class MpcPlanner(_ProblemHolder, Planner):
             self._ocp = _Ocp(_Layout(s.horizon_steps, s.max_obstacles, n_static), self._dt, limits, s)
             self._ocp_key = key
         self._static_map = problem.static_map()
+        self._shield = None if s.shield is False else CommandShield(
+            self._static_map, problem.robot_radius_m, (-s.reverse_speed_mps, problem.max_speed_mps),
+            problem.max_turn_rate_radps, s.max_accel_mps2, s.max_turn_accel_radps2, self._dt,
+            problem.max_wheel_speed_mps, problem.wheel_separation_m, s.shield,
+        )  # fmt: skip
         self._shapes = StaticMap(None, problem.static_circles, problem.static_boxes)
         x_lo, x_hi, y_lo, y_hi = problem.arena_m
         inset = problem.robot_radius_m + s.safety_margin_m
@@ -385,7 +400,7 @@ class MpcPlanner(_ProblemHolder, Planner):
             "solves": 0, "solver_failures": 0, "early_stops": 0, "late_solves": 0, "fallbacks": 0, "brakes": 0,
             "replans": 0, "replan_failures": 0, "softened_ticks": 0, "max_margin_slack_m": 0.0, "max_slack_m": 0.0,
             "max_static_slack_m": 0.0,
-            "max_obstacles_in_problem": 0,
+            "max_obstacles_in_problem": 0, "shield_overrides": 0,
         }  # fmt: skip
         self.solve_ms: list[float] = []  # wall time of every solver call this episode [ms]
 
@@ -405,7 +420,10 @@ class MpcPlanner(_ProblemHolder, Planner):
 
     # ----- one tick ----------------------------------------------------------------------------------------
     def step(self, t_s: float, robot: RobotState, predictions: list[PredictedPath]) -> PlannerCommand:
-        """Re-plan the global path if needed, solve the OCP, and return its first input (or a fallback)."""
+        """Re-plan the global path if needed, solve the OCP, and return its first input (or a fallback).
+
+        Every command the robot is sent (the solution's or a fallback's) passes the collision shield first.
+        """
         pb = self.problem
         if (fallback := invalid_state_fallback(robot)) is not None:
             self._stats["fallbacks"] += 1
@@ -415,6 +433,37 @@ class MpcPlanner(_ProblemHolder, Planner):
         if np.hypot(*(xy - pb.goal_m)) <= pb.goal_tolerance_m:
             self._u_last = np.zeros(2)
             return stop_command("reached", global_path_m=self._path)
+        u_now = self._u_last.copy()
+        return self._shielded(self._plan(t_s, robot, xy, predictions), robot, u_now, predictions)
+
+    def _shielded(
+        self, cmd: PlannerCommand, robot: RobotState, u_now: np.ndarray, predictions: list[PredictedPath]
+    ) -> PlannerCommand:
+        """``cmd`` if its next second stays clear of the predicted cores, else the shield's safest command."""
+        if self._shield is None:
+            return cmd
+        pose = np.array([robot.x_m, robot.y_m, robot.theta_rad])
+        intended = np.array([cmd.v_mps, cmd.omega_radps])
+        plan = None if cmd.planned_path_m is None else cmd.planned_path_m[1:]
+        verdict = self._shield.check(pose, u_now, intended, predictions, plan)
+        if not verdict.overridden:
+            return cmd
+        self._stats["shield_overrides"] += 1
+        if cmd.status != "fallback":
+            self._stats["fallbacks"] += 1
+        self._u_last = verdict.command.copy()
+        chosen = "never" if np.isinf(verdict.chosen_contact_s) else f"at {verdict.chosen_contact_s:.1f} s"
+        event = (
+            f"fallback: shield: the plan touches an obstacle in {verdict.first_contact_s:.1f} s; sending "
+            f"v = {verdict.command[0]:.2f} m/s, omega = {verdict.command[1]:.2f} rad/s (first contact {chosen})"
+        )
+        return dataclasses.replace(
+            cmd, v_mps=float(verdict.command[0]), omega_radps=float(verdict.command[1]), planned_path_m=None,
+            status="fallback", events=(*cmd.events, event),
+        )  # fmt: skip
+
+    def _plan(self, t_s: float, robot: RobotState, xy: np.ndarray, predictions: list[PredictedPath]):
+        """The solution's first input, or a fallback, before the shield."""
         events: list[str] = []
         replanned = self._maybe_replan(t_s, xy, predictions, events)
         x0 = self._initial_state(robot)
@@ -422,6 +471,7 @@ class MpcPlanner(_ProblemHolder, Planner):
         guess = self._warm_start(x0, ref)
         obs_params, discs, margins = self._obstacle_params(guess[0], predictions)
         stat_params = self._static_params(guess[0])
+        guess = (guess[0], guess[1], self._feasible_slacks(guess[0], obs_params, stat_params, margins))
         p = np.concatenate([x0, self._u_last, ref.ravel(), psi, self._arena, obs_params, stat_params])
         w, ok, why = self._solve(guess, p, margins)
         base = {"replanned": replanned, "global_path_m": self._path, "obstacle_discs_m": discs}
@@ -512,6 +562,25 @@ class MpcPlanner(_ProblemHolder, Planner):
         discs = slots[: len(chosen)].reshape(-1, 3) if chosen else None
         # (slot, stage, [x, y, r]) is the column-major order of the 3 x (n_obs N) block
         return slots.ravel(), discs, margins
+
+    def _feasible_slacks(self, xs: np.ndarray, obs_params: np.ndarray, stat_params: np.ndarray, margins: np.ndarray):
+        """Slacks (N, 3) that make the guessed states satisfy every obstacle, static and wall constraint.
+
+        The shifted plan of the last tick meets this tick's obstacles wherever they moved into it; starting the
+        solver there with the slacks that close those gaps (the margin slack up to its bound, the core slack for
+        the rest) gives it a feasible interior point instead of a violated one.
+        """
+        n, pts = self.settings.horizon_steps, xs[1:, :2]
+        obs = obs_params.reshape(-1, n, 3)
+        need = np.max(obs[..., 2] - np.hypot(*(pts[None] - obs[..., :2]).transpose(2, 0, 1)), axis=0)
+        need = np.maximum(need, 0.0)
+        margin = np.minimum(need, margins)
+        stat = stat_params.reshape(-1, n, 3)
+        x_lo, x_hi, y_lo, y_hi = self._arena
+        walls = np.column_stack([x_lo - pts[:, 0], pts[:, 0] - x_hi, y_lo - pts[:, 1], pts[:, 1] - y_hi])
+        planes = stat[..., 2] - np.einsum("ikj,kj->ik", stat[..., :2], pts)
+        static = np.maximum(np.maximum(walls.max(axis=1), planes.max(axis=0)), 0.0)
+        return np.column_stack([margin, need - margin, static])
 
     def _static_params(self, xs_guess: np.ndarray) -> np.ndarray:
         """Half-planes n . p >= b (3 x n_static x N) tangent to the nearest static shapes at the guessed plan."""

@@ -150,6 +150,25 @@ def test_contact_with_an_obstacle_is_a_collision():
     assert env.task.last_clearance_m < 0.0
 
 
+def test_the_footprint_encloses_every_collision_geom_of_the_robot():
+    """The clearance metric uses the footprint radius: no wheel or caster may reach an obstacle before it does."""
+    physics = make_physics(one_cylinder_scenario(3.0, 3.0))
+    model = physics.model
+    chassis = model.name2id("chassis", "body")
+    footprint = physics.robot_radius_m
+    reach = []
+    for g in range(model.ngeom):
+        body = model.geom_bodyid[g]
+        if model.body_rootid[body] != chassis or model.geom_contype[g] == 0 and model.geom_conaffinity[g] == 0:
+            continue
+        offset = model.geom_pos[g, :2] + (model.body_pos[body, :2] if body != chassis else 0.0)
+        size = model.geom_size[g]
+        extent = math.hypot(size[0], size[1]) if model.geom_type[g] == mujoco.mjtGeom.mjGEOM_BOX else size[0]
+        reach.append(float(np.hypot(*offset)) + float(extent))
+    assert len(reach) >= 4  # chassis, two wheels, caster
+    assert max(reach) <= footprint + 1e-9
+
+
 def test_divergence_raises_physics_error():
     env = make_environment(load_scenario(SCENARIO_DIR / "paper_scenario3.toml"), seed=0)
     env.reset()
