@@ -15,7 +15,7 @@ JSON-friendly floats. Samples where the estimate is not finite (before a filter 
 from __future__ import annotations
 
 import numpy as np
-from scipy.stats import chi2
+from scipy.special import chdtri  # chi2 quantiles without importing scipy.stats (~0.5 s)
 
 from estimation import models
 
@@ -58,7 +58,8 @@ def chi2_average_bounds(dof: int, n_samples: int, confidence: float = 0.95) -> t
     """Two-sided interval of the average of ``n_samples`` independent chi-square(``dof``) values (ANEES, ANIS)."""
     alpha = 1.0 - confidence
     total = dof * n_samples
-    return float(chi2.ppf(alpha / 2, total) / n_samples), float(chi2.ppf(1 - alpha / 2, total) / n_samples)
+    # chi2.ppf(q, k) = chdtri(k, 1 - q)
+    return float(chdtri(total, 1 - alpha / 2) / n_samples), float(chdtri(total, alpha / 2) / n_samples)
 
 
 def average_consistency(values: np.ndarray, dof: int, confidence: float = 0.95) -> dict[str, float]:

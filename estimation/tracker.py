@@ -36,7 +36,7 @@ from dataclasses import dataclass, field, fields, replace
 import numpy as np
 from filterpy.kalman import KalmanFilter
 from scipy.optimize import linear_sum_assignment
-from scipy.stats import chi2
+from scipy.special import chdtri  # chi2 quantiles without importing scipy.stats (~0.5 s)
 
 from estimation import models
 from estimation.interfaces import (
@@ -488,7 +488,7 @@ class EkfTracker(ObstacleEstimator):
     ):
         self.settings = settings or TrackerSettings()
         self.r_factory = r_factory or (lambda: make_r_estimator("fixed"))
-        self.gate_d2 = float(chi2.ppf(self.settings.gate_probability, df=2))
+        self.gate_d2 = float(chdtri(2, 1.0 - self.settings.gate_probability))  # chi2.ppf(p, 2)
         self.reset()
 
     def reset(self) -> None:

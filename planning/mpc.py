@@ -10,14 +10,17 @@ the global path while keeping clear of the static map and of every relevant pred
     s.t.  x_{k+1} = RK4(x_k, u_k, dt)                  multiple shooting, x_0 = measured pose
           -v_rev <= v_k <= v_max, |omega_k| <= omega_max, |u_k - u_{k-1}| <= a dt   (u_{-1}: last command)
           |v_k +- omega_k b / 2| <= v_wheel            wheel speeds, when the problem gives them
-          walls, n_ik . p_k + c_k >= b_ik               arena walls and static shapes (linearised at the previous plan)
+          lo <= p_k <= hi                               arena walls, as bounds on the positions
+          n_ik . p_k + c_k >= b_ik                      static shapes (linearised at the previous plan)
           |p_k - o_jk| + m_k + s_k >= r_jk             predicted obstacle j at stage k
           0 <= m_k <= min_j (r_jk - r_core_j), s_k, c_k >= 0     one slack of each kind per stage
 
 Two tiers protect a moving obstacle: giving up its margin (the safety margin and the uncertainty inflation, slack
 m_k) is cheap next to entering its core radius r_core = r_obstacle + r_robot (slack s_k), so when a crowd makes the
 inflated discs infeasible, the plan squeezes through the margins and keeps off the obstacles themselves. Walls are
-soft too (a robot pushed against one must still get a plan).
+bounds on the positions (cheaper for the solver than constraint rows), the arena inset by the robot radius and the
+safety margin, widened to the robot's own position when it is already closer to a wall (the problem stays
+feasible).
 
 r_k are points on the global path ahead of the robot, spaced by v_ref dt, and psi_k the path's direction there
 (without it, a robot facing away from a freshly re-planned path backs along it instead of turning round). r_jk is
@@ -27,7 +30,7 @@ constraint (default 5 %: z = 1.645), capped at ``max_inflation_m`` (a CV predict
 would otherwise wall the robot in). The cap, 1 m, was chosen on selection seeds 1000-1079 of ``random_mixed`` with
 the ``sdae`` predictor: success 81 % at 0.4 m, 89 % at 1 m (the two-tier slack below lets a large margin give way).
 Static shapes are convex, so the tangent half-plane at the previous plan's point is a conservative, linear stand-in
-for the non-convex "outside the box" constraint; walls are bounds.
+for the non-convex "outside the box" constraint.
 
 Built once (CasADi ``nlpsol`` with IPOPT, ``expand``), updated only through parameters, warm-started from the
 shifted previous solution (primal and dual). Only the ``max_obstacles`` obstacles nearest to the previous plan
@@ -50,7 +53,7 @@ from typing import Any
 
 import casadi as ca
 import numpy as np
-from scipy.stats import norm
+from scipy.special import ndtri  # the normal quantile without importing scipy.stats (~0.5 s)
 
 from estimation.interfaces import PredictedPath
 from estimation.models import wrap_angle
@@ -69,6 +72,7 @@ from planning.shield import CommandShield, ShieldSettings
 from planning.unicycle import rk4_step
 
 FAR_AWAY_M = 1.0e3  # where unused obstacle slots are parked [m]
+WALL_SLACK_M = 0.01  # a robot already closer to a wall than the inset may stay this much nearer still [m]
 PATH_SPACING_M = 0.05  # resolution of the global path the reference is read from [m]
 SOFTENED_M = 0.01  # a slack above this is reported as a softened constraint [m]
 SLACK_KINDS = ("obstacle margins", "obstacle cores", "static")  # what each slack row softens, for the event log
@@ -206,7 +210,7 @@ class _Ocp:
     """The NLP of the MPC as a CasADi ``nlpsol`` with fixed sizes; everything that changes is a parameter.
 
     Decision vector w = [X (3 x N+1), U (2 x N), S (3 x N: margin, core, static slacks)] (column-major);
-    parameters p = [x0 (3), u_prev (2), ref (2 x N), psi (N), arena (4: x_lo, x_hi, y_lo, y_hi, inset),
+    parameters p = [x0 (3), u_prev (2), ref (2 x N), psi (N),
     obstacles (3 x n_obs x N: x, y, r), static (3 x n_static x N: nx, ny, b)]. The margin slack's upper bounds
     are set per solve (``ubx``).
     """
@@ -224,7 +228,6 @@ class _Ocp:
         u_prev = ca.SX.sym("u_prev", 2)
         ref = ca.SX.sym("ref", 2, n)
         psi = ca.SX.sym("psi", n)
-        arena = ca.SX.sym("arena", 4)
         obs = ca.SX.sym("obs", 3, no * n)  # column j * n + k: obstacle j at stage k + 1
         stat = ca.SX.sym("stat", 3, max(ns, 1) * n)  # column i * n + k: half-plane i at stage k + 1
         g, lbg, ubg = [], [], []
@@ -257,8 +260,6 @@ class _Ocp:
             for i in range(ns):
                 h = stat[:, i * n + k]
                 add(ca.dot(h[:2], p) + slack[2, k] - h[2], 0.0, ca.inf)
-            walls = ca.vertcat(p[0] - arena[0], arena[1] - p[0], p[1] - arena[2], arena[3] - p[1])
-            add(walls + slack[2, k], 0.0, ca.inf)
         # ----- objective ---------------------------------------------------------------------------------
         v_ref = s.ref_speed_fraction * limits["v_max"]
         pos_err = x[:2, 1:] - ref
@@ -270,7 +271,7 @@ class _Ocp:
             cost += weight * (ca.sum2(slack[row, :]) + ca.sumsqr(slack[row, :]))
 
         w = ca.vertcat(ca.vec(x), ca.vec(u), ca.vec(slack))
-        params = ca.vertcat(x0, u_prev, ca.vec(ref), psi, arena, ca.vec(obs), ca.vec(stat))
+        params = ca.vertcat(x0, u_prev, ca.vec(ref), psi, ca.vec(obs), ca.vec(stat))
         nlp = {"x": w, "p": params, "f": cost, "g": ca.vertcat(*g)}
         self.solver = ca.nlpsol("mpc", s.solver, nlp, _solver_options(s))
         self.lbg, self.ubg = np.array(lbg), np.array(ubg)
@@ -322,6 +323,18 @@ def _solver_options(s: MpcSettings) -> dict[str, Any]:
 # ==============================================================================================================
 
 
+@dataclass(frozen=True)
+class _Solution:
+    """One solver call: decision vector, usable or not, a note (why not, or how degraded), cost, multipliers."""
+
+    w: np.ndarray | None
+    ok: bool
+    why: str
+    cost: float = np.inf
+    lam_g: np.ndarray | None = None
+    lam_x: np.ndarray | None = None
+
+
 def chance_margin_m(covariances: np.ndarray, risk: float, cap_m: float) -> np.ndarray:
     """Radius inflation z_(1-risk) sqrt(lambda_max(Sigma)) of (..., 2, 2) position covariances, capped [m].
 
@@ -337,7 +350,7 @@ def chance_margin_m(covariances: np.ndarray, risk: float, cap_m: float) -> np.nd
 @functools.cache
 def _z_score(risk: float) -> float:
     """z_(1-risk) of the standard normal, once per risk level (scipy's ppf costs ~0.2 ms, per obstacle per tick)."""
-    return float(norm.ppf(1.0 - risk))
+    return float(ndtri(1.0 - risk))
 
 
 @dataclass
@@ -391,8 +404,7 @@ class MpcPlanner(_ProblemHolder, Planner):
         self._roadmap = Roadmap(self._static_map, clearance, s.roadmap, rng, problem.arena_m)
         self._set_global_path(self._roadmap.shortest_path(problem.start_m, problem.goal_m))
         self._w: np.ndarray | None = None
-        self._lam_g: np.ndarray | None = None
-        self._lam_w: np.ndarray | None = None
+        self._duals: tuple[np.ndarray, np.ndarray] | None = None  # multipliers of the last solve (g, then x)
         self._u_last = np.zeros(2)
         self._reuse = 0
         self._hold_until: dict[int, float] = {}
@@ -400,7 +412,7 @@ class MpcPlanner(_ProblemHolder, Planner):
             "solves": 0, "solver_failures": 0, "early_stops": 0, "late_solves": 0, "fallbacks": 0, "brakes": 0,
             "replans": 0, "replan_failures": 0, "softened_ticks": 0, "max_margin_slack_m": 0.0, "max_slack_m": 0.0,
             "max_static_slack_m": 0.0,
-            "max_obstacles_in_problem": 0, "shield_overrides": 0,
+            "max_obstacles_in_problem": 0, "shield_overrides": 0, "escape_solves": 0, "escapes": 0,
         }  # fmt: skip
         self.solve_ms: list[float] = []  # wall time of every solver call this episode [ms]
 
@@ -472,14 +484,18 @@ class MpcPlanner(_ProblemHolder, Planner):
         obs_params, discs, margins = self._obstacle_params(guess[0], predictions)
         stat_params = self._static_params(guess[0])
         guess = (guess[0], guess[1], self._feasible_slacks(guess[0], obs_params, stat_params, margins))
-        p = np.concatenate([x0, self._u_last, ref.ravel(), psi, self._arena, obs_params, stat_params])
-        w, ok, why = self._solve(guess, p, margins)
+        p = np.concatenate([x0, self._u_last, ref.ravel(), psi, obs_params, stat_params])
+        sol = self._solve(guess, p, margins, x0, self._duals)
+        if not sol.ok or self._enters_a_core(sol.w):
+            sol = self._try_escape(sol, x0, ref, p, margins, (obs_params, stat_params), predictions, events)
+        self._duals = (sol.lam_g, sol.lam_x) if sol.ok else None  # no dual warm start after a failed solve
         base = {"replanned": replanned, "global_path_m": self._path, "obstacle_discs_m": discs}
-        if not ok:
-            return self._fallback(why, events, base)
-        if why:
-            events.append(why)
-        xs, us, slack = self._ocp.split(w)
+        if not sol.ok:
+            return self._fallback(sol.why, events, base)
+        self._w = sol.w
+        if sol.why:
+            events.append(sol.why)
+        xs, us, slack = self._ocp.split(sol.w)
         self._reuse = 0
         self._u_last = us[0].copy()
         worst = slack.max(axis=0)
@@ -564,7 +580,7 @@ class MpcPlanner(_ProblemHolder, Planner):
         return slots.ravel(), discs, margins
 
     def _feasible_slacks(self, xs: np.ndarray, obs_params: np.ndarray, stat_params: np.ndarray, margins: np.ndarray):
-        """Slacks (N, 3) that make the guessed states satisfy every obstacle, static and wall constraint.
+        """Slacks (N, 3) that make the guessed states satisfy every moving-obstacle and static constraint.
 
         The shifted plan of the last tick meets this tick's obstacles wherever they moved into it; starting the
         solver there with the slacks that close those gaps (the margin slack up to its bound, the core slack for
@@ -576,10 +592,8 @@ class MpcPlanner(_ProblemHolder, Planner):
         need = np.maximum(need, 0.0)
         margin = np.minimum(need, margins)
         stat = stat_params.reshape(-1, n, 3)
-        x_lo, x_hi, y_lo, y_hi = self._arena
-        walls = np.column_stack([x_lo - pts[:, 0], pts[:, 0] - x_hi, y_lo - pts[:, 1], pts[:, 1] - y_hi])
         planes = stat[..., 2] - np.einsum("ikj,kj->ik", stat[..., :2], pts)
-        static = np.maximum(np.maximum(walls.max(axis=1), planes.max(axis=0)), 0.0)
+        static = np.maximum(planes.max(axis=0), 0.0)
         return np.column_stack([margin, need - margin, static])
 
     def _static_params(self, xs_guess: np.ndarray) -> np.ndarray:
@@ -600,15 +614,45 @@ class MpcPlanner(_ProblemHolder, Planner):
                 slots[i, k] = [normal[0], normal[1], normal @ surface + clearance]
         return slots.ravel()
 
-    def _solve(self, guess, p: np.ndarray, margins: np.ndarray) -> tuple[np.ndarray | None, bool, str]:
-        """Solve from the warm start; the solution, whether it is usable and, if not (or degraded), why."""
+    def _enters_a_core(self, w: np.ndarray) -> bool:
+        """The plan gives up more than ``SOFTENED_M`` of a moving obstacle's core radius somewhere."""
+        return bool(self._ocp.split(w)[2][:, 1].max() > SOFTENED_M)
+
+    def _try_escape(self, sol: _Solution, x0, ref, p, margins, params, predictions, events: list[str]) -> _Solution:
+        """Solve again from the sampled command that stays clear longest; keep whichever usable plan costs less.
+
+        The obstacle constraints are non-convex: a warm start on the wrong side of an obstacle converges to a plan
+        through it (or fails to converge) while a way round exists. The shield's grid of constant-target commands
+        finds such a way (or the longest clear one) in a fraction of a solve, and the solver refines it.
+        """
+        if self._shield is None:
+            return sol
+        n = self.settings.horizon_steps
+        states, inputs = self._shield.escape_rollouts(x0, self._u_last, predictions, n, self._dt, ref[-1])
+        xs = np.vstack([x0, states[0]])
+        guess = (xs, inputs[0], self._feasible_slacks(xs, *params, margins))
+        self._stats["escape_solves"] += 1
+        other = self._solve(guess, p, margins, x0, None)
+        if other.ok and other.cost < sol.cost:  # a failed solve costs inf
+            self._stats["escapes"] += 1
+            instead = f"instead of {sol.cost:.3g}" if sol.ok else f"the warm start's solve failed: {sol.why}"
+            events.append(f"took a sampled way round (plan cost {other.cost:.3g}; {instead})")
+            return other
+        return sol
+
+    def _solve(self, guess, p: np.ndarray, margins: np.ndarray, x0: np.ndarray, duals) -> _Solution:
+        """Solve from ``guess`` (and the ``duals`` if given): the solution, whether usable, and why if not."""
         ocp = self._ocp
-        ubw = ocp.ubw.copy()
+        lbw, ubw = ocp.lbw.copy(), ocp.ubw.copy()
         ubw[ocp.n_x + ocp.n_u :: 3] = margins  # the margin slack gives up at most the smallest margin of the stage
-        args = {"x0": ocp.join(*guess), "p": p, "lbx": ocp.lbw, "ubx": ubw, "lbg": ocp.lbg, "ubg": ocp.ubg}
+        # walls: positions of stages 1..N inside the inset arena, or no closer to a wall than the robot is now
+        x_lo, x_hi, y_lo, y_hi = self._arena
+        lbw[3 : ocp.n_x : 3], ubw[3 : ocp.n_x : 3] = min(x_lo, x0[0] - WALL_SLACK_M), max(x_hi, x0[0] + WALL_SLACK_M)
+        lbw[4 : ocp.n_x : 3], ubw[4 : ocp.n_x : 3] = min(y_lo, x0[1] - WALL_SLACK_M), max(y_hi, x0[1] + WALL_SLACK_M)
+        args = {"x0": ocp.join(*guess), "p": p, "lbx": lbw, "ubx": ubw, "lbg": ocp.lbg, "ubg": ocp.ubg}
         # the fixed initial state sits in x0 of the guess too; the previous multipliers warm-start the duals
-        if self._lam_g is not None:
-            args |= {"lam_g0": self._lam_g, "lam_x0": self._lam_w}
+        if duals is not None:
+            args |= {"lam_g0": duals[0], "lam_x0": duals[1]}
         t0 = time.perf_counter()
         sol = ocp.solver(**args)
         ms = 1e3 * (time.perf_counter() - t0)
@@ -619,7 +663,7 @@ class MpcPlanner(_ProblemHolder, Planner):
         deadline = self.settings.max_solve_ms
         if deadline is not None and (ms > deadline or status == "Maximum_WallTime_Exceeded"):
             self._stats["late_solves"] += 1
-            return None, False, f"late solve ({ms:.0f} ms > {deadline:.0f} ms)"
+            return _Solution(None, False, f"late solve ({ms:.0f} ms > {deadline:.0f} ms)")
         note = ""
         if status not in SUCCESS and np.all(np.isfinite(w)) and self._violation(sol, w, args) < FEASIBLE_TOL:
             # stopped early (iteration limit, slow progress) at a point that satisfies the dynamics and the input
@@ -628,12 +672,9 @@ class MpcPlanner(_ProblemHolder, Planner):
             note = f"solver stopped early ({status}); using its last, feasible iterate"
         elif status not in SUCCESS or not np.all(np.isfinite(w)):
             self._stats["solver_failures"] += 1
-            self._lam_g = self._lam_w = None  # do not warm-start the duals from a failed solve
-            return None, False, f"solver failed ({status})"
-        self._w = w
-        self._lam_g = np.asarray(sol["lam_g"]).ravel()
-        self._lam_w = np.asarray(sol["lam_x"]).ravel()
-        return w, True, note
+            return _Solution(None, False, f"solver failed ({status})")
+        lam_g, lam_x = np.asarray(sol["lam_g"]).ravel(), np.asarray(sol["lam_x"]).ravel()
+        return _Solution(w, True, note, float(sol["f"]), lam_g, lam_x)
 
     @staticmethod
     def _violation(sol: dict[str, Any], w: np.ndarray, args: dict[str, Any]) -> float:

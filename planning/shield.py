@@ -88,10 +88,13 @@ def ramp_inputs(u_now: np.ndarray, targets: np.ndarray, steps: int, dv_max: floa
     return np.stack([u_now[0] + dv, u_now[1] + dw], axis=-1)
 
 
-def unicycle_rollouts(pose: np.ndarray, inputs: np.ndarray, dt_s: float) -> np.ndarray:
-    """Positions (C, K, 2) after each of K steps of (C, K, 2) inputs from one pose, exact arcs per step."""
+def unicycle_rollouts(pose: np.ndarray, inputs: np.ndarray, dt_s: float, headings: bool = False) -> np.ndarray:
+    """Positions (C, K, 2) after each of K steps of (C, K, 2) inputs from one pose, exact arcs per step.
+
+    With ``headings``, states (C, K, 3): x [m], y [m], theta [rad].
+    """
     c, steps, _ = inputs.shape
-    xy = np.empty((c, steps, 2))
+    xy = np.empty((c, steps, 3))
     x = np.full(c, pose[0], dtype=float)
     y = np.full(c, pose[1], dtype=float)
     th = np.full(c, pose[2], dtype=float)
@@ -102,8 +105,8 @@ def unicycle_rollouts(pose: np.ndarray, inputs: np.ndarray, dt_s: float) -> np.n
         chord = v * dt_s * np.sinc(dth / (2.0 * np.pi))
         mid = th + 0.5 * dth
         x, y, th = x + chord * np.cos(mid), y + chord * np.sin(mid), th + dth
-        xy[:, k, 0], xy[:, k, 1] = x, y
-    return xy
+        xy[:, k, 0], xy[:, k, 1], xy[:, k, 2] = x, y, th
+    return xy if headings else xy[..., :2]
 
 
 def stage_discs(predictions: list[PredictedPath], steps: int) -> tuple[np.ndarray, np.ndarray]:
@@ -215,6 +218,33 @@ class CommandShield:
             return ShieldVerdict(np.asarray(intended, float), False, own_contact, own_contact, float(own_gaps.min()))
         first = self._ramps(u_now, self.targets[best : best + 1])[0, 0]
         return ShieldVerdict(first, True, own_contact, float(contact[best]), float(gaps[best].min()))
+
+    def escape_rollouts(
+        self,
+        pose: np.ndarray,
+        u_now: np.ndarray,
+        predictions: list[PredictedPath],
+        steps: int,
+        dt_s: float,
+        toward_m: np.ndarray,
+        count: int = 1,
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """The ``count`` grid commands that stay clear longest over ``steps`` of ``dt_s``: states and inputs.
+
+        Returns states (count, steps, 3) and inputs (count, steps, 2), best first: latest first contact, then the
+        end nearest ``toward_m`` (x, y) [m]. Initial guesses for an optimiser whose plan enters an obstacle (a local
+        minimum of the non-convex problem) that try the way round a sampled command finds.
+        """
+        centres, radii = stage_discs(predictions, steps)
+        dv, dw = self.max_accel_mps2 * dt_s, self.max_turn_accel_radps2 * dt_s
+        inputs = ramp_inputs(np.asarray(u_now, float), self.targets, steps, dv, dw)
+        states = unicycle_rollouts(pose, inputs, dt_s, headings=True)
+        gaps = self.gaps(states[..., :2], centres, radii)
+        hit = gaps < 0.0
+        contact = np.where(hit.any(axis=1), np.argmax(hit, axis=1), steps)
+        progress = np.hypot(*(states[:, -1, :2] - np.asarray(toward_m, float)).T)
+        order = np.lexsort((progress, -contact))[:count]
+        return states[order], inputs[order]
 
     def _ramps(self, u_now: np.ndarray, targets: np.ndarray) -> np.ndarray:
         """Acceleration-limited inputs towards the (C, 2) targets over the look-ahead."""

@@ -14,7 +14,6 @@ import mujoco as _mujoco
 import numpy as np
 from dm_control import mujoco
 from dm_control.rl import control
-from dm_control.suite import base
 from dm_env import specs
 
 from planning.geometry import StaticMap
@@ -188,7 +187,7 @@ class NavigationPhysics(mujoco.Physics):
         self._window_collided = self._window_collided or gap < 0.0
 
 
-class NavigationTask(base.Task):
+class NavigationTask(control.Task):
     """Drive the robot from its start to its goal among the scenario's obstacles.
 
     Action: [v (m/s), omega (rad/s)], clipped to the robot's limits and turned into wheel speeds.
@@ -199,7 +198,6 @@ class NavigationTask(base.Task):
 
     def __init__(self, scenario: Scenario, rng: np.random.Generator, end_on_collision: bool = True) -> None:
         """Keep the scenario and the generator all episode randomness is drawn from."""
-        super().__init__(random=np.random.RandomState(0))  # dm_control's own generator; unused by sdaenav
         self._scenario = scenario
         self._rng = rng
         self._end_on_collision = end_on_collision

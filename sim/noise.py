@@ -9,7 +9,6 @@ At tick k a true range r becomes r + (sigma_m + sigma_per_m r) n_k.
 from __future__ import annotations
 
 import numpy as np
-from scipy.signal import welch
 
 from estimation.noise import colored_noise
 from sim.scenario import NOISE_KINDS, NoiseSpec
@@ -100,6 +99,8 @@ def spectral_slope(x: np.ndarray, fs_hz: float = 1.0) -> float:
     n = a.shape[-1]
     if n < 64:
         raise ValueError(f"need at least 64 samples along the last axis, got {n}")
+    from scipy.signal import welch  # imported here: scipy.signal costs ~0.5 s of every run's start-up
+
     freqs, psd = welch(a, fs=fs_hz, nperseg=min(256, n), axis=-1)
     psd = psd.reshape(-1, psd.shape[-1]).mean(axis=0)
     band = (freqs >= fs_hz / 64) & (freqs <= fs_hz / 4) & (psd > 0)

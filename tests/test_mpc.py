@@ -150,3 +150,17 @@ def test_settings_are_validated():
         make_planner("mpc", risky=0.1)
     with pytest.raises(ValueError, match="planner 'prm'.*lookahead"):  # any planner: an unknown key names itself
         make_planner("prm", lookahead=0.5)
+
+
+@pytest.mark.parametrize("ahead_m", [0.8, 1.0])
+def test_a_cold_start_into_a_standing_obstacle_takes_a_sampled_way_round(ahead_m):
+    problem = PlanningProblem(start_m=(0.0, 0.0), goal_m=(6.0, 0.0), goal_tolerance_m=0.3, arena_m=(-2, 8, -3, 3))
+    times = 0.1 * np.arange(1, 21)
+    pred = PredictedPath(0, times, np.tile([ahead_m, 0.0], (20, 1)), np.zeros((20, 2, 2)), 0.3)
+    core_m = 0.3 + problem.robot_radius_m
+    mpc = MpcPlanner()
+    mpc.reset(problem)
+    cmd = mpc.step(0.0, RobotState(0.0, 0.0, 0.0, 0.0, 0.0), [pred])
+    assert cmd.status == "ok" and any("sampled way round" in e for e in cmd.events)
+    assert np.hypot(*(cmd.planned_path_m - [ahead_m, 0.0]).T).min() >= core_m
+    assert mpc.statistics()["escapes"] == 1
