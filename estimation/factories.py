@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import dataclasses
 import inspect
+import math
 from collections.abc import Callable
 from typing import Any, Generic, TypeVar
 
@@ -39,10 +41,32 @@ class FactoryRegistry(Generic[T]):
         return build_with_settings(self.kind, name, factory, settings)
 
 
+#: what a value of each simple field annotation must be (bool is not a number here)
+_SIMPLE_TYPES = {"float": (int, float), "int": (int,), "bool": (bool,), "str": (str,)}
+
+
+def check_setting_types(kind: str, name: str, cls: type, settings: dict[str, Any]) -> None:
+    """Settings naming fields of the dataclass ``cls`` have the field's simple type (float, int, bool, str)."""
+    annotations = {f.name: str(f.type) for f in dataclasses.fields(cls)}
+    for key, value in settings.items():
+        allowed = _SIMPLE_TYPES.get(annotations.get(key, ""))
+        if allowed is None:
+            continue
+        if (isinstance(value, bool) and bool not in allowed) or not isinstance(value, allowed):
+            raise ValueError(f"{kind} {name!r}: setting {key!r}: expected a {annotations[key]}, got {value!r}")
+        if isinstance(value, float) and not math.isfinite(value):
+            raise ValueError(f"{kind} {name!r}: setting {key!r}: expected a finite number, got {value!r}")
+
+
 def build_with_settings(kind: str, name: str, factory: Callable[..., T], settings: dict[str, Any]) -> T:
-    """``factory(**settings)``, with settings it does not take (an unknown key) as a ``ValueError`` naming them."""
+    """``factory(**settings)``; an unknown key, a wrong type or a value it refuses is a ``ValueError`` naming it."""
     try:
         inspect.signature(factory).bind(**settings)
     except TypeError as exc:
         raise ValueError(f"{kind} {name!r}: {exc}") from None
-    return factory(**settings)
+    if dataclasses.is_dataclass(factory):
+        check_setting_types(kind, name, factory, settings)
+    try:
+        return factory(**settings)
+    except TypeError as exc:  # a setting of the wrong type met an operation (e.g. "x" >= 1)
+        raise ValueError(f"{kind} {name!r}: invalid settings ({exc})") from None

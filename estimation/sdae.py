@@ -667,9 +667,35 @@ def _build_model(path: Path, payload: dict) -> StackedDenoisingAutoencoder:
             raise CheckpointError(
                 f"checkpoint {path}: weight {name!r} has shape {got}, the architecture expects {tuple(tensor.shape)}"
             )
+    for name, tensor in stored.items():
+        values = tensor.detach().double()
+        if not bool(torch.isfinite(values).all()):
+            raise CheckpointError(f"checkpoint {path}: weight {name!r} holds NaN or infinite values")
+        if name.endswith("weight") and not bool(values.abs().sum() > 0):
+            raise CheckpointError(f"checkpoint {path}: weight {name!r} is all zero (an untrained or damaged network)")
     model.load_state_dict(stored)
     model.eval()
     return model
+
+
+def _check_values(path: Path, norm: Normalisation, calib: NoiseCalibration | None) -> None:
+    """The normalisation scale and the calibration curve: finite and positive, with increasing sigmas."""
+    scale = norm.scale_m if isinstance(norm.scale_m, int | float) else np.nan
+    if not (np.isfinite(scale) and scale > 0) or norm.center not in ("mean", "last"):
+        raise CheckpointError(f"checkpoint {path}: invalid normalisation (center {norm.center!r}, scale_m "
+                              f"{norm.scale_m!r}; expected 'mean' or 'last' and a positive finite scale)")  # fmt: skip
+    if calib is None:
+        return
+    curves = (calib.sigma_m, calib.mean_sq_residual_m2, calib.newest_sq_residual_m2)
+    try:
+        values = np.asarray(curves, dtype=float) if len({len(c) for c in curves}) == 1 else np.zeros((3, 0))
+    except (TypeError, ValueError):
+        values = np.zeros((3, 0))
+    if values.shape[1] < 2 or not (np.all(np.isfinite(values)) and np.all(values > 0)):
+        raise CheckpointError(f"checkpoint {path}: invalid noise calibration (expected at least two finite positive "
+                              "values per curve, of equal lengths)")  # fmt: skip
+    if np.any(np.diff(values[0]) <= 0):
+        raise CheckpointError(f"checkpoint {path}: invalid noise calibration (sigmas not increasing)")
 
 
 def load_checkpoint(path: str | Path) -> SdaeCheckpoint:
@@ -684,6 +710,7 @@ def load_checkpoint(path: str | Path) -> SdaeCheckpoint:
         calib = None if calib_dict is None else NoiseCalibration(**{k: tuple(v) for k, v in calib_dict.items()})
     except (TypeError, ValueError) as exc:
         raise CheckpointError(f"checkpoint {path}: invalid settings ({exc})") from None
+    _check_values(path, norm, calib)
     if 2 * config.window != model.n_inputs:
         raise CheckpointError(
             f"checkpoint {path}: window {config.window} does not match the {model.n_inputs} network inputs"
@@ -693,6 +720,37 @@ def load_checkpoint(path: str | Path) -> SdaeCheckpoint:
     return SdaeCheckpoint(
         model, config, norm, calib, dict(payload.get("history", {})), str(payload.get("project_version")), path
     )
+
+
+def checkpoint_kind(ckpt: SdaeCheckpoint) -> str:
+    """What a checkpoint holds: ``"dae"`` (one hidden layer), ``"sdae-sgd"`` (stacked, SGD) or ``"sdae"``."""
+    if len(ckpt.model.hidden) == 1:
+        return "dae"
+    return "sdae-sgd" if ckpt.config.optimizer == "sgd" else "sdae"
+
+
+#: estimator name -> the checkpoint kinds it runs under that name (a DAE is not run as ``sdae``, nor the reverse)
+ESTIMATOR_CHECKPOINT_KINDS: dict[str, tuple[str, ...]] = {
+    "sdae": ("sdae", "sdae-sgd"),
+    "sdae-paper": ("sdae", "sdae-sgd"),
+    "sdae-sgd": ("sdae-sgd",),
+    "dae": ("dae",),
+    "dae-paper": ("dae",),
+}
+
+
+def load_checkpoint_for(path: str | Path, estimator: str) -> SdaeCheckpoint:
+    """:func:`load_checkpoint`, then refuse a checkpoint of another kind than ``estimator`` runs."""
+    ckpt = load_checkpoint(path)
+    kind = checkpoint_kind(ckpt)
+    expected = ESTIMATOR_CHECKPOINT_KINDS.get(estimator)
+    if expected is not None and kind not in expected:
+        layers = len(ckpt.model.hidden)
+        raise CheckpointError(
+            f"checkpoint {ckpt.path}: a {kind} checkpoint ({layers} hidden layer{'s' * (layers > 1)}, "
+            f"{ckpt.config.optimizer}); estimator {estimator!r} needs a checkpoint of kind {' or '.join(expected)}"
+        )
+    return ckpt
 
 
 def default_checkpoint_path(kind: str = "sdae") -> Path:

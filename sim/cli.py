@@ -1,26 +1,102 @@
 """The ``sdaenav`` command line: ``run``, ``scenarios``, ``view`` (and the tracking commands).
 
-Bad input (a scenario file, a noise setting, an unknown estimator) ends with a one-line message on stderr and
-exit status 2, never a traceback.
+Bad input (a scenario file, a data file, a noise setting, an unknown estimator, a checkpoint, an output path that
+cannot be written) ends with a one-line message on stderr naming the file, field or flag, and exit status 2, never a
+traceback (set ``SDAENAV_DEBUG=1`` to see one). Output paths are checked before any work starts. Ctrl-C ends with
+exit status 130 (``run`` leaves ``episode.json`` with status ``interrupted``).
 """
 
 from __future__ import annotations
 
 import argparse
+import math
 import os
+import signal
 import sys
+import threading
 from collections.abc import Sequence
 from dataclasses import replace
 from pathlib import Path
 
-import numpy as np
-
 SCENARIO_DIR = Path(__file__).resolve().parents[1] / "scenarios"
 EXIT_USAGE = 2
+EXIT_INTERRUPTED = 130  # 128 + SIGINT, what shells report for Ctrl-C
+MAX_SEED = 2**63 - 1  # seeds are non-negative 64-bit integers (as a scenario's ``seed``)
+MAX_SIGMA_M = 10.0  # largest noise or nominal sigma a flag takes [m]
+MAX_MESSAGE_CHARS = 400  # an error message longer than this is cut (one readable line)
 
 
 class CliError(Exception):
     """A user error: printed as one line, exit status 2."""
+
+
+class _Parser(argparse.ArgumentParser):
+    """Argument parser whose usage errors are one line (and exit 2), like every other refusal."""
+
+    def error(self, message: str):
+        """Print ``PROG: error: MESSAGE (see PROG --help)`` and exit with status 2."""
+        self.exit(EXIT_USAGE, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
+def one_line(text: str) -> str:
+    """``text`` on one line (newlines and runs of spaces collapsed), cut to ``MAX_MESSAGE_CHARS``."""
+    line = " ".join(str(text).split())
+    return line if len(line) <= MAX_MESSAGE_CHARS else line[: MAX_MESSAGE_CHARS - 3] + "..."
+
+
+def check_seed(value: int | None, flag: str = "--seed") -> int | None:
+    """A seed flag: ``None`` or an integer in [0, 2^63 - 1]."""
+    if value is not None and not 0 <= value <= MAX_SEED:
+        raise CliError(f"{flag}: expected an integer in [0, {MAX_SEED}], got {value}")
+    return value
+
+
+def check_positive(value: float, flag: str, unit: str, maximum: float = math.inf) -> float:
+    """A number flag that must be finite, positive and at most ``maximum`` (NaN and infinity are refused)."""
+    if not (math.isfinite(value) and 0 < value <= maximum):
+        limit = "" if math.isinf(maximum) else f" of at most {maximum:g}"
+        raise CliError(f"{flag}: expected a positive finite number{limit} [{unit}], got {value}")
+    return value
+
+
+def check_count(value: int | None, flag: str, low: int, high: int) -> int | None:
+    """An integer flag in [low, high] (``None``: not given)."""
+    if value is not None and not low <= value <= high:
+        raise CliError(f"{flag}: expected an integer in [{low}, {high}], got {value}")
+    return value
+
+
+def parse_noise_flag(text: str, flag: str = "--noise") -> tuple[str, float]:
+    """``KIND:SIGMA`` of a noise flag, with SIGMA at most ``MAX_SIGMA_M``."""
+    from estimation.noise import parse_noise_arg
+
+    try:
+        kind, sigma = parse_noise_arg(text)
+    except ValueError as exc:
+        raise CliError(f"{flag}: {exc}") from None
+    if sigma > MAX_SIGMA_M:
+        raise CliError(f"{flag}: SIGMA must be at most {MAX_SIGMA_M:g} m, got {sigma:g}")
+    return kind, sigma
+
+
+def output_dir(path: Path, flag: str = "--out") -> Path:
+    """Create and check the output folder of a command before it starts working."""
+    from sim.outputs import OutputPathError, check_output_dir
+
+    try:
+        return check_output_dir(path)
+    except OutputPathError as exc:
+        raise CliError(f"{flag}: {exc}") from None
+
+
+def output_file(path: Path, flag: str = "--out") -> Path:
+    """Check the output file of a command (its folder is created) before it starts working."""
+    from sim.outputs import OutputPathError, check_output_file
+
+    try:
+        return check_output_file(path)
+    except OutputPathError as exc:
+        raise CliError(f"{flag}: {exc}") from None
 
 
 def resolve_scenario_path(text: str) -> Path:
@@ -35,7 +111,7 @@ def resolve_scenario_path(text: str) -> Path:
 
 
 def _parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(
+    ap = _Parser(
         prog="sdaenav",
         description="Robot navigation among moving obstacles: MuJoCo episodes, SDAE-tuned EKF tracking, Rerun.",
     )
@@ -66,8 +142,10 @@ def _parser() -> argparse.ArgumentParser:
     sc = sub.add_parser("scenarios", help="list the shipped scenarios with one-line descriptions")
     sc.set_defaults(handler=cmd_scenarios)
 
-    view = sub.add_parser("view", help="open a recording in the Rerun viewer (or say how)")
-    view.add_argument("file", type=Path, help="a recording.rrd, or an episode output directory")
+    view = sub.add_parser("view", help="open recordings in one Rerun viewer (or say how)")
+    view.add_argument("files", type=Path, nargs="+", metavar="FILE",
+                      help="recording.rrd files or episode output directories; several open side by side in one "
+                           "viewer (one layout, each listed by scenario, estimator, planner and seed)")  # fmt: skip
     view.set_defaults(handler=cmd_view)
     train = sub.add_parser("train", help="train the paper's SDAE (or the DAE baseline) and write a checkpoint")
     train.add_argument("--out", type=Path, default=Path("checkpoints/sdae.pt"), metavar="FILE",
@@ -119,17 +197,27 @@ def _parser() -> argparse.ArgumentParser:
     bench.add_argument("--out", type=Path, default=None, metavar="DIR",
                        help="output folder (default: out/bench_tracking, or bench_out/planning)")  # fmt: skip
     bench.set_defaults(handler=cmd_bench)
+    from sim.sweep import add_sweep_parser  # sweep, sweep report, sweep compare (their code is in sim/sweep.py)
+
+    add_sweep_parser(sub)
     return ap
 
 
 def cmd_train(args: argparse.Namespace) -> int:
     """``sdaenav train``: train with progress and write a checkpoint."""
     from estimation.sdae import TrainingConfig, save_checkpoint, train_sdae
+    from sim.outputs import atomic_output
 
     try:
         hidden = tuple(int(h) for h in args.hidden.split(","))
     except ValueError:
         raise CliError(f"--hidden: expected comma-separated layer widths such as 20,20, got {args.hidden!r}") from None
+    if not (1 <= len(hidden) <= 8 and all(1 <= h <= 1000 for h in hidden)):
+        raise CliError(f"--hidden: expected 1 to 8 layer widths in [1, 1000], got {args.hidden!r}")
+    check_seed(args.seed)
+    check_count(args.epochs, "--epochs", 1, 10_000)
+    check_count(args.samples, "--samples", 10, 1_000_000)
+    output_file(args.out)
     changes = {"optimizer": args.optimizer, "hidden": hidden, "init": args.init}
     for key, value in (("epochs", args.epochs), ("n_samples", args.samples), ("seed", args.seed)):
         if value is not None:
@@ -139,7 +227,9 @@ def cmd_train(args: argparse.Namespace) -> int:
     except ValueError as exc:
         raise CliError(str(exc)) from None
     model, history = train_sdae(config, progress=True)
-    path = save_checkpoint(args.out, model, config, history=history)
+    with atomic_output(args.out) as tmp:  # a killed run leaves no half-written checkpoint
+        save_checkpoint(tmp, model, config, history=history)
+    path = args.out
     ratios = ", ".join(f"{k} {v:.2f}" for k, v in history.get("heldout_mse_ratio", {}).items())
     print(f"trained {len(hidden)}-hidden-layer network in {history['train_seconds']:.1f} s; held-out output/input "
           f"MSE: {ratios}")  # fmt: skip
@@ -158,45 +248,59 @@ def _read_tracks(path: Path, fmt: str, frame_period_s: float):
         raise CliError(str(exc)) from None
 
 
+def _track_inputs(args: argparse.Namespace) -> tuple[dict, dict | None, float | None]:
+    """Measurements, truth (or ``None``) and the true noise sigma (``None``: unknown) of ``sdaenav track``."""
+    import numpy as np
+
+    from estimation.offline import add_noise
+
+    kind, noise_sigma = parse_noise_flag(args.noise)
+    if args.trajectory is not None:
+        truth = _read_tracks(args.trajectory, args.format, args.frame_period)
+        return add_noise(truth, kind, noise_sigma, np.random.default_rng(args.seed)), truth, noise_sigma
+    measurements = _read_tracks(args.measurements, args.format, args.frame_period)
+    truth = _read_tracks(args.truth, args.format, args.frame_period) if args.truth is not None else None
+    return measurements, truth, None
+
+
 def cmd_track(args: argparse.Namespace) -> int:
     """``sdaenav track``: estimates.csv (and metrics.json when the truth is known)."""
-    from estimation.noise import parse_noise_arg
-    from estimation.offline import add_noise, offline_estimator_names, track_all, write_estimates, write_metrics
+    from estimation.offline import offline_estimator_names, track_all, write_estimates, write_metrics
+    from sim.outputs import atomic_output
 
     if args.estimator not in offline_estimator_names():
         raise CliError(f"--estimator: unknown {args.estimator!r}; expected one of: "
                        f"{', '.join(offline_estimator_names())}")  # fmt: skip
-    if args.frame_period <= 0:
-        raise CliError(f"--frame-period: expected a positive number of seconds, got {args.frame_period}")
-    true_sigma = None
-    if args.trajectory is not None:
-        truth = _read_tracks(args.trajectory, args.format, args.frame_period)
-        try:
-            kind, true_sigma = parse_noise_arg(args.noise)
-        except ValueError as exc:
-            raise CliError(f"--noise: {exc}") from None
-        measurements = add_noise(truth, kind, true_sigma, np.random.default_rng(args.seed))
-    else:
-        measurements = _read_tracks(args.measurements, args.format, args.frame_period)
-        truth = _read_tracks(args.truth, args.format, args.frame_period) if args.truth is not None else None
-    nominal = args.nominal_sigma if args.nominal_sigma is not None else (true_sigma or 0.1)
-    if not nominal > 0:
-        raise CliError(f"--nominal-sigma: expected a positive sigma in metres, got {nominal}")
+    check_positive(args.frame_period, "--frame-period", "s", maximum=60.0)
+    if args.nominal_sigma is not None:
+        check_positive(args.nominal_sigma, "--nominal-sigma", "m", maximum=MAX_SIGMA_M)
+    check_seed(args.seed)
+    parse_noise_flag(args.noise)
+    if args.truth is not None and args.measurements is None:
+        raise CliError("--truth: only with --measurements (--trajectory is the truth itself)")
     r_settings = _network_settings(args.estimator, args.checkpoint)
+    output_dir(args.out)
+    measurements, truth, true_sigma = _track_inputs(args)
+    nominal = args.nominal_sigma if args.nominal_sigma is not None else (true_sigma or 0.1)
     output = _checked(lambda: track_all(measurements, args.estimator, nominal, truth=truth, true_sigma_m=true_sigma,
                                         model=args.model, seed=args.seed, r_settings=r_settings))  # fmt: skip
-    args.out.mkdir(parents=True, exist_ok=True)
-    write_estimates(args.out / "estimates.csv", output)
+    with atomic_output(args.out / "estimates.csv") as tmp:
+        write_estimates(tmp, output)
     files = ["estimates.csv"]
     if output.metrics:
         config = {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items() if k != "handler"}
-        write_metrics(args.out / "metrics.json", output, config)
+        with atomic_output(args.out / "metrics.json") as tmp:
+            write_metrics(tmp, output, config)
         files.append("metrics.json")
         m = output.metrics
         ise, mae = m.get("mean_ise", float("nan")), m.get("mean_mae", float("nan"))
         print(f"{args.estimator}: {m['num_tracks']} tracks, pooled RMSE {m['pooled_rmse']:.4f} m, "
               f"mean ISE {ise:.4g}, mean MAE {mae:.4g} m")  # fmt: skip
     else:
+        if (args.out / "metrics.json").is_file():  # an earlier run's, with truth: not this run's output
+            (args.out / "metrics.json").unlink()
+            print(f"removed {args.out / 'metrics.json'} of an earlier run (no truth given: no metrics)",
+                  file=sys.stderr)  # fmt: skip
         print(f"{args.estimator}: {len(output.estimates)} tracks filtered (no truth given: no metrics)")
     print(f"outputs: {args.out}/ ({', '.join(files)})")
     return 0
@@ -225,13 +329,9 @@ def cmd_bench_planning(args: argparse.Namespace) -> int:
         raise CliError("--seeds: only for bench tracking (bench planning takes --episodes)")
     changes: dict = {}
     if args.episodes is not None:
-        if args.episodes < 1:
-            raise CliError(f"--episodes: expected at least 1 episode, got {args.episodes}")
-        changes["episodes"] = args.episodes
+        changes["episodes"] = check_count(args.episodes, "--episodes", 1, 100_000)
     if args.workers is not None:
-        if args.workers < 1:
-            raise CliError(f"--workers: expected at least 1 worker, got {args.workers}")
-        changes["workers"] = args.workers
+        changes["workers"] = check_count(args.workers, "--workers", 1, 64)
     planners = _name_list(args.planners, "--planners", planner_names(), KNOWN_PLANNERS)
     if planners is not None:
         changes["planners"] = planners
@@ -239,7 +339,7 @@ def cmd_bench_planning(args: argparse.Namespace) -> int:
     if predictors is not None:
         changes["predictors"] = predictors
     settings = PlanningBenchSettings.quick(**changes) if args.quick else PlanningBenchSettings(**changes)
-    out = args.out or Path("bench_out/planning")
+    out = output_dir(args.out or Path("bench_out/planning"))
     report = run_planning_benchmark(out, settings, progress=True)
     for bar in report.bars:
         print(bar.line())
@@ -260,9 +360,8 @@ def cmd_bench(args: argparse.Namespace) -> int:
     for flag in ("episodes", "workers", "planners", "predictors"):
         if getattr(args, flag) is not None:
             raise CliError(f"--{flag}: only for bench planning")
-    args.out = args.out or Path("out/bench_tracking")
-    if args.seeds is not None and args.seeds < 2:
-        raise CliError(f"--seeds: expected at least 2 seeds (for an interval), got {args.seeds}")
+    check_count(args.seeds, "--seeds", 2, 10_000)  # at least 2 seeds for an interval
+    args.out = output_dir(args.out or Path("out/bench_tracking"))
     report = run_tracking_benchmark(args.out, quick=args.quick, seeds=args.seeds, progress=True)
     for bar in report.bars:
         print(bar.line())
@@ -286,7 +385,18 @@ def _network_settings(estimator: str, checkpoint: Path | None) -> dict:
         raise CliError(f"--checkpoint: only the network estimators ({', '.join(NETWORK_R_NAMES)}) take a checkpoint")
     if not checkpoint.is_file():
         raise CliError(f"--checkpoint: {checkpoint}: no such file")
+    _check_checkpoint(checkpoint, estimator, "--checkpoint")
     return {"checkpoint": str(checkpoint)}
+
+
+def _check_checkpoint(checkpoint: str | Path, estimator: str, where: str) -> None:
+    """Load the checkpoint once: a damaged one, or one of another kind than ``estimator`` runs, is a usage error."""
+    from estimation.sdae import load_checkpoint_for
+
+    try:
+        load_checkpoint_for(checkpoint, estimator)
+    except ValueError as exc:
+        raise CliError(f"{where}: {exc}") from None
 
 
 def _checked(build):
@@ -297,64 +407,87 @@ def _checked(build):
         raise CliError(str(exc)) from None
 
 
-def cmd_run(args: argparse.Namespace) -> int:
-    """``sdaenav run``: one episode with outputs and (by default) a recording."""
-    from estimation.noise import parse_noise_arg
-    from estimation.registry import estimator_names
-    from planning.registry import make_planner, planner_names
-    from sim.episode import EpisodeSettings, run_episode
+def _run_scenario(args: argparse.Namespace):
+    """The scenario of ``sdaenav run`` with ``--noise`` and ``--duration`` applied and generated, and its seed."""
     from sim.generate import expand_generator
-    from sim.scenario import load_scenario
+    from sim.scenario import MAX_DURATION_S, ScenarioError, load_scenario
 
     scenario = load_scenario(resolve_scenario_path(args.scenario))
-    seed = scenario.seed if args.seed is None else args.seed
-    if seed < 0:
-        raise CliError(f"--seed: expected a non-negative integer, got {seed}")
+    seed = scenario.seed if args.seed is None else check_seed(args.seed)
     changes = {}
     if args.noise is not None:
-        try:
-            kind, sigma = parse_noise_arg(args.noise)
-        except ValueError as exc:
-            raise CliError(f"--noise: {exc}") from None
+        kind, sigma = parse_noise_flag(args.noise)
         changes["noise"] = replace(scenario.noise, kind=kind, sigma_m=sigma)
     if args.duration is not None:
-        if not args.duration > 0:
-            raise CliError(f"--duration: expected a positive number of seconds, got {args.duration}")
-        changes["duration_s"] = args.duration
+        changes["duration_s"] = check_positive(args.duration, "--duration", "s", maximum=MAX_DURATION_S)
     if changes:
-        scenario = scenario.with_overrides(**changes)
-    scenario = expand_generator(scenario, seed)
+        try:
+            scenario = scenario.with_overrides(**changes)
+        except ScenarioError as exc:  # e.g. too many physics steps: the flag made it so
+            flags = " / ".join(f"--{'duration' if k == 'duration_s' else k}" for k in changes)
+            raise CliError(f"{flags}: {exc}") from None
+    return expand_generator(scenario, seed), seed
+
+
+def _check_component(make, name: str, settings: dict, where: str) -> None:
+    """Build a component once to check its settings; a refusal names where the name and settings came from."""
+    try:
+        make(name, **settings)
+    except ValueError as exc:
+        raise CliError(f"{where}: {exc}") from None
+
+
+def _run_components(args: argparse.Namespace, scenario) -> tuple[str, dict]:
+    """Estimator name and settings of ``sdaenav run``; estimator and planner are checked by building them."""
+    from estimation.registry import estimator_names, make_estimator
+    from planning.registry import make_planner, planner_names
+
     if args.estimator is not None and args.estimator not in estimator_names():
         raise CliError(f"--estimator: unknown {args.estimator!r}; expected one of: {', '.join(estimator_names())}")
     if args.planner is not None and args.planner not in planner_names():
         raise CliError(f"--planner: unknown {args.planner!r}; expected one of: {', '.join(planner_names())}")
     est_name = args.estimator or scenario.estimator.name
-    est_settings = dict(scenario.estimator.settings) if est_name == scenario.estimator.name else {}
+    from_file = est_name == scenario.estimator.name
+    est_settings = dict(scenario.estimator.settings) if from_file else {}
+    est_where = f"{scenario.source}: field 'estimator'" if from_file else "--estimator"
     r_settings = _network_settings(est_name, args.checkpoint)
     if r_settings:
         est_settings["r_settings"] = {**est_settings.get("r_settings", {}), **r_settings}
-    from estimation.registry import make_estimator
-
-    _checked(lambda: make_estimator(est_name, **est_settings))
+    elif isinstance(est_settings.get("r_settings"), dict) and "checkpoint" in est_settings["r_settings"]:
+        _check_checkpoint(est_settings["r_settings"]["checkpoint"], est_name, f"{est_where}.r_settings.checkpoint")
+    _check_component(make_estimator, est_name, est_settings, est_where)
     plan_name = args.planner or scenario.planner.name
-    plan_settings = dict(scenario.planner.settings) if plan_name == scenario.planner.name else {}
-    _checked(lambda: make_planner(plan_name, **plan_settings))
-    out = args.out or Path("runs") / f"{scenario.name}_seed{seed}"
-    progress = sys.stderr.isatty() if args.progress is None else args.progress
-    settings = EpisodeSettings(
-        seed=seed,
-        estimator=est_name,
-        estimator_settings=est_settings,
-        planner=args.planner,
-        out_dir=out,
-        record=args.record,
-        plot=args.plot,
-        progress=progress,
-        end_on_collision=args.stop_on_collision,
-    )
-    result = run_episode(scenario, settings)
+    if plan_name == scenario.planner.name:
+        where = f"{scenario.source}: field 'planner'"
+        _check_component(make_planner, plan_name, dict(scenario.planner.settings), where)
+    else:
+        _check_component(make_planner, plan_name, {}, "--planner")
+    return est_name, est_settings
+
+
+def _interrupted_at_start_up(out: Path, summary: dict, cleared: bool) -> None:
+    """Leave ``episode.json`` (status ``interrupted``, no ticks) when Ctrl-C came before the episode's first tick."""
+    from sim.outputs import clear_stale_outputs, deferred_interrupts, outputs_present, write_episode_summary
+
+    with deferred_interrupts():  # a second Ctrl-C waits until the file is written
+        if not cleared:
+            clear_stale_outputs(out)
+        if not (out / "episode.json").is_file():  # (the episode itself wrote none)
+            outputs = sorted({"episode.json", *outputs_present(out)})
+            write_episode_summary(out, {**summary, "status": "interrupted", "interrupted_during": "start-up",
+                                        "metrics": {"ticks": 0}, "outputs": outputs})  # fmt: skip
+
+
+def _print_run_summary(scenario, seed: int, planner: str, result, out: Path, record: bool) -> None:
+    """The closing lines of ``sdaenav run``: status and figures, planner timing, the outputs written."""
+    from sim.outputs import outputs_present
+
     m = result.metrics
     clearance = m.get("min_clearance_m")
+    if not m.get("ticks"):
+        print(f"{scenario.name} seed {seed}: {result.status} before the first tick (no figures)")
+        print(f"outputs: {out}/ ({', '.join(outputs_present(out))})")
+        return
     print(
         f"{scenario.name} seed {seed}: {result.status} after {m.get('sim_time_s', 0.0):.1f} s simulated "
         f"({m.get('real_time_factor', 0.0):.0f}x real time); path {m.get('path_length_m', 0.0):.2f} m, "
@@ -364,18 +497,55 @@ def cmd_run(args: argparse.Namespace) -> int:
     stats = m.get("planner_statistics") or {}
     if "planner_ms_median" in m:
         print(
-            f"planner {settings.planner or scenario.planner.name}: {m['planner_ms_median']:.1f} ms per tick "
+            f"planner {planner}: {m['planner_ms_median']:.1f} ms per tick "
             f"(p95 {m['planner_ms_p95']:.1f}, max {m['planner_ms_max']:.1f}), {m.get('replans', 0)} re-plans, "
             f"{m.get('fallbacks', 0)} fallbacks"
             + (f", {stats['solver_failures']} solver failures" if "solver_failures" in stats else "")
             + f"; collisions {m.get('collisions', 0)}"
         )
-    files = (
-        ["episode.json", "robot.csv", "obstacles.csv"] + ["episode.png"] * args.plot + ["recording.rrd"] * args.record
-    )
+    files = outputs_present(out)
     print(f"outputs: {out}/ ({', '.join(files)})")
-    if args.record:
+    if record and "recording.rrd" in files:
         print(f"inspect: sdaenav view {out / 'recording.rrd'}")
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    """``sdaenav run``: one episode with outputs and (by default) a recording; Ctrl-C leaves an honest record."""
+    from sim.episode import EpisodeSettings, run_episode
+    from sim.outputs import clear_stale_outputs
+
+    scenario, seed = _run_scenario(args)
+    out = output_dir(args.out or Path("runs") / f"{scenario.name}_seed{seed}")
+    plan_name = args.planner or scenario.planner.name
+    summary = {"scenario": scenario, "seed": seed, "estimator": args.estimator or scenario.estimator.name,
+               "planner": plan_name}  # fmt: skip
+    cleared = False
+    try:
+        est_name, est_settings = _run_components(args, scenario)
+        stale = clear_stale_outputs(out)
+        cleared = True
+        if stale:
+            print(f"sdaenav: removed the outputs of an earlier run from {out}/: {', '.join(stale)}", file=sys.stderr)
+        settings = EpisodeSettings(
+            seed=seed,
+            estimator=est_name,
+            estimator_settings=est_settings,
+            planner=args.planner,
+            out_dir=out,
+            record=args.record,
+            plot=args.plot,
+            progress=sys.stderr.isatty() if args.progress is None else args.progress,
+            end_on_collision=args.stop_on_collision,
+        )
+        result = run_episode(scenario, settings)
+    except KeyboardInterrupt:
+        _interrupted_at_start_up(out, summary, cleared)
+        print(f"sdaenav: interrupted during start-up (no tick run); {out / 'episode.json'} says so", file=sys.stderr)
+        return EXIT_INTERRUPTED
+    _print_run_summary(scenario, seed, plan_name, result, out, args.record)
+    if result.status == "interrupted":
+        print(f"sdaenav: interrupted after {result.metrics.get('ticks', 0)} ticks; outputs in {out}/", file=sys.stderr)
+        return EXIT_INTERRUPTED
     return 0 if result.status != "physics_diverged" else 1
 
 
@@ -395,39 +565,62 @@ def cmd_scenarios(args: argparse.Namespace) -> int:
 
 
 def cmd_view(args: argparse.Namespace) -> int:
-    """``sdaenav view``: summarise a recording and open the viewer where a display exists."""
+    """``sdaenav view``: summarise recordings and open them in one viewer where a display exists."""
     from sim.recording import format_recording_summary, open_viewer, recording_summary
 
-    path = args.file / "recording.rrd" if args.file.is_dir() else args.file
-    if not path.is_file():
-        raise CliError(f"{path}: no such recording")
-    try:
-        summary = recording_summary(path)
-    except Exception as exc:  # a damaged or foreign file: say so in one line
-        raise CliError(f"{path}: not a readable Rerun recording ({exc})") from None
-    print(f"{path}: {len(summary.get('entities', {}))} entities")
-    print(format_recording_summary(summary))
-    print(open_viewer(path))
+    paths = [f / "recording.rrd" if f.is_dir() else f for f in args.files]
+    for path in paths:
+        if not path.is_file():
+            raise CliError(f"{path}: no such recording")
+        try:
+            summary = recording_summary(path)
+        except Exception as exc:  # a damaged or foreign file: say so in one line
+            raise CliError(f"{path}: not a readable Rerun recording ({exc})") from None
+        print(f"{path}: {len(summary.get('entities', {}))} entities")
+        print(format_recording_summary(summary))
+    print(open_viewer(paths))
     return 0
+
+
+def _error_text(exc: BaseException) -> str:
+    """The message of a user-facing error; an ``OSError`` as ``FILE: reason``."""
+    if isinstance(exc, OSError):
+        where = exc.filename if exc.filename is not None else ""
+        return f"{where}: {exc.strerror or exc}" if where else str(exc.strerror or exc)
+    return str(exc)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``sdaenav`` console script."""
     os.environ.setdefault("MUJOCO_GL", "disable")
-    from sim.scenario import ScenarioError
+    code = _main(argv)
+    if argv is None and threading.current_thread() is threading.main_thread():
+        # every output is written and closed: a Ctrl-C while the interpreter shuts down (library threads and exit
+        # hooks take up to a second) is ignored, so the status stays this one; Python resets handlers of its own
+        # to the default (death by SIGINT) late in shutdown, but leaves an ignored signal ignored. Only the
+        # console script's own process does this: an in-process caller keeps its handler.
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+    return code
 
-    args = _parser().parse_args(argv)
+
+def _main(argv: Sequence[str] | None) -> int:
+    """Parse and run one command; every user-facing failure is one line on stderr and an exit status."""
     try:
+        args = _parser().parse_args(argv)
         return args.handler(args)
-    except (CliError, ScenarioError) as exc:
-        print(f"sdaenav: error: {exc}", file=sys.stderr)
-        return EXIT_USAGE
-    except KeyboardInterrupt:
-        print("sdaenav: interrupted", file=sys.stderr)
-        return 130
+    except SystemExit as exc:  # a usage error (one line, see _Parser) or --help: its status, as a return value
+        return exc.code if isinstance(exc.code, int) else EXIT_USAGE
     except BrokenPipeError:  # output piped into a command that stopped reading (e.g. `| head`)
         sys.stderr.close()
         return 0
+    except (CliError, ValueError, OSError) as exc:  # ScenarioError, CheckpointError, a reader's ValueError, ...
+        if os.environ.get("SDAENAV_DEBUG"):
+            raise
+        print(f"sdaenav: error: {one_line(_error_text(exc))}", file=sys.stderr)
+        return EXIT_USAGE
+    except KeyboardInterrupt:
+        print("sdaenav: interrupted", file=sys.stderr)
+        return EXIT_INTERRUPTED
 
 
 if __name__ == "__main__":

@@ -24,7 +24,7 @@ from planning.interfaces import Planner, PlanningProblem, RobotState
 from planning.registry import make_planner
 from sim.detection import DetectionSettings, detect_obstacles
 from sim.environment import NavigationPhysics, NavigationTask, make_environment
-from sim.outputs import EpisodeWriter
+from sim.outputs import EpisodeWriter, atomic_output, deferred_interrupts, outputs_present
 from sim.records import EventRecord, ScanRecord, TickRecord, contact_onsets
 from sim.scenario import Scenario
 from sim.world import static_shapes
@@ -166,8 +166,9 @@ class EpisodeRunner:
             from sim.recording import EpisodeRecorder
 
             self.recorder = EpisodeRecorder(
-                Path(settings.out_dir) / "recording.rrd", scenario, self.physics.robot_radius_m
-            )
+                Path(settings.out_dir) / "recording.rrd", scenario, self.physics.robot_radius_m,
+                estimator=self.estimator.name, planner=self.planner.name,
+            )  # fmt: skip
 
     # ---------------------------------------------------------------------------------------------------------
     def _truth(self) -> ObstacleTruth:
@@ -290,10 +291,13 @@ class EpisodeRunner:
             self.recorder.log_static()
         self.estimator.reset()
         self.planner.reset(planning_problem(self.scenario, self.physics, self.settings.seed))
+        self._planner_ready = True
         ts = self.env.reset()
         clearance = self.task.last_clearance_m
         self._in_contact = False
         while True:
+            if self._stop:  # Ctrl-C during the previous tick
+                raise KeyboardInterrupt
             ending = self._ending(ts)
             events = self._episode_events(float(self.physics.data.time), clearance, ending)
             rec = self._tick(ts.observation, clearance, events)
@@ -315,48 +319,79 @@ class EpisodeRunner:
         bar = _progress_bar(n_ticks, self.scenario.name) if self.settings.progress else None
         wall0 = time.perf_counter()
         status = None
+        self.interrupted_during = None  # "loop", "closing" or "picture" when a Ctrl-C ended the episode
+        self._planner_ready = False
         try:
-            status = self._loop(ticks, bar)
+            with deferred_interrupts(raise_at=2) as self._stop:  # Ctrl-C ends the loop between ticks (a second: now)
+                status = self._loop(ticks, bar)
         except control.PhysicsError:
             status = "physics_diverged"
         except KeyboardInterrupt:
-            status = "interrupted"
+            status, self.interrupted_during = "interrupted", "loop"
         finally:
-            if bar is not None:
-                bar.close()
-            if self.writer is not None:
-                self.writer.close()
-            if self.recorder is not None:
-                if status in ("physics_diverged", "interrupted"):  # the other endings were logged with their tick
-                    t_last = ticks[-1].t_s if ticks else 0.0
-                    self.recorder.log_event(
-                        "episode", ENDING_LEVELS[status], f"episode ends: {status} after t = {t_last:.2f} s"
-                    )
-                self.recorder.close()
+            with deferred_interrupts() as late:  # a second Ctrl-C cannot cut the closing short
+                if self.writer is not None:  # the records are the whole ticks in the CSVs, no more
+                    del ticks[self.writer.ticks_written :]
+                self._close_outputs(status, ticks, bar)
             wall = time.perf_counter() - wall0
-        metrics = episode_metrics(ticks, self.scenario, self.task.collided, wall)
-        n = max(len(ticks), 1)
-        metrics["stage_ms_per_tick"] = {k: 1e3 * v / n for k, v in sorted(self.stage_s.items())}
-        metrics["planner_statistics"] = dict(self.planner.statistics())
-        result = EpisodeResult(status, metrics, ticks, self.settings.out_dir)
-        if self.writer is not None and self.settings.plot:
+        if late and status is not None and status != "interrupted":
+            status, self.interrupted_during = "interrupted", "closing"
+        with deferred_interrupts() as late:
+            metrics = episode_metrics(ticks, self.scenario, self.task.collided, wall)
+            n = max(len(ticks), 1)
+            metrics["stage_ms_per_tick"] = {k: 1e3 * v / n for k, v in sorted(self.stage_s.items())}
+            # a planner interrupted before its reset has no statistics yet (the MPC's need reset)
+            metrics["planner_statistics"] = dict(self.planner.statistics()) if self._planner_ready else {}
+            result = EpisodeResult(status, metrics, ticks, self.settings.out_dir)
+            self._write_summary(result)  # before the picture: a Ctrl-C while plotting cannot lose it
+        if self.writer is not None and self.settings.plot and not late:
             from sim.plots import plot_episode
 
-            plot_episode(ticks, self.scenario, status, Path(self.settings.out_dir) / "episode.png")
+            try:
+                with atomic_output(Path(self.settings.out_dir) / "episode.png") as tmp:
+                    plot_episode(ticks, self.scenario, status, tmp)
+            except KeyboardInterrupt:
+                late.count += 1
+                self.interrupted_during = self.interrupted_during or "picture"
+        while True:  # again, now with the picture; a Ctrl-C since the last summary makes the status say so
+            if late and result.status != "interrupted":
+                result.status, self.interrupted_during = "interrupted", self.interrupted_during or "closing"
+            with deferred_interrupts() as late:
+                self._write_summary(result)
+            if not late or result.status == "interrupted":
+                return result
+
+    def _close_outputs(self, status: str | None, ticks: list[TickRecord], bar) -> None:
+        """Close the progress bar, the CSVs and the recording (logging an ending the loop did not log)."""
+        if bar is not None:
+            bar.close()
         if self.writer is not None:
-            self.writer.write_summary(
-                {
-                    "scenario": self.scenario,
-                    "seed": self.settings.seed,
-                    "estimator": self.estimator.name,
-                    "planner": self.planner.name,
-                    "status": status,
-                    "metrics": metrics,
-                    "versions": _package_versions(),
-                    "outputs": sorted(p.name for p in Path(self.settings.out_dir).iterdir()),
-                }
-            )
-        return result
+            self.writer.close()
+        if self.recorder is not None:
+            if status in ("physics_diverged", "interrupted"):  # the other endings were logged with their tick
+                t_last = ticks[-1].t_s if ticks else 0.0
+                self.recorder.log_event(
+                    "episode", ENDING_LEVELS[status], f"episode ends: {status} after t = {t_last:.2f} s"
+                )
+            self.recorder.close()
+
+    def _write_summary(self, result: EpisodeResult) -> None:
+        """Write ``episode.json`` (when there is an output folder), listing the outputs that exist now."""
+        if self.writer is None:
+            return
+        summary = {
+            "scenario": self.scenario,
+            "seed": self.settings.seed,
+            "estimator": self.estimator.name,
+            "planner": self.planner.name,
+            "status": result.status,
+            "metrics": result.metrics,
+            "versions": _package_versions(),
+            "outputs": outputs_present(self.settings.out_dir),
+        }
+        if result.status == "interrupted":
+            summary["interrupted_during"] = self.interrupted_during
+        self.writer.write_summary(summary)
 
 
 def _progress_bar(total: int, name: str):
@@ -412,6 +447,25 @@ def planner_metrics(ticks: list[TickRecord]) -> dict[str, Any]:
     }
 
 
+def tracking_mot_metrics(ticks: list[TickRecord], max_range_m: float) -> dict[str, Any]:
+    """CLEAR MOT, IDF1, duplicate-track and OSPA scores of the episode's tracks (NaN written as ``None``).
+
+    An obstacle is scored at a tick only while some part of it is within the sensor's range ``max_range_m`` of the
+    robot (it could be seen); tracks on obstacles out of range count neither way.
+    """
+    from estimation.mot_metrics import MotFrame, mot_metrics
+
+    frames = []
+    for r in ticks:
+        xy = np.asarray(r.obstacle_xy_m, dtype=float).reshape(-1, 2)
+        reach = np.linalg.norm(xy - np.asarray(r.pose[:2], dtype=float), axis=1) - np.asarray(r.obstacle_radii_m)
+        tracks_xy = np.array([t.position_m[:2] for t in r.tracks], dtype=float).reshape(-1, 2)
+        frames.append(MotFrame(r.obstacle_ids, xy, np.array([t.track_id for t in r.tracks], dtype=int), tracks_xy,
+                               truth_counted=reach <= max_range_m))  # fmt: skip
+    scores = mot_metrics(frames)
+    return {k: None if isinstance(v, float) and not math.isfinite(v) else v for k, v in scores.items()}
+
+
 def episode_metrics(ticks: list[TickRecord], scenario: Scenario, collided: bool, wall_s: float) -> dict[str, Any]:
     """Navigation, contact, planner and tracking metrics of an episode (JSON-friendly floats)."""
     if not ticks:
@@ -440,6 +494,7 @@ def episode_metrics(ticks: list[TickRecord], scenario: Scenario, collided: bool,
         "mean_planner_ms": float(np.mean([r.planner_ms for r in ticks])),
         "tracking_rmse_m": float(np.sqrt(np.mean(np.square(errs)))) if len(errs) else None,
         "detections_per_tick": float(np.mean([len(r.detections_m) for r in ticks])),
+        "mot": tracking_mot_metrics(ticks, scenario.sensor.max_range_m),
     }
 
 

@@ -22,7 +22,9 @@ depends on what was asked before.
 from __future__ import annotations
 
 import abc
+import io
 import math
+import warnings
 from collections.abc import Callable
 from pathlib import Path
 
@@ -426,13 +428,48 @@ def _group_tracks(rows: list[tuple[float, int, float, float, int]], path: Path) 
     return tracks
 
 
-def _read_lines(path: Path) -> list[str]:
+def _read_text(path: Path) -> str:
+    """The whole file as text; a missing file, a folder or binary data is a ``ValueError`` naming the file."""
     try:
-        return path.read_text(encoding="utf-8-sig").splitlines()
+        return path.read_text(encoding="utf-8-sig")
     except FileNotFoundError:
         raise ValueError(f"{path}: no such trajectory file") from None
+    except IsADirectoryError:
+        raise ValueError(f"{path}: is a directory, expected a trajectory file") from None
     except UnicodeDecodeError:
         raise ValueError(f"{path}: not a UTF-8 text file") from None
+
+
+MAX_EXACT_ID = 2**53  # ids beyond this do not survive a float64 (the fast path leaves them to the exact one)
+
+
+def _fast_tracks(body: str, delimiter: str | None, to_time: Callable[[np.ndarray], np.ndarray]) -> Tracks | None:
+    """Parse rows ``a, id, x, y`` with numpy's C reader and group them by id; ``None`` on anything irregular.
+
+    A million rows take about a second (the line-by-line reader takes 20 s and 400 MB). Any row the fast path
+    cannot take as it is (a malformed or non-finite cell, a fractional or huge id, two rows of one id at one
+    time, no rows) makes it give up, and the exact reader then names the line that is wrong.
+    """
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # "input contained no data": an empty body is handled below
+            data = np.loadtxt(io.StringIO(body), delimiter=delimiter, comments=None, dtype=float, ndmin=2)
+    except ValueError:
+        return None
+    if data.shape[0] == 0 or data.shape[1] != 4 or not np.all(np.isfinite(data)):
+        return None
+    ids = data[:, 1]
+    if np.any(ids != np.round(ids)) or np.any(np.abs(ids) > MAX_EXACT_ID):
+        return None
+    times = to_time(data[:, 0])
+    order = np.lexsort((times, ids))  # by id, then time (stable: equal times keep file order)
+    ids, times, xy = ids[order], times[order], data[order, 2:4]
+    starts = np.flatnonzero(np.r_[True, ids[1:] != ids[:-1]])
+    same_track = ids[1:] == ids[:-1]
+    if np.any(same_track & (np.diff(times) <= 0)):
+        return None
+    bounds = np.r_[starts, len(ids)]
+    return {int(ids[a]): (times[a:b].copy(), xy[a:b].copy()) for a, b in zip(bounds[:-1], bounds[1:], strict=True)}
 
 
 def read_trajectory_csv(path: str | Path) -> Tracks:
@@ -442,10 +479,14 @@ def read_trajectory_csv(path: str | Path) -> Tracks:
     same time, raises ``ValueError`` naming the file and the line number.
     """
     p = Path(path)
-    lines = _read_lines(p)
-    if not lines or [c.strip() for c in lines[0].split(",")] != ["t", "id", "x", "y"]:
-        got = lines[0] if lines else ""
-        raise ValueError(f"{p}:1: expected the header 't,id,x,y', got {got!r}")
+    text = _read_text(p)
+    header, _, body = text.partition("\n")
+    if [c.strip() for c in header.split(",")] != ["t", "id", "x", "y"]:
+        raise ValueError(f"{p}:1: expected the header 't,id,x,y', got {header.rstrip(chr(13))!r}")
+    fast = _fast_tracks(body, ",", lambda t: t)
+    if fast is not None:
+        return fast
+    lines = text.splitlines()
     rows = []
     for number, line in enumerate(lines[1:], start=2):
         if not line.strip():
@@ -470,8 +511,12 @@ def read_eth_ucy(path: str | Path, frame_period_s: float, frame_id_step: int = E
     if frame_period_s <= 0 or frame_id_step <= 0:
         raise ValueError(f"frame_period_s and frame_id_step must be positive, got {frame_period_s}, {frame_id_step}")
     p = Path(path)
+    text = _read_text(p)
+    fast = _fast_tracks(text, None, lambda frame: frame / frame_id_step * frame_period_s)
+    if fast is not None:
+        return fast
     rows = []
-    for number, line in enumerate(_read_lines(p), start=1):
+    for number, line in enumerate(text.splitlines(), start=1):
         if not line.strip():
             continue
         cells = line.split()

@@ -69,9 +69,14 @@ def plot_episode(ticks: list[TickRecord], scenario: Scenario, status: str, path:
     if ticks:
         robot = np.array([r.pose[:2] for r in ticks])
         obstacles = np.array([r.obstacle_xy_m for r in ticks])  # (T, N, 2)
+        names = ticks[-1].obstacle_names
         for k in range(obstacles.shape[1]):
             ax.plot(obstacles[:, k, 0], obstacles[:, k, 1], color="tab:blue", lw=1, alpha=0.7)
-            ax.add_patch(Circle(obstacles[-1, k], ticks[-1].obstacle_radii_m[k], color="tab:blue", alpha=0.35))
+            radius = ticks[-1].obstacle_radii_m[k]
+            ax.add_patch(Circle(obstacles[-1, k], radius, color="tab:blue", alpha=0.35))
+            if k < len(names):  # the scenario's name, below the final circle (as in the recording)
+                ax.annotate(names[k], (obstacles[-1, k, 0], obstacles[-1, k, 1] - radius), xytext=(0, -3),
+                            textcoords="offset points", ha="center", va="top", fontsize=7, color="C0")  # fmt: skip
         dets = np.concatenate([r.detections_m for r in ticks if len(r.detections_m)] or [np.zeros((0, 2))])
         ax.scatter(dets[:, 0], dets[:, 1], s=3, color="tab:orange", label="detections", zorder=3)
         est = np.array([t.position_m for r in ticks for t in r.tracks]).reshape(-1, 2)

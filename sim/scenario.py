@@ -18,6 +18,22 @@ NOISE_ALPHA = {"white": 0.0, "pink": 1.0, "brown": 2.0, "blue": -1.0}
 
 GENERATOR_KINDS = ("none", "crossing_flows", "mixed")
 
+# Limits of physically meaningful values (a file outside them is refused on load, naming the field)
+MAX_DURATION_S = 3600.0  # longest episode [s] (36,000 control ticks at 0.1 s)
+MIN_PHYSICS_TIMESTEP_S = 1e-4  # below this a run takes hours for no accuracy gain [s]
+MAX_PHYSICS_TIMESTEP_S = 0.01  # above this the wheel contacts and motors are unstable [s]
+MAX_CONTROL_PERIOD_S = 1.0  # slowest control tick [s]
+MAX_PHYSICS_STEPS = 2_000_000  # duration_s / physics_timestep_s at most (about 1 h of wall time)
+MAX_COORDINATE_M = 1000.0  # every position and arena bound within +-1 km [m]
+MAX_SPEED_MPS = 20.0  # fastest obstacle speed or velocity component [m/s]
+MAX_RATE_RADPS = 20.0  # fastest turn or angular rate [rad/s]
+MAX_SIGMA_M = 10.0  # largest range-noise sigma [m]
+MAX_SEED = 2**63 - 1  # seeds are non-negative 64-bit integers
+MAX_ANGLE_RAD = 1000.0  # headings, yaws and phases within +-1000 rad (beyond, float angles lose precision)
+MIN_OBSTACLE_RADIUS_M = 0.05  # a thinner moving obstacle slips between the rangefinder's rays [m]
+MIN_SIZE_M = 0.01  # smallest static half extent or radius [m]
+ROBOT_CLEARANCE_M = 0.3  # start and goal keep the robot footprint (0.265 m) plus a little out of static obstacles
+
 MOTION_MODELS = (
     "constant_velocity",
     "unicycle",
@@ -276,9 +292,20 @@ _NESTED = {
 }
 
 
+def _short(value: Any, limit: int = 60) -> str:
+    """``repr(value)``, cut to ``limit`` characters (a 400-digit integer stays readable)."""
+    text = repr(value)
+    return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
 def _fail(where: str, path: str, expected: str, got: Any = None) -> ScenarioError:
-    got_txt = "" if got is None else f", got {got!r}"
+    got_txt = "" if got is None else f", got {_short(got)}"
     return ScenarioError(f"{where}: field '{path}': expected {expected}{got_txt}")
+
+
+def _finite(value: int | float) -> bool:
+    """A finite number that converts to float (a huge integer would raise ``OverflowError``)."""
+    return abs(value) <= 1e300 and math.isfinite(value)
 
 
 def _coerce(value: Any, annotation: str, where: str, path: str) -> Any:
@@ -286,7 +313,7 @@ def _coerce(value: Any, annotation: str, where: str, path: str) -> Any:
     if annotation == "float":
         if isinstance(value, bool) or not isinstance(value, int | float):
             raise _fail(where, path, "a number", value)
-        if not math.isfinite(value):
+        if not _finite(value):
             raise _fail(where, path, "a finite number", value)
         return float(value)
     if annotation == "int":
@@ -302,14 +329,21 @@ def _coerce(value: Any, annotation: str, where: str, path: str) -> Any:
             raise _fail(where, path, "true or false", value)
         return value
     if annotation == "tuple[float, float]":
-        if (
-            not isinstance(value, list)
-            or len(value) != 2
-            or any(isinstance(v, bool) or not isinstance(v, int | float) for v in value)
-        ):
-            raise _fail(where, path, "a pair of numbers [x, y]", value)
-        return (float(value[0]), float(value[1]))
+        return _coerce_pair(value, where, path)
     raise AssertionError(f"unsupported annotation {annotation}")
+
+
+def _coerce_pair(value: Any, where: str, path: str) -> tuple[float, float]:
+    """A TOML array of two finite numbers as an (x, y) tuple."""
+    if (
+        not isinstance(value, list)
+        or len(value) != 2
+        or any(isinstance(v, bool) or not isinstance(v, int | float) for v in value)
+    ):
+        raise _fail(where, path, "a pair of numbers [x, y]", value)
+    if not all(_finite(v) for v in value):
+        raise _fail(where, path, "a pair of finite numbers [x, y]", value)
+    return (float(value[0]), float(value[1]))
 
 
 def _build(cls: type, table: Any, where: str, path: str, skip: tuple[str, ...] = ()) -> Any:
@@ -400,7 +434,18 @@ def scenario_from_dict(data: dict[str, Any], where: str = "<scenario>") -> Scena
         source=where,
     )
     validate_scenario(scenario)
+    validate_motion_files(scenario)
+    _validate_components(scenario, where)
     return scenario
+
+
+def _validate_components(s: Scenario, where: str) -> None:
+    """The ``[estimator]`` and ``[planner]`` tables name registered components with plain finite settings."""
+    from estimation.registry import estimator_names
+    from planning.registry import planner_names
+
+    validate_component_settings(s.estimator, estimator_names(), where, "estimator")
+    validate_component_settings(s.planner, planner_names(), where, "planner")
 
 
 def load_scenario(path: str | Path) -> Scenario:
@@ -436,56 +481,114 @@ def validate_scenario(s: Scenario) -> None:
     """Check values and cross-field rules; raise :class:`ScenarioError` on the first violation."""
     w = s.source or "<scenario>"
     _check(bool(s.name.strip()), w, "name", "a non-empty string", s.name)
-    _check(s.duration_s > 0, w, "duration_s", "a positive duration [s]", s.duration_s)
-    _check(s.physics_timestep_s > 0, w, "physics_timestep_s", "a positive timestep [s]", s.physics_timestep_s)
-    _check(
-        s.control_period_s >= s.physics_timestep_s,
-        w, "control_period_s", "a period [s] >= physics_timestep_s", s.control_period_s,
-    )  # fmt: skip
-    ratio = s.control_period_s / s.physics_timestep_s
+    _check(0 <= s.seed <= MAX_SEED, w, "seed", f"an integer in [0, {MAX_SEED}]", s.seed)
+    _validate_timing(s, w)
+    _validate_arena_and_robot(s, w)
+    _check(1 <= s.sensor.num_rays <= 2048, w, "sensor.num_rays", "an integer in [1, 2048]", s.sensor.num_rays)
+    _check(0.5 <= s.sensor.max_range_m <= 100.0, w, "sensor.max_range_m", "a range in [0.5, 100] m",
+           s.sensor.max_range_m)  # fmt: skip
+    n = s.noise
+    _check(n.kind in NOISE_KINDS, w, "noise.kind", f"one of {', '.join(NOISE_KINDS)}", n.kind)
+    _check(0 <= n.sigma_m <= MAX_SIGMA_M, w, "noise.sigma_m", f"a sigma in [0, {MAX_SIGMA_M:g}] m", n.sigma_m)
+    _check(0 <= n.sigma_per_m <= 1.0, w, "noise.sigma_per_m", "a growth in [0, 1] m/m", n.sigma_per_m)
+    _check(0 <= n.dropout_prob < 1, w, "noise.dropout_prob", "a probability in [0, 1)", n.dropout_prob)
+    _validate_generator(s.generator, s.arena, w)
+    names: set[str] = set()
+    for i, o in enumerate(s.static_obstacles):
+        _validate_static(o, s.arena, names, w, f"static_obstacles[{i}]")
+    _validate_clear_of_statics(s, w)
+    for i, m in enumerate(s.moving_obstacles):
+        p = f"moving_obstacles[{i}]"
+        _check(bool(m.name) and m.name not in names, w, f"{p}.name", "a unique non-empty name", m.name)
+        names.add(m.name)
+        _check(MIN_OBSTACLE_RADIUS_M <= m.radius_m <= 2.0, w, f"{p}.radius_m",
+               f"a radius in [{MIN_OBSTACLE_RADIUS_M}, 2] m", m.radius_m)  # fmt: skip
+        _validate_motion(m.motion, s, m.radius_m, w, f"{p}.motion")
+
+
+def _validate_timing(s: Scenario, w: str) -> None:
+    """Duration, physics timestep and control period: positive, physically meaningful, and a bounded run."""
+    _check(0 < s.duration_s <= MAX_DURATION_S, w, "duration_s", f"a positive duration of at most {MAX_DURATION_S:g} s",
+           s.duration_s)  # fmt: skip
+    _check(s.duration_s >= s.control_period_s, w, "duration_s", "a duration of at least one control_period_s",
+           s.duration_s)  # fmt: skip
+    dt = s.physics_timestep_s
+    _check(MIN_PHYSICS_TIMESTEP_S <= dt <= MAX_PHYSICS_TIMESTEP_S, w, "physics_timestep_s",
+           f"a timestep in [{MIN_PHYSICS_TIMESTEP_S:g}, {MAX_PHYSICS_TIMESTEP_S:g}] s", dt)  # fmt: skip
+    _check(dt <= s.control_period_s <= MAX_CONTROL_PERIOD_S, w, "control_period_s",
+           f"a period in [physics_timestep_s, {MAX_CONTROL_PERIOD_S:g}] s", s.control_period_s)  # fmt: skip
+    ratio = s.control_period_s / dt
     _check(
         abs(ratio - round(ratio)) < 1e-6,
         w, "control_period_s", "an integer multiple of physics_timestep_s", s.control_period_s,
     )  # fmt: skip
-    _check(s.seed >= 0, w, "seed", "a non-negative integer", s.seed)
+    steps = s.duration_s / dt
+    _check(steps <= MAX_PHYSICS_STEPS, w, "duration_s",
+           f"at most {MAX_PHYSICS_STEPS:,} physics steps (duration_s / physics_timestep_s = {steps:,.0f})",
+           s.duration_s)  # fmt: skip
+
+
+def _validate_arena_and_robot(s: Scenario, w: str) -> None:
+    """Arena bounds, and the robot's start, goal and limits inside it."""
     a = s.arena
+    for key in ("x_min", "x_max", "y_min", "y_max"):
+        value = getattr(a, key)
+        _check(abs(value) <= MAX_COORDINATE_M, w, f"arena.{key}", f"a coordinate within +-{MAX_COORDINATE_M:g} m",
+               value)  # fmt: skip
     _check(a.x_max - a.x_min >= 1.0, w, "arena.x_max", "x_max at least 1 m above x_min", a.x_max)
     _check(a.y_max - a.y_min >= 1.0, w, "arena.y_max", "y_max at least 1 m above y_min", a.y_max)
     r = s.robot
     _check(_inside(a, r.start), w, "robot.start", "a point inside the arena", list(r.start))
     _check(_inside(a, r.goal), w, "robot.goal", "a point inside the arena", list(r.goal))
-    _check(r.goal_tolerance_m > 0, w, "robot.goal_tolerance_m", "a positive distance [m]", r.goal_tolerance_m)
-    _check(0 < r.max_speed_mps <= 2.0, w, "robot.max_speed_mps", "a speed in (0, 2] m/s", r.max_speed_mps)
-    _check(r.max_turn_rate_radps > 0, w, "robot.max_turn_rate_radps", "a positive rate", r.max_turn_rate_radps)
-    _check(1 <= s.sensor.num_rays <= 2048, w, "sensor.num_rays", "an integer in [1, 2048]", s.sensor.num_rays)
-    _check(s.sensor.max_range_m > 0, w, "sensor.max_range_m", "a positive range [m]", s.sensor.max_range_m)
-    n = s.noise
-    _check(n.kind in NOISE_KINDS, w, "noise.kind", f"one of {', '.join(NOISE_KINDS)}", n.kind)
-    _check(n.sigma_m >= 0, w, "noise.sigma_m", "a non-negative sigma [m]", n.sigma_m)
-    _check(n.sigma_per_m >= 0, w, "noise.sigma_per_m", "a non-negative growth [m/m]", n.sigma_per_m)
-    _check(0 <= n.dropout_prob < 1, w, "noise.dropout_prob", "a probability in [0, 1)", n.dropout_prob)
-    _validate_generator(s.generator, a, w)
-    margin = 0.35  # the robot footprint (0.23 m) plus a little room, from every wall [m]
+    _check(0.01 <= r.goal_tolerance_m <= 5.0, w, "robot.goal_tolerance_m", "a distance in [0.01, 5] m",
+           r.goal_tolerance_m)  # fmt: skip
+    _check(0.01 <= r.max_speed_mps <= 2.0, w, "robot.max_speed_mps", "a speed in [0.01, 2] m/s", r.max_speed_mps)
+    _check(0.01 <= r.max_turn_rate_radps <= MAX_RATE_RADPS, w, "robot.max_turn_rate_radps",
+           f"a rate in [0.01, {MAX_RATE_RADPS:g}] rad/s", r.max_turn_rate_radps)  # fmt: skip
+    _check(abs(r.start_heading_rad) <= MAX_ANGLE_RAD, w, "robot.start_heading_rad",
+           f"an angle within +-{MAX_ANGLE_RAD:g} rad", r.start_heading_rad)  # fmt: skip
+    margin = 0.35  # the robot footprint (0.265 m) plus a little room, from every wall [m]
     for key, xy in (("robot.start", r.start), ("robot.goal", r.goal)):
         ok = a.x_min + margin <= xy[0] <= a.x_max - margin and a.y_min + margin <= xy[1] <= a.y_max - margin
         _check(ok, w, key, f"a point at least {margin} m inside the arena walls", list(xy))
-    names: set[str] = set()
-    for i, o in enumerate(s.static_obstacles):
-        p = f"static_obstacles[{i}]"
-        _check(o.shape in ("box", "cylinder"), w, f"{p}.shape", "'box' or 'cylinder'", o.shape)
-        _check(bool(o.name) and o.name not in names, w, f"{p}.name", "a unique non-empty name", o.name)
-        names.add(o.name)
-        _check(_inside(a, o.center), w, f"{p}.center", "a point inside the arena", list(o.center))
-        if o.shape == "box":
-            _check(min(o.size) > 0, w, f"{p}.size", "positive half extents [m]", list(o.size))
-        else:
-            _check(o.radius_m > 0, w, f"{p}.radius_m", "a positive radius [m]", o.radius_m)
-    for i, m in enumerate(s.moving_obstacles):
-        p = f"moving_obstacles[{i}]"
-        _check(bool(m.name) and m.name not in names, w, f"{p}.name", "a unique non-empty name", m.name)
-        names.add(m.name)
-        _check(0 < m.radius_m <= 2.0, w, f"{p}.radius_m", "a radius in (0, 2] m", m.radius_m)
-        _validate_motion(m.motion, s, w, f"{p}.motion")
+
+
+def _validate_static(o: StaticObstacleSpec, a: Arena, names: set[str], w: str, p: str) -> None:
+    """One static obstacle: shape, unique name, centre in the arena, positive size no larger than the arena."""
+    _check(o.shape in ("box", "cylinder"), w, f"{p}.shape", "'box' or 'cylinder'", o.shape)
+    _check(bool(o.name) and o.name not in names, w, f"{p}.name", "a unique non-empty name", o.name)
+    names.add(o.name)
+    _check(_inside(a, o.center), w, f"{p}.center", "a point inside the arena", list(o.center))
+    _check(abs(o.yaw_rad) <= MAX_ANGLE_RAD, w, f"{p}.yaw_rad", f"an angle within +-{MAX_ANGLE_RAD:g} rad", o.yaw_rad)
+    span = max(a.x_max - a.x_min, a.y_max - a.y_min)
+    if o.shape == "box":
+        _check(MIN_SIZE_M <= min(o.size) and max(o.size) <= span, w, f"{p}.size",
+               f"half extents in [{MIN_SIZE_M}, {span:g}] m", list(o.size))  # fmt: skip
+    else:
+        _check(MIN_SIZE_M <= o.radius_m <= span, w, f"{p}.radius_m", f"a radius in [{MIN_SIZE_M}, {span:g}] m",
+               o.radius_m)  # fmt: skip
+
+
+def static_distance_m(o: StaticObstacleSpec, xy: tuple[float, float]) -> float:
+    """Distance from the point ``xy`` to the static obstacle ``o`` [m] (0 inside it).
+
+    Box: the point in the box frame (rotated by -yaw), then the norm of its excess over the half extents.
+    """
+    dx, dy = xy[0] - o.center[0], xy[1] - o.center[1]
+    if o.shape == "cylinder":
+        return max(0.0, math.hypot(dx, dy) - o.radius_m)
+    c, s = math.cos(o.yaw_rad), math.sin(o.yaw_rad)
+    u, v = c * dx + s * dy, -s * dx + c * dy
+    return math.hypot(max(0.0, abs(u) - o.size[0]), max(0.0, abs(v) - o.size[1]))
+
+
+def _validate_clear_of_statics(s: Scenario, w: str) -> None:
+    """The robot's start and goal leave its footprint out of every static obstacle."""
+    for key, xy in (("robot.start", s.robot.start), ("robot.goal", s.robot.goal)):
+        for i, o in enumerate(s.static_obstacles):
+            _check(static_distance_m(o, xy) >= ROBOT_CLEARANCE_M, w, key,
+                   f"a point at least {ROBOT_CLEARANCE_M} m from static_obstacles[{i}] ({o.name!r})",
+                   list(xy))  # fmt: skip
 
 
 def _validate_generator(g: GeneratorSpec, a: Arena, w: str) -> None:
@@ -496,14 +599,16 @@ def _validate_generator(g: GeneratorSpec, a: Arena, w: str) -> None:
            "an integer in [0, num_obstacles]", g.num_obstacles_min)  # fmt: skip
     _check(0 < g.speed_min_mps <= g.speed_max_mps, w, "generator.speed_max_mps", "speeds 0 < min <= max [m/s]",
            g.speed_max_mps)  # fmt: skip
-    _check(0 < g.radius_min_m <= g.radius_max_m <= 2.0, w, "generator.radius_max_m", "radii 0 < min <= max <= 2 m",
-           g.radius_max_m)  # fmt: skip
-    _check(g.keep_out_m >= 0, w, "generator.keep_out_m", "a non-negative distance [m]", g.keep_out_m)
+    _check(MIN_OBSTACLE_RADIUS_M <= g.radius_min_m <= g.radius_max_m <= 2.0, w, "generator.radius_max_m",
+           f"radii {MIN_OBSTACLE_RADIUS_M} <= min <= max <= 2 m", g.radius_max_m)  # fmt: skip
+    half_diagonal = 0.5 * math.hypot(a.x_max - a.x_min, a.y_max - a.y_min)
+    _check(0 <= g.keep_out_m <= half_diagonal, w, "generator.keep_out_m",
+           f"a distance in [0, {half_diagonal:.1f}] m (half the arena's diagonal)", g.keep_out_m)  # fmt: skip
     _check(0.0 <= g.static_prob <= 1.0, w, "generator.static_prob", "a probability in [0, 1]", g.static_prob)
     _check(0 <= g.num_static_min <= g.num_static_max <= 20, w, "generator.num_static_max",
            "counts 0 <= num_static_min <= num_static_max <= 20", g.num_static_max)  # fmt: skip
-    _check(0 < g.static_size_min_m <= g.static_size_max_m <= 5.0, w, "generator.static_size_max_m",
-           "sizes 0 < min <= max <= 5 m", g.static_size_max_m)  # fmt: skip
+    _check(MIN_SIZE_M <= g.static_size_min_m <= g.static_size_max_m <= 5.0, w, "generator.static_size_max_m",
+           f"sizes {MIN_SIZE_M} <= min <= max <= 5 m", g.static_size_max_m)  # fmt: skip
     if g.kind == "mixed":
         # start and goal are drawn 1 m inside the walls (sim.generate.START_GOAL_WALL_MARGIN_M)
         span = math.hypot(a.x_max - a.x_min - 2.0, a.y_max - a.y_min - 2.0)
@@ -512,23 +617,99 @@ def _validate_generator(g: GeneratorSpec, a: Arena, w: str) -> None:
                g.start_goal_min_dist_m)  # fmt: skip
 
 
-def _validate_motion(mo: MotionSpec, s: Scenario, w: str, p: str) -> None:
+def _validate_motion(mo: MotionSpec, s: Scenario, radius_m: float, w: str, p: str) -> None:
+    """Values of one obstacle's motion: the model's own parameters, speeds and rates bounded, positions in reach."""
     _check(mo.model in MOTION_MODELS, w, f"{p}.model", f"one of {', '.join(MOTION_MODELS)}", mo.model)
+    for key in ("start", "center", "offset"):
+        xy = getattr(mo, key)
+        _check(max(abs(xy[0]), abs(xy[1])) <= MAX_COORDINATE_M, w, f"{p}.{key}",
+               f"coordinates within +-{MAX_COORDINATE_M:g} m", list(xy))  # fmt: skip
+    _check(max(abs(mo.velocity[0]), abs(mo.velocity[1])) <= MAX_SPEED_MPS, w, f"{p}.velocity",
+           f"components within +-{MAX_SPEED_MPS:g} m/s", list(mo.velocity))  # fmt: skip
+    for key in ("speed_mps", "speed_amplitude_mps", "max_speed_mps"):
+        _check(abs(getattr(mo, key)) <= MAX_SPEED_MPS, w, f"{p}.{key}", f"a speed within +-{MAX_SPEED_MPS:g} m/s",
+               getattr(mo, key))  # fmt: skip
+    for key in ("heading_rad", "phase_rad"):
+        _check(abs(getattr(mo, key)) <= MAX_ANGLE_RAD, w, f"{p}.{key}", f"an angle within +-{MAX_ANGLE_RAD:g} rad",
+               getattr(mo, key))  # fmt: skip
+    for key in ("turn_rate_radps", "turn_rate_amplitude_radps", "angular_speed_radps"):
+        _check(abs(getattr(mo, key)) <= MAX_RATE_RADPS, w, f"{p}.{key}", f"a rate within +-{MAX_RATE_RADPS:g} rad/s",
+               getattr(mo, key))  # fmt: skip
     if mo.model == "unicycle":
         _check(mo.speed_period_s > 0, w, f"{p}.speed_period_s", "a positive period [s]", mo.speed_period_s)
         _check(mo.turn_rate_period_s > 0, w, f"{p}.turn_rate_period_s", "a positive period [s]",
                mo.turn_rate_period_s)  # fmt: skip
     elif mo.model == "circular":
-        _check(mo.circle_radius_m > 0, w, f"{p}.circle_radius_m", "a positive radius [m]", mo.circle_radius_m)
+        _check(0 < mo.circle_radius_m <= MAX_COORDINATE_M, w, f"{p}.circle_radius_m", "a positive radius [m]",
+               mo.circle_radius_m)  # fmt: skip
     elif mo.model == "random_acceleration":
-        _check(mo.accel_sigma_mps2 >= 0, w, f"{p}.accel_sigma_mps2", "a non-negative sigma", mo.accel_sigma_mps2)
-        _check(mo.max_speed_mps > 0, w, f"{p}.max_speed_mps", "a positive speed [m/s]", mo.max_speed_mps)
+        _validate_random_acceleration(mo, s.arena, radius_m, w, p)
     elif mo.model == "stop_and_go":
         _check(mo.go_s > 0, w, f"{p}.go_s", "a positive duration [s]", mo.go_s)
         _check(mo.stop_s >= 0, w, f"{p}.stop_s", "a non-negative duration [s]", mo.stop_s)
     elif mo.model in ("trajectory", "eth_ucy"):
         _check(bool(mo.file), w, f"{p}.file", "a path to a trajectory file")
         _check(s.resolve_path(mo.file).is_file(), w, f"{p}.file", "an existing file", mo.file)
-        _check(mo.time_offset_s >= 0, w, f"{p}.time_offset_s", "a non-negative time [s]", mo.time_offset_s)
+        _check(0 <= mo.time_offset_s <= 1e6, w, f"{p}.time_offset_s", "a time in [0, 1e6] s", mo.time_offset_s)
         if mo.model == "eth_ucy":
-            _check(mo.frame_period_s > 0, w, f"{p}.frame_period_s", "a positive period [s]", mo.frame_period_s)
+            _check(0 < mo.frame_period_s <= 60.0, w, f"{p}.frame_period_s", "a period in (0, 60] s",
+                   mo.frame_period_s)  # fmt: skip
+
+
+def _validate_random_acceleration(mo: MotionSpec, a: Arena, radius_m: float, w: str, p: str) -> None:
+    """Random acceleration: sigma and speed cap, and (with walls) a start inside the walls, where it reflects."""
+    _check(0 <= mo.accel_sigma_mps2 <= 100.0, w, f"{p}.accel_sigma_mps2", "a sigma in [0, 100] m/s^2",
+           mo.accel_sigma_mps2)  # fmt: skip
+    _check(mo.max_speed_mps > 0, w, f"{p}.max_speed_mps", "a positive speed [m/s]", mo.max_speed_mps)
+    if a.walls:
+        x, y = mo.start
+        ok = a.x_min + radius_m <= x <= a.x_max - radius_m and a.y_min + radius_m <= y <= a.y_max - radius_m
+        _check(ok, w, f"{p}.start", "a point inside the arena walls (inset by the radius)", list(mo.start))
+
+
+def validate_motion_files(s: Scenario) -> None:
+    """Read every file a motion replays, as the episode will: a bad file or a missing track id is an error.
+
+    The message names the scenario file and the field, then the data file and its line (the reader's words).
+    """
+    from sim.motion import read_eth_ucy, read_trajectory_csv  # here: sim.motion imports this module
+
+    w = s.source or "<scenario>"
+    for i, m in enumerate(s.moving_obstacles):
+        mo, p = m.motion, f"moving_obstacles[{i}].motion"
+        if mo.model not in ("trajectory", "eth_ucy"):
+            continue
+        path = s.resolve_path(mo.file)
+        try:
+            tracks = read_trajectory_csv(path) if mo.model == "trajectory" else read_eth_ucy(path, mo.frame_period_s)
+        except ValueError as exc:
+            raise ScenarioError(f"{w}: field '{p}.file': {exc}") from None
+        known = ", ".join(str(k) for k in list(tracks)[:10]) + (", ..." if len(tracks) > 10 else "")
+        _check(mo.track_id in tracks, w, f"{p}.track_id", f"an id in {mo.file} ({known})", mo.track_id)
+
+
+def validate_component_settings(table: ComponentSpec, known_names: list[str], w: str, path: str) -> None:
+    """A ``[planner]`` / ``[estimator]`` table: a registered name, and settings of plain finite values.
+
+    Whether each setting is one the component takes, of the right type, is checked when it is built (the
+    factory registry names the setting); here a value that no component could use is refused with its field.
+    """
+    _check(table.name in known_names, w, f"{path}.name", f"one of {', '.join(known_names)}", table.name)
+    for key, value in table.settings.items():
+        _check_plain_value(value, w, f"{path}.{key}")
+
+
+def _check_plain_value(value: Any, w: str, path: str) -> None:
+    """A setting value: a finite number, string, bool, or a list / table of those."""
+    if isinstance(value, dict):
+        for key, item in value.items():
+            _check_plain_value(item, w, f"{path}.{key}")
+    elif isinstance(value, list):
+        for k, item in enumerate(value):
+            _check_plain_value(item, w, f"{path}[{k}]")
+    elif isinstance(value, float):
+        _check(math.isfinite(value), w, path, "a finite number", value)
+    elif isinstance(value, int) and not isinstance(value, bool):
+        _check(abs(value) <= 2**63, w, path, "an integer within 64 bits", value)
+    else:
+        _check(isinstance(value, str | bool), w, path, "a number, string, true/false, or an array of them", value)

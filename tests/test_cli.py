@@ -24,7 +24,7 @@ def test_run_writes_outputs_and_a_recording_with_one_row_per_tick(tmp_path, caps
     rec = recording_summary(out / "recording.rrd")
     ents = rec["entities"]
     for path in ("world/arena", "world/goal", "world/robot", "world/rays/hits", "world/rays/misses",
-                 "world/obstacles/0/truth", "world/detections", "world/tracks/0/estimate",
+                 "world/obstacles/obstacle1/truth", "world/detections", "world/tracks/0/estimate",
                  "world/tracks/0/covariance", "world/tracks/0/prediction", "world/plan",
                  "metrics/clearance_m", "timing/estimator_ms"):  # fmt: skip
         assert path in ents, path
@@ -87,8 +87,14 @@ def test_train_writes_a_checkpoint_that_run_and_track_accept(tmp_path, capsys):
     traj.write_text("t,id,x,y\n" + "\n".join(f"{0.1 * k:.1f},0,{0.05 * k:.3f},0" for k in range(60)) + "\n")
     assert main(["track", "--trajectory", str(traj), "--estimator", "sdae", "--checkpoint", str(ckpt), "--out",
                  str(tmp_path / "t")]) == 0  # fmt: skip
+    assert main(["run", "paper_scenario3", "--duration", "0.5", "--estimator", "sdae-paper", "--checkpoint",
+                 str(ckpt), "--no-record", "--out", str(tmp_path / "r")]) == 0  # fmt: skip
+    capsys.readouterr()
+    # a checkpoint of another kind (this stacked one as the one-layer DAE) is refused, not run under the wrong name
     assert main(["run", "paper_scenario3", "--duration", "0.5", "--estimator", "dae", "--checkpoint", str(ckpt),
-                 "--no-record", "--out", str(tmp_path / "r")]) == 0  # fmt: skip
+                 "--no-record", "--out", str(tmp_path / "r")]) == 2  # fmt: skip
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "mine.pt" in err[0] and "kind dae" in err[0]
 
 
 @pytest.mark.parametrize("command", ["track", "run"])

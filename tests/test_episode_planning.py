@@ -147,18 +147,15 @@ def test_recording_has_plans_discs_and_events(scripted):
 
 
 def test_recorded_discs_are_the_planner_discs(scripted):
-    from rerun.chunk import RrdReader
+    from sim.recording import entity_rows
 
     res, out = scripted
-    rows = {}
-    for chunk in RrdReader(out / "recording.rrd").stream().filter(content="world/plan/obstacle_discs", is_static=False):
-        batch = chunk.to_record_batch()
-        rows.update(zip(batch.column("tick").to_pylist(), batch.column("LineStrips2D:strips").to_pylist(), strict=True))
+    rows = entity_rows(out / "recording.rrd", "world/plan/obstacle_discs", "LineStrips3D:strips")
     k = 2
     discs = res.ticks[k].obstacle_discs_m
     assert len(discs) == 3 and len(rows[k]) == 3
     for (x, y, r), strip in zip(discs, rows[k], strict=True):
-        np.testing.assert_allclose(np.array(strip), circle_strip(np.array([x, y]), r), atol=1e-4)
+        np.testing.assert_allclose(np.array(strip)[:, :2], circle_strip(np.array([x, y]), r), atol=1e-4)
     assert rows[FALLBACK_TICKS[0]] == []  # the fallback avoided nothing
 
 
@@ -202,10 +199,13 @@ def test_stopping_at_a_collision_and_ctrl_c_are_logged(tmp_path):
     s = load_scenario(SCENARIO_DIR / "paper_scenario3.toml").with_overrides(duration_s=9.0)
     res = run_episode(s, EpisodeSettings(seed=0, planner="go-to-goal", out_dir=tmp_path / "c", record=True))
     assert res.status == "collision" and res.metrics["collisions"] == 1
-    texts = [e["text"] for e in recording_summary(tmp_path / "c" / "recording.rrd")["events"]]
+    events = recording_summary(tmp_path / "c" / "recording.rrd")["events"]
+    texts = [e["text"] for e in events if e["entity"] == "events/episode"]
     assert texts[0].startswith("collision at") and texts[-1].startswith("episode ends: collision")
     register_planner("test-interrupt-rec", Interrupting)
     res = run_episode(s, EpisodeSettings(seed=0, planner="test-interrupt-rec", out_dir=tmp_path / "i", record=True))
     assert res.status == "interrupted"
-    (event,) = recording_summary(tmp_path / "i" / "recording.rrd")["events"]
+    (event,) = [
+        e for e in recording_summary(tmp_path / "i" / "recording.rrd")["events"] if e["entity"] == "events/episode"
+    ]
     assert event["level"] == "WARN" and "interrupted" in event["text"] and event["tick"] == len(res.ticks) - 1

@@ -11,12 +11,19 @@ from rerun.chunk import RrdReader
 from estimation.interfaces import PredictedPath, TrackEstimate
 from sim.recording import (
     CHI2_95_2D_RADIUS,
+    LAYER_Z_M,
+    MIN_ELLIPSE_SEMI_AXIS_M,
+    PLOTS,
     EpisodeRecorder,
     circle_strip,
+    classify_hits,
     covariance_ellipses,
+    entity_rows,
     format_recording_summary,
     open_viewer,
+    prediction_steps,
     recording_id_for,
+    recording_name_for,
     recording_summary,
 )
 from sim.records import ScanRecord, TickRecord
@@ -108,24 +115,19 @@ def recorded(tmp_path_factory):
 
 
 def _column(path, entity, component):
-    """Rows of one component of one entity on the ``tick`` timeline, as {tick: value}."""
-    rows = {}
-    for chunk in RrdReader(path).stream().filter(content=entity, is_static=False):
-        if chunk.entity_path != "/" + entity:
-            continue
-        batch = chunk.to_record_batch()
-        if component in batch.schema.names:
-            rows.update(zip(batch.column("tick").to_pylist(), batch.column(component).to_pylist(), strict=True))
-    return dict(sorted(rows.items()))
+    """Rows of one component of one entity on the ``tick`` timeline, as {tick: value} (static rows left out)."""
+    return {k: v for k, v in entity_rows(path, entity, component).items() if k is not None}
 
 
 PER_TICK = [
     "world/robot",
     "world/robot/path",
     "world/rays/hits",
+    "world/rays/obstacle_hits",
     "world/rays/misses",
-    "world/obstacles/0/truth",
-    "world/obstacles/1/truth",
+    "world/obstacles/walker_a/truth",
+    "world/obstacles/walker_a/label",
+    "world/obstacles/walker_b/truth",
     "world/detections",
     "world/tracks/1/estimate",
     "world/tracks/1/covariance",
@@ -176,7 +178,7 @@ def test_disappearing_track_is_cleared(recorded):
 
 def test_blueprint_embedded(recorded):
     views = recorded[2]["blueprint_views"]
-    assert "2D" in views
+    assert "3D" in views
     assert "TimeSeries" in views
 
 
@@ -219,29 +221,169 @@ def test_closed_recorder_rejects_ticks(tmp_path):
     assert recording_summary(tmp_path / "x.rrd")["num_ticks"] == 0
 
 
+def _xy_rows(strips):
+    """The (x, y) of every strip of one row, dropping the layer z."""
+    return [np.array(strip)[:, :2] for strip in strips]
+
+
 def test_logged_geometry_reads_back(recorded):
     path = recorded[0]
     ticks = _ticks()
-    hits = _column(path, "world/rays/hits", "LineStrips2D:strips")
-    misses = _column(path, "world/rays/misses", "LineStrips2D:strips")
+    rays = {kind: _column(path, f"world/rays/{kind}", "LineStrips3D:strips") for kind in ("hits", "obstacle_hits",
+                                                                                       "misses")}  # fmt: skip
     for k, tick in enumerate(ticks):
         ends = tick.scan.endpoints()
-        assert len(hits[k]) == tick.scan.hit.sum() and len(misses[k]) == (~tick.scan.hit).sum()
-        np.testing.assert_allclose(np.array(hits[k])[:, 1], ends[tick.scan.hit], atol=1e-5)
-        np.testing.assert_allclose(np.array(hits[k])[:, 0], np.broadcast_to(tick.pose[:2], (len(hits[k]), 2)))
-    cov = _column(path, "world/tracks/1/covariance", "LineStrips2D:strips")
+        kinds = classify_hits(ends, tick.scan.hit, tick.obstacle_xy_m, tick.obstacle_radii_m)
+        for kind, code in (("hits", 1), ("obstacle_hits", 2), ("misses", 0)):
+            got = _xy_rows(rays[kind][k])
+            assert len(got) == np.count_nonzero(kinds == code)
+            if got:
+                np.testing.assert_allclose(np.array(got)[:, 1], ends[kinds == code], atol=1e-5)
+                np.testing.assert_allclose(np.array(got)[:, 0], np.broadcast_to(tick.pose[:2], (len(got), 2)))
+    cov = _column(path, "world/tracks/1/covariance", "LineStrips3D:strips")
     track = ticks[0].tracks[0]
-    expected = covariance_ellipses(track.position_m, track.covariance[:2, :2])[0]
-    np.testing.assert_allclose(np.array(cov[0][0]), expected, atol=1e-5)
-    prediction = _column(path, "world/tracks/1/prediction", "LineStrips2D:strips")
-    assert len(prediction[0]) == 1 + 3  # the predicted path and three ellipses
-    np.testing.assert_allclose(np.array(prediction[0][0])[1:], ticks[0].predictions[0].means_m, atol=1e-5)
-    plan = _column(path, "world/plan", "LineStrips2D:strips")
+    expected = covariance_ellipses(track.position_m, track.covariance[:2, :2], min_semi_axis_m=MIN_ELLIPSE_SEMI_AXIS_M)
+    np.testing.assert_allclose(_xy_rows(cov[0])[0], expected[0], atol=1e-5)
+    prediction = _column(path, "world/tracks/1/prediction", "LineStrips3D:strips")
+    assert len(prediction[0]) == 1  # the predicted path
+    np.testing.assert_allclose(_xy_rows(prediction[0])[0][1:], ticks[0].predictions[0].means_m, atol=1e-5)
+    plan = _column(path, "world/plan", "LineStrips3D:strips")
     assert plan[1] == [] and len(plan[0]) == 1  # no plan at tick 1
-    detections = _column(path, "world/detections", "Points2D:positions")
+    detections = _column(path, "world/detections", "Points3D:positions")
     assert detections[3] == [] and len(detections[0]) == 2
     clearance = _column(path, "metrics/clearance_m", "Scalars:scalars")
     assert np.isnan(clearance[0][0]) and clearance[1][0] == pytest.approx(1.4)
+
+
+def test_world_coordinates_without_a_flip(recorded):
+    """Positions read back are world (x, y) in metres; ``world`` is z-up view coordinates, nothing is transformed."""
+    path = recorded[0]
+    ticks = _ticks()
+    for chunk in RrdReader(path).stream():
+        assert not any(c.startswith("Transform3D:") for c in chunk.to_record_batch().schema.names), chunk.entity_path
+    assert entity_rows(path, "world", "ViewCoordinates:xyz")[None] is not None
+    robot = _column(path, "world/robot", "LineStrips3D:strips")
+    estimate = _column(path, "world/tracks/1/estimate", "Points3D:positions")
+    for k, tick in enumerate(ticks):
+        circle = np.array(robot[k][0])
+        np.testing.assert_allclose(circle[:-1, :2].mean(axis=0), tick.pose[:2], atol=1e-5)
+        np.testing.assert_allclose(circle[:, 2], LAYER_Z_M["robot"], atol=1e-6)
+        np.testing.assert_allclose(np.array(estimate[k][0])[:2], tick.tracks[0].position_m, atol=1e-5)
+    start = entity_rows(path, "world/start", "Points3D:positions")[None]
+    np.testing.assert_allclose(np.array(start[0])[:2], [0.0, 0.0])
+    goal = entity_rows(path, "world/goal", "Points3D:positions")[None]
+    np.testing.assert_allclose(np.array(goal[0])[:2], [8.0, 6.0])
+
+
+def test_names_and_labels_agree(recorded):
+    """Obstacles are named as in the scenario in both path and label; tracks are "track <id>" under tracks/<id>."""
+    path, scenario, summary = recorded
+    names = [o.name for o in scenario.moving_obstacles]
+    for k, name in enumerate(names):
+        assert entity_rows(path, f"world/obstacles/{name}/label", "Points3D:labels")[None] == [name]
+        anchor = np.array(_column(path, f"world/obstacles/{name}/label", "Points3D:positions")[0][0])[:2]
+        centre = _ticks()[0].obstacle_xy_m[k]
+        radius = scenario.moving_obstacles[k].radius_m
+        assert anchor[1] < centre[1] - radius  # hangs below the circle, clear of the track at its centre
+        assert abs(anchor[0] - centre[0]) < 1e-6
+    for tid in (1, 2):
+        assert entity_rows(path, f"world/tracks/{tid}/estimate", "Points3D:labels")[None] == [f"track {tid}"]
+    assert not any(e.startswith("world/obstacles/0") or e.startswith("world/obstacles/1") for e in summary["entities"])
+
+
+def test_track_keeps_its_colour_everywhere(recorded):
+    path = recorded[0]
+    colour = entity_rows(path, "world/tracks/1/estimate", "Points3D:colors")[None][0]
+    assert colour == entity_rows(path, "world/tracks/1/covariance", "LineStrips3D:colors")[None][0]
+    assert colour >> 8 == entity_rows(path, "world/tracks/1/prediction", "LineStrips3D:colors")[None][0] >> 8
+    assert colour >> 8 == entity_rows(path, "world/tracks/1/prediction/ellipses", "LineStrips3D:colors")[None][0] >> 8
+    assert colour == entity_rows(path, "tracking/error_m/1", "SeriesLines:colors")[None][0]
+    other = entity_rows(path, "world/tracks/2/estimate", "Points3D:colors")[None][0]
+    assert other != colour
+
+
+def test_small_covariance_drawn_at_a_visible_size_with_its_shape():
+    """A 2 cm x 1 cm 95% ellipse at 30 degrees is magnified to a 0.15 m major semi-axis, ratio and axes kept."""
+    angle = np.radians(30.0)
+    rot = np.array([[np.cos(angle), -np.sin(angle)], [np.sin(angle), np.cos(angle)]])
+    semi = np.array([0.02, 0.01])  # 95% semi-axes [m]
+    cov = rot @ np.diag((semi / CHI2_95_2D_RADIUS) ** 2) @ rot.T
+    ellipse = covariance_ellipses(np.array([1.0, 2.0]), cov, min_semi_axis_m=MIN_ELLIPSE_SEMI_AXIS_M)[0]
+    d = ellipse - [1.0, 2.0]
+    radii = np.linalg.norm(d, axis=1)
+    assert radii.max() == pytest.approx(MIN_ELLIPSE_SEMI_AXIS_M, rel=0.01)
+    assert radii.min() == pytest.approx(MIN_ELLIPSE_SEMI_AXIS_M / 2, rel=0.02)
+    major = d[np.argmax(radii)]
+    assert abs(abs(np.dot(major / np.linalg.norm(major), rot[:, 0])) - 1.0) < 1e-3
+    big = covariance_ellipses(np.zeros(2), np.eye(2), min_semi_axis_m=MIN_ELLIPSE_SEMI_AXIS_M)[0]
+    assert np.linalg.norm(big, axis=1).max() == pytest.approx(CHI2_95_2D_RADIUS)  # large ones are left as they are
+
+
+def test_recorded_ellipses_are_visible_and_predictions_ahead(recorded):
+    """Every drawn ellipse is at least the minimum size; the prediction has ellipses at 0.5 and 1 s (2 s is past
+    the 1 s horizon), centred on the predicted means at those times."""
+    path = recorded[0]
+    ticks = _ticks()
+    cov = _column(path, "world/tracks/1/covariance", "LineStrips3D:strips")
+    ell = _column(path, "world/tracks/1/prediction/ellipses", "LineStrips3D:strips")
+    for k, tick in enumerate(ticks):
+        ring = _xy_rows(cov[k])[0]
+        assert np.linalg.norm(ring - tick.tracks[0].position_m, axis=1).max() >= MIN_ELLIPSE_SEMI_AXIS_M - 1e-6
+        rings = _xy_rows(ell[k])
+        pred = tick.predictions[0]
+        assert len(rings) == 2
+        for ring_k, ahead in zip(rings, (0.5, 1.0), strict=True):
+            step = int(np.argmin(np.abs(pred.times_s - (tick.t_s + ahead))))
+            np.testing.assert_allclose(ring_k[:-1].mean(axis=0), pred.means_m[step], atol=1e-5)
+    assert prediction_steps(np.arange(1, 31) * 0.1, 0.0) == [4, 9, 19]
+    assert prediction_steps(np.empty(0), 0.0) == []
+
+
+def test_ray_classes():
+    ends = np.array([[1.0, 0.0], [3.0, 0.0], [0.0, 5.0], [9.0, 9.0]])
+    kinds = classify_hits(ends, np.array([True, True, False, True]), np.array([[3.3, 0.0]]), np.array([0.3]))
+    assert kinds.tolist() == [1, 2, 0, 1]
+
+
+def test_blueprint_is_top_down_with_one_plot_per_unit(recorded):
+    views = recorded[2]["blueprint_views"]
+    assert views.count("TimeSeries") == len(PLOTS) and "3D" in views and "TextLog" in views and "2D" not in views
+    found = {}
+    reader = RrdReader(recorded[0])
+    for store in reader.blueprints():
+        for chunk in reader.stream(store=store):
+            batch = chunk.to_record_batch()
+            for col in ("TimePanelBlueprint:timeline", "EyeControls3D:eye_up", "EyeControls3D:position"):
+                if col in batch.schema.names:
+                    found[col] = batch.column(col).to_pylist()[0][0]
+    assert found["TimePanelBlueprint:timeline"] == "sim_time"
+    assert found["EyeControls3D:eye_up"] == [0.0, 1.0, 0.0]
+    eye = found["EyeControls3D:position"]
+    assert eye[2] > 5.0 and eye[:2] == pytest.approx([4.5, 3.5])  # above the arena's centre
+
+
+def test_series_styles_and_zero_line(recorded):
+    path = recorded[0]
+    zero = _column(path, "metrics/zero_m", "Scalars:scalars")
+    assert sorted(zero) == [0, NUM_TICKS - 1] and all(v == [0.0] for v in zero.values())
+    errors = _column(path, "tracking/error_m/1", "Scalars:scalars")
+    assert len(errors) == NUM_TICKS and all(0.0 < v[0] < 0.1 for v in errors.values())  # the track is 7 cm off
+    assert entity_rows(path, "tracking/error_m/1", "SeriesLines:names")[None] == ["track 1"]
+
+
+def test_track_births_and_deletions_are_events(recorded):
+    path, _, summary = recorded
+    texts = [(e["tick"], e["text"]) for e in summary["events"] if e["entity"] == "events/tracks"]
+    assert texts[0][0] == 0 and texts[0][1] == "track 1 born at (5.05, 5.05) m"
+    assert (TRACK_2_LAST_TICK + 1, "track 2 deleted at (7.05, 2.25) m after 0.3 s") in texts
+    markers = _column(path, "world/events/tracks", "Points3D:positions")
+    assert len(markers[0]) == 2 and len(markers[TRACK_2_LAST_TICK + 1]) == 3
+
+
+def test_two_estimators_make_two_recordings():
+    s = _scenario()
+    assert recording_id_for(s, "sdae", "mpc") != recording_id_for(s, "ekf-fixed", "mpc")
+    assert recording_name_for(s, "sdae", "mpc") == "sdae | mpc | rec-test | seed 3"
 
 
 def test_trail_keeps_the_newest_points():
@@ -278,19 +420,49 @@ def test_plans_discs_and_events_read_back(tmp_path):
     summary = recording_summary(path)
     assert summary["entities"]["world/plan/global"]["rows"] == 2
     assert summary["entities"]["world/plan/obstacle_discs"]["rows"] == NUM_TICKS
-    glob = _column(path, "world/plan/global", "LineStrips2D:strips")
+    glob = _column(path, "world/plan/global", "LineStrips3D:strips")
     assert sorted(glob) == [0, 3]
-    np.testing.assert_allclose(np.array(glob[3][0]), second, atol=1e-6)
-    outlines = _column(path, "world/plan/obstacle_discs", "LineStrips2D:strips")
+    np.testing.assert_allclose(_xy_rows(glob[3])[0], second, atol=1e-6)
+    outlines = _column(path, "world/plan/obstacle_discs", "LineStrips3D:strips")
     assert len(outlines[0]) == 2 and outlines[2] == []
-    np.testing.assert_allclose(np.array(outlines[0][1]), circle_strip(np.array([7.0, 2.0]), 1.1), atol=1e-5)
-    got = [(e["tick"], e["entity"], e["level"], e["text"]) for e in summary["events"]]
+    np.testing.assert_allclose(_xy_rows(outlines[0])[1], circle_strip(np.array([7.0, 2.0]), 1.1), atol=1e-5)
+    got = [(e["tick"], e["entity"], e["level"], e["text"]) for e in summary["events"] if e["entity"] != "events/tracks"]
     assert got == [
         (1, "events/planner", "INFO", "re-planned"),
         (2, "events/episode", "ERROR", "collision at t = 0.20 s"),
         (2, "events/planner", "WARN", "fallback: x"),
         (NUM_TICKS - 1, "events/episode", "WARN", "episode ends: interrupted"),
     ]
-    assert summary["events"][1]["t_s"] == pytest.approx(0.2)
+    assert [e["t_s"] for e in summary["events"] if e["entity"] == "events/episode"][0] == pytest.approx(0.2)
+    # markers on the map where the robot was: a re-plan, then a fallback and the labelled collision, then the end
+    planner = _column(path, "world/events/planner", "Points3D:positions")
+    assert sorted(planner) == [1, 2] and len(planner[2]) == 2
+    np.testing.assert_allclose(np.array(planner[2][1])[:2], _tick(2, rng).pose[:2], atol=1e-6)
+    episode_labels = _column(path, "world/events/episode", "Points3D:labels")
+    assert episode_labels[2] == ["collision 0.20 s"]
+    assert episode_labels[NUM_TICKS - 1] == ["collision 0.20 s", "interrupted 0.40 s"]
     assert "TextLog" in summary["blueprint_views"]
     assert "collision at t = 0.20 s" in format_recording_summary(summary)
+
+
+def test_view_opens_several_recordings_side_by_side(tmp_path, capsys, monkeypatch):
+    """Two estimators on one scenario: two recordings with their own ids and names, opened in one viewer command."""
+    from sim.cli import main
+
+    monkeypatch.delenv("DISPLAY", raising=False)
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+    monkeypatch.setattr(sys, "platform", "linux")
+    rng = np.random.default_rng(0)
+    paths = []
+    for estimator in ("sdae", "ekf-fixed"):
+        paths.append(tmp_path / estimator / "recording.rrd")
+        with EpisodeRecorder(paths[-1], _scenario(), 0.25, estimator=estimator, planner="mpc") as recorder:
+            recorder.log_tick(_tick(0, rng))
+    summaries = [recording_summary(p) for p in paths]
+    assert summaries[0]["recording_id"] != summaries[1]["recording_id"]
+    assert [s["recording_name"] for s in summaries] == ["sdae | mpc | rec-test | seed 3",
+                                                       "ekf-fixed | mpc | rec-test | seed 3"]  # fmt: skip
+    assert main(["view", str(paths[0].parent), str(paths[1])]) == 0
+    out = capsys.readouterr().out
+    assert "sdae | mpc | rec-test | seed 3" in out and "ekf-fixed | mpc | rec-test | seed 3" in out
+    assert f"rerun {paths[0]} {paths[1]}" in out

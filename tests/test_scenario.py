@@ -117,3 +117,24 @@ def test_shipped_obstacle_paths_keep_clear_of_static_obstacles_and_walls(path):
         assert walls_only.signed_distance(pos[:, k]).min() >= o.radius_m - 1e-9, o.name  # walls stop obstacles
         if o.motion.model != "random_acceleration":  # random ones only reflect at the walls
             assert statics.signed_distance(pos[:, k]).min() > o.radius_m, o.name
+
+
+@pytest.mark.parametrize("shape", ["box", "cylinder"])
+def test_static_distance_matches_the_planners_static_map(shape):
+    # the load-time start/goal check uses its own small distance; the planners' StaticMap is the reference
+    import numpy as np
+
+    from planning.geometry import StaticBox, StaticCircle, StaticMap
+    from sim.scenario import StaticObstacleSpec, static_distance_m
+
+    rng = np.random.default_rng(7)
+    for _ in range(20):
+        center, yaw = tuple(rng.uniform(-3, 3, 2)), float(rng.uniform(-4, 4))
+        size, radius = tuple(rng.uniform(0.1, 1.5, 2)), float(rng.uniform(0.1, 1.5))
+        spec = StaticObstacleSpec("o", shape, center, size=size, radius_m=radius, yaw_rad=yaw)
+        ref = StaticMap(boxes=[StaticBox(center, size, yaw)]) if shape == "box" else StaticMap(
+            circles=[StaticCircle(center, radius)])  # fmt: skip
+        points = rng.uniform(-6, 6, (50, 2))
+        expected = np.maximum(ref.signed_distance(points), 0.0)
+        got = [static_distance_m(spec, (float(x), float(y))) for x, y in points]
+        np.testing.assert_allclose(got, expected, atol=1e-9)
