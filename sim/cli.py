@@ -129,7 +129,9 @@ def _parser() -> argparse.ArgumentParser:
                      help="write a Rerun recording (recording.rrd) into DIR (default: on)")  # fmt: skip
     run.add_argument("--plot", action=argparse.BooleanOptionalAction, default=True,
                      help="write a top-down picture (episode.png) into DIR (default: on)")  # fmt: skip
-    run.add_argument("--estimator", default=None, help="obstacle estimator by name (default: the scenario's)")
+    run.add_argument("--estimator", default=None,
+                     help="obstacle estimator by name (default: the scenario's); a,b runs one episode per estimator "
+                          "into OUT/a, OUT/b (to view side by side)")  # fmt: skip
     run.add_argument("--planner", default=None, help="planner by name (default: the scenario's)")
     run.add_argument("--checkpoint", type=Path, default=None, metavar="FILE",
                      help="SDAE/DAE checkpoint for the network estimators (default: the shipped one)")  # fmt: skip
@@ -510,7 +512,12 @@ def _print_run_summary(scenario, seed: int, planner: str, result, out: Path, rec
 
 
 def cmd_run(args: argparse.Namespace) -> int:
-    """``sdaenav run``: one episode with outputs and (by default) a recording; Ctrl-C leaves an honest record."""
+    """``sdaenav run``: one episode with outputs and (by default) a recording; Ctrl-C leaves an honest record.
+
+    ``--estimator a,b`` runs the episode once per estimator, into ``OUT/a`` and ``OUT/b``, for side-by-side viewing.
+    """
+    if args.estimator is not None and "," in args.estimator:
+        return _run_each_estimator(args)
     from sim.episode import EpisodeSettings, run_episode
     from sim.outputs import clear_stale_outputs
 
@@ -547,6 +554,24 @@ def cmd_run(args: argparse.Namespace) -> int:
         print(f"sdaenav: interrupted after {result.metrics.get('ticks', 0)} ticks; outputs in {out}/", file=sys.stderr)
         return EXIT_INTERRUPTED
     return 0 if result.status != "physics_diverged" else 1
+
+
+def _run_each_estimator(args: argparse.Namespace) -> int:
+    """One episode per name of ``--estimator a,b,...`` (same scenario, seed and planner), then how to compare them."""
+    names = [n.strip() for n in args.estimator.split(",")]
+    if any(not n for n in names) or len(set(names)) != len(names):
+        raise CliError(f"--estimator: expected distinct names separated by commas, got {args.estimator!r}")
+    scenario, seed = _run_scenario(args)
+    base = Path(args.out) if args.out else Path("runs") / f"{scenario.name}_seed{seed}"
+    outs = []
+    for name in names:
+        outs.append(base / name)
+        code = cmd_run(argparse.Namespace(**{**vars(args), "estimator": name, "out": str(outs[-1])}))
+        if code != 0:
+            return code
+    if args.record:
+        print(f"compare: sdaenav view {' '.join(str(o) for o in outs)}")
+    return 0
 
 
 def cmd_scenarios(args: argparse.Namespace) -> int:

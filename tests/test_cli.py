@@ -120,3 +120,18 @@ def test_bench_tracking_runs_a_small_case(tmp_path, capsys):
                  "drift.png"):  # fmt: skip
         assert (out / name).stat().st_size > 0, name
     assert "Table 2" in (out / "tables.md").read_text()
+
+
+def test_run_with_two_estimators_writes_one_episode_each_for_side_by_side_viewing(tmp_path, capsys):
+    out = tmp_path / "pair"
+    code = main(["run", "paper_scenario3", "--seed", "1", "--duration", "1", "--out", str(out),
+                 "--estimator", "sdae,fixed", "--no-plot"])  # fmt: skip
+    assert code == 0
+    assert f"compare: sdaenav view {out / 'sdae'} {out / 'fixed'}" in capsys.readouterr().out
+    ids = set()
+    for name in ("sdae", "fixed"):
+        summary = json.loads((out / name / "episode.json").read_text())
+        assert summary["estimator"] == f"ekf-{name}" and summary["seed"] == 1
+        ids.add(recording_summary(out / name / "recording.rrd")["recording_id"])
+    assert len(ids) == 2  # two recordings, not one merged one
+    assert main(["run", "paper_scenario3", "--estimator", "sdae,sdae", "--out", str(tmp_path / "x")]) == 2

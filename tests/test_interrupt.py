@@ -188,3 +188,35 @@ def test_a_process_that_ignores_ctrl_c_keeps_ignoring_it_in_the_loop(tmp_path, m
         signal.signal(signal.SIGINT, previous)
     assert code == 0 and summary["status"] == "timeout"
     assert signal.getsignal(signal.SIGINT) is previous
+
+
+def test_a_real_sigint_to_a_running_sdaenav_process(tmp_path):
+    """The real CLI in a subprocess, SIGINT once its CSV has rows: exit 130, an interrupted record, whole ticks."""
+    import subprocess
+    import sys
+    import time
+
+    out = tmp_path / "sub"
+    cmd = [sys.executable, "-m", "sim.cli", "run", "paper_scenario1", "--duration", "120", "--estimator",
+           "ground-truth", "--planner", "go-to-goal", "--no-record", "--no-plot", "--out", str(out)]  # fmt: skip
+    env = {**os.environ, "MUJOCO_GL": "disable"}
+    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    try:
+        deadline = time.monotonic() + 120.0
+        while time.monotonic() < deadline and proc.poll() is None:
+            robot = out / "robot.csv"
+            if robot.is_file() and robot.read_text().count("\n") > 20:  # may be mid-write: count lines only
+                break
+            time.sleep(0.05)
+        assert proc.poll() is None, "the run ended before it could be interrupted"
+        proc.send_signal(signal.SIGINT)
+        code = proc.wait(timeout=120)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert code == 130, proc.stderr.read().decode()
+    summary = json.loads((out / "episode.json").read_text())
+    assert summary["status"] == "interrupted" and summary["interrupted_during"] == "loop"
+    ticks = summary["metrics"]["ticks"]
+    assert ticks > 0 and len(_csv_rows(out / "robot.csv")) == ticks
+    assert len(_csv_rows(out / "obstacles.csv")) == 3 * ticks  # paper scenario 1: three obstacles, every tick
