@@ -90,7 +90,7 @@ def track_all(
 ) -> TrackOutput:
     """Filter every id of ``measurements`` with ``estimator``; add metrics for ids present in ``truth``.
 
-    ``r_settings`` go to the R estimator (e.g. ``{"checkpoint": "my_sdae.pt"}`` for the network ones).
+    ``r_settings`` go to the R estimator (e.g. ``{"checkpoint": "my_sdae.safetensors"}`` for the network ones).
     """
     from estimation.metrics import tracking_metrics
     from estimation.pf import PfSettings

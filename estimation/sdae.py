@@ -47,6 +47,23 @@ import torch
 from torch import nn
 from tqdm.auto import tqdm
 
+from estimation.sdae_checkpoint import (  # noqa: F401 - re-exported: the checkpoint API lives there, torch-free
+    CHECKPOINT_DIR,
+    CHECKPOINT_FORMAT,
+    CHECKPOINT_FORMAT_VERSION,
+    DEFAULT_CHECKPOINT_FILES,
+    ESTIMATOR_CHECKPOINT_KINDS,
+    CheckpointError,
+    InferenceCheckpoint,
+    NoiseCalibration,
+    checked_layers,
+    default_checkpoint_path,
+    kind_of,
+    normalisation_and_calibration,
+    read_inference_checkpoint,
+    read_payload,
+    write_payload,
+)
 from estimation.training_data import (
     CleanWindows,
     Normalisation,
@@ -55,21 +72,8 @@ from estimation.training_data import (
     make_clean_windows,
 )
 
-CHECKPOINT_FORMAT = "sdaenav-sdae-checkpoint"  # marker stored in every checkpoint
-CHECKPOINT_FORMAT_VERSION = 1  # bump when the stored layout changes
-CHECKPOINT_DIR = Path(__file__).parent / "checkpoints"
-#: checkpoint kind -> file name of the checkpoints shipped in ``estimation/checkpoints``
-DEFAULT_CHECKPOINT_FILES: dict[str, str] = {
-    "sdae": "sdae_default.pt",
-    "dae": "dae_default.pt",
-    "sdae-sgd": "sdae_sgd_default.pt",
-}
 #: noise sigmas [m] at which a trained denoiser's residual is calibrated (white noise)
 CALIBRATION_SIGMAS_M: tuple[float, ...] = tuple(float(s) for s in np.geomspace(0.002, 1.0, 19))
-
-
-class CheckpointError(ValueError):
-    """A checkpoint file is missing, is not a checkpoint, or does not match what this version reads."""
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -515,24 +519,6 @@ def train_sdae(config: TrainingConfig = TrainingConfig(), progress: bool = True)
 # ---------------------------------------------------------------------------------------------------------------
 
 
-@dataclass(frozen=True)
-class NoiseCalibration:
-    """Mean squared denoising residual d = S_nf - S_n of a trained net on held-out white noise, per sigma.
-
-    A perfect denoiser would give E[d^2] = sigma^2. A real one fits part of the noise (E[d^2] < sigma^2 at large
-    sigma) and leaves part of the motion (a floor at small sigma); the ``sdae`` R estimator inverts this curve.
-
-    Attributes:
-        sigma_m: (K,) increasing noise sigmas [m].
-        mean_sq_residual_m2: (K,) E[mean over the window of d^2] per axis at each sigma [m^2].
-        newest_sq_residual_m2: (K,) E[d^2] at the newest sample per axis at each sigma [m^2].
-    """
-
-    sigma_m: tuple[float, ...]
-    mean_sq_residual_m2: tuple[float, ...]
-    newest_sq_residual_m2: tuple[float, ...]
-
-
 def calibrate_noise(
     model: StackedDenoisingAutoencoder,
     normalisation: Normalisation,
@@ -567,6 +553,54 @@ def project_version() -> str:
         return "unknown"
 
 
+def save_checkpoint(
+    path: str | Path,
+    model: StackedDenoisingAutoencoder,
+    config: TrainingConfig,
+    normalisation: Normalisation | None = None,
+    history: dict | None = None,
+    calibration: NoiseCalibration | None = None,
+) -> Path:
+    """Write weights, normalisation, calibration, config, architecture and versions (safetensors + JSON).
+
+    ``normalisation`` and ``calibration`` default to the model's attributes (set by :func:`train_sdae`).
+    """
+    norm = normalisation if normalisation is not None else getattr(model, "normalisation", None)
+    if norm is None:
+        raise ValueError("save_checkpoint needs the input normalisation (none given and the model has none)")
+    calib = calibration if calibration is not None else getattr(model, "calibration", None)
+    payload = {
+        "format": CHECKPOINT_FORMAT,
+        "format_version": CHECKPOINT_FORMAT_VERSION,
+        "project_version": project_version(),
+        "architecture": {
+            "n_inputs": model.n_inputs,
+            "hidden": list(model.hidden),
+            "hidden_activation": "sigmoid",
+            "output_activation": "linear",
+        },
+        "state_dict": {k: v.detach().cpu().numpy().copy() for k, v in model.state_dict().items()},
+        "normalisation": dataclasses.asdict(norm),
+        "calibration": None if calib is None else {k: list(v) for k, v in dataclasses.asdict(calib).items()},
+        "config": config_to_dict(config),
+        "history": _plain(history or {}),
+    }
+    return write_payload(payload, path)
+
+
+def _plain(value):
+    """``value`` with numpy scalars and arrays turned into Python numbers and lists (for JSON)."""
+    if isinstance(value, dict):
+        return {str(k): _plain(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_plain(v) for v in value]
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, np.generic):
+        return value.item()
+    return value
+
+
 @dataclass(frozen=True)
 class SdaeCheckpoint:
     """What :func:`load_checkpoint` returns.
@@ -590,127 +624,23 @@ class SdaeCheckpoint:
     path: Path
 
 
-def save_checkpoint(
-    path: str | Path,
-    model: StackedDenoisingAutoencoder,
-    config: TrainingConfig,
-    normalisation: Normalisation | None = None,
-    history: dict | None = None,
-    calibration: NoiseCalibration | None = None,
-) -> Path:
-    """Write weights, normalisation, calibration, config, architecture and versions as a plain-dict torch file.
-
-    ``normalisation`` and ``calibration`` default to the model's attributes (set by :func:`train_sdae`).
-    """
-    norm = normalisation if normalisation is not None else getattr(model, "normalisation", None)
-    if norm is None:
-        raise ValueError("save_checkpoint needs the input normalisation (none given and the model has none)")
-    calib = calibration if calibration is not None else getattr(model, "calibration", None)
-    payload = {
-        "format": CHECKPOINT_FORMAT,
-        "format_version": CHECKPOINT_FORMAT_VERSION,
-        "project_version": project_version(),
-        "architecture": {
-            "n_inputs": model.n_inputs,
-            "hidden": list(model.hidden),
-            "hidden_activation": "sigmoid",
-            "output_activation": "linear",
-        },
-        "state_dict": {k: v.detach().clone() for k, v in model.state_dict().items()},
-        "normalisation": dataclasses.asdict(norm),
-        "calibration": None if calib is None else {k: list(v) for k, v in dataclasses.asdict(calib).items()},
-        "config": config_to_dict(config),
-        "history": history or {},
-    }
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    torch.save(payload, path)
-    return path
-
-
-def _read_payload(path: Path) -> dict:
-    """Load the raw dict of a checkpoint file, or raise :class:`CheckpointError`."""
-    if not path.is_file():
-        raise CheckpointError(f"checkpoint {path}: file not found")
-    try:
-        payload = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as exc:  # noqa: BLE001 - any unpickling failure means "not a checkpoint"
-        raise CheckpointError(f"checkpoint {path}: not an sdaenav SDAE checkpoint ({type(exc).__name__})") from None
-    if not isinstance(payload, dict) or payload.get("format") != CHECKPOINT_FORMAT:
-        raise CheckpointError(f"checkpoint {path}: not an sdaenav SDAE checkpoint (no '{CHECKPOINT_FORMAT}' marker)")
-    version = payload.get("format_version")
-    if version != CHECKPOINT_FORMAT_VERSION:
-        raise CheckpointError(
-            f"checkpoint {path}: format version {version}, this sdaenav reads version {CHECKPOINT_FORMAT_VERSION}"
-        )
-    missing = {"architecture", "state_dict", "normalisation", "config"} - payload.keys()
-    if missing:
-        raise CheckpointError(f"checkpoint {path}: missing entries {', '.join(sorted(missing))}")
-    return payload
-
-
-def _build_model(path: Path, payload: dict) -> StackedDenoisingAutoencoder:
-    """Rebuild the network of a checkpoint, checking every weight's name and shape against the architecture."""
-    arch = payload["architecture"]
-    try:
-        model = StackedDenoisingAutoencoder(int(arch["n_inputs"]), tuple(int(h) for h in arch["hidden"]))
-    except (KeyError, TypeError, ValueError) as exc:
-        raise CheckpointError(f"checkpoint {path}: invalid architecture {arch!r} ({exc})") from None
-    expected = model.state_dict()
-    stored = payload["state_dict"]
-    if set(stored) != set(expected):
-        diff = sorted(set(stored) ^ set(expected))
-        raise CheckpointError(f"checkpoint {path}: weights {diff} do not match the architecture {arch['hidden']}")
-    for name, tensor in expected.items():
-        got = tuple(getattr(stored[name], "shape", ()))
-        if got != tuple(tensor.shape):
-            raise CheckpointError(
-                f"checkpoint {path}: weight {name!r} has shape {got}, the architecture expects {tuple(tensor.shape)}"
-            )
-    for name, tensor in stored.items():
-        values = tensor.detach().double()
-        if not bool(torch.isfinite(values).all()):
-            raise CheckpointError(f"checkpoint {path}: weight {name!r} holds NaN or infinite values")
-        if name.endswith("weight") and not bool(values.abs().sum() > 0):
-            raise CheckpointError(f"checkpoint {path}: weight {name!r} is all zero (an untrained or damaged network)")
-    model.load_state_dict(stored)
-    model.eval()
-    return model
-
-
-def _check_values(path: Path, norm: Normalisation, calib: NoiseCalibration | None) -> None:
-    """The normalisation scale and the calibration curve: finite and positive, with increasing sigmas."""
-    scale = norm.scale_m if isinstance(norm.scale_m, int | float) else np.nan
-    if not (np.isfinite(scale) and scale > 0) or norm.center not in ("mean", "last"):
-        raise CheckpointError(f"checkpoint {path}: invalid normalisation (center {norm.center!r}, scale_m "
-                              f"{norm.scale_m!r}; expected 'mean' or 'last' and a positive finite scale)")  # fmt: skip
-    if calib is None:
-        return
-    curves = (calib.sigma_m, calib.mean_sq_residual_m2, calib.newest_sq_residual_m2)
-    try:
-        values = np.asarray(curves, dtype=float) if len({len(c) for c in curves}) == 1 else np.zeros((3, 0))
-    except (TypeError, ValueError):
-        values = np.zeros((3, 0))
-    if values.shape[1] < 2 or not (np.all(np.isfinite(values)) and np.all(values > 0)):
-        raise CheckpointError(f"checkpoint {path}: invalid noise calibration (expected at least two finite positive "
-                              "values per curve, of equal lengths)")  # fmt: skip
-    if np.any(np.diff(values[0]) <= 0):
-        raise CheckpointError(f"checkpoint {path}: invalid noise calibration (sigmas not increasing)")
-
-
 def load_checkpoint(path: str | Path) -> SdaeCheckpoint:
-    """Read and validate a checkpoint; every problem raises :class:`CheckpointError` with a one-line message."""
+    """Read and validate a checkpoint into a torch model; every problem raises a one-line :class:`CheckpointError`.
+
+    Running the network does not need this (nor torch): :func:`estimation.sdae_checkpoint.read_inference_checkpoint`.
+    """
     path = Path(path)
-    payload = _read_payload(path)
-    model = _build_model(path, payload)
+    payload = read_payload(path)
+    checked_layers(path, payload)  # names, shapes, finite, not all zero
+    arch = payload["architecture"]
+    model = StackedDenoisingAutoencoder(int(arch["n_inputs"]), tuple(int(h) for h in arch["hidden"]))
+    model.load_state_dict({k: torch.from_numpy(np.asarray(v)) for k, v in payload["state_dict"].items()})
+    model.eval()
+    norm, calib = normalisation_and_calibration(path, payload)
     try:
-        norm = Normalisation(**payload["normalisation"])
         config = config_from_dict(payload["config"])
-        calib_dict = payload.get("calibration")
-        calib = None if calib_dict is None else NoiseCalibration(**{k: tuple(v) for k, v in calib_dict.items()})
     except (TypeError, ValueError) as exc:
         raise CheckpointError(f"checkpoint {path}: invalid settings ({exc})") from None
-    _check_values(path, norm, calib)
     if 2 * config.window != model.n_inputs:
         raise CheckpointError(
             f"checkpoint {path}: window {config.window} does not match the {model.n_inputs} network inputs"
@@ -724,43 +654,30 @@ def load_checkpoint(path: str | Path) -> SdaeCheckpoint:
 
 def checkpoint_kind(ckpt: SdaeCheckpoint) -> str:
     """What a checkpoint holds: ``"dae"`` (one hidden layer), ``"sdae-sgd"`` (stacked, SGD) or ``"sdae"``."""
-    if len(ckpt.model.hidden) == 1:
-        return "dae"
-    return "sdae-sgd" if ckpt.config.optimizer == "sgd" else "sdae"
+    return kind_of(ckpt.model.hidden, ckpt.config.optimizer)
 
 
-#: estimator name -> the checkpoint kinds it runs under that name (a DAE is not run as ``sdae``, nor the reverse)
-ESTIMATOR_CHECKPOINT_KINDS: dict[str, tuple[str, ...]] = {
-    "sdae": ("sdae", "sdae-sgd"),
-    "sdae-paper": ("sdae", "sdae-sgd"),
-    "sdae-sgd": ("sdae-sgd",),
-    "dae": ("dae",),
-    "dae-paper": ("dae",),
-}
+def load_checkpoint_for(path: str | Path, estimator: str) -> InferenceCheckpoint:
+    """The checkpoint's network for ``estimator``: refused if it is of another kind (read without torch)."""
+    return read_inference_checkpoint(path, estimator)
 
 
-def load_checkpoint_for(path: str | Path, estimator: str) -> SdaeCheckpoint:
-    """:func:`load_checkpoint`, then refuse a checkpoint of another kind than ``estimator`` runs."""
-    ckpt = load_checkpoint(path)
-    kind = checkpoint_kind(ckpt)
-    expected = ESTIMATOR_CHECKPOINT_KINDS.get(estimator)
-    if expected is not None and kind not in expected:
-        layers = len(ckpt.model.hidden)
-        raise CheckpointError(
-            f"checkpoint {ckpt.path}: a {kind} checkpoint ({layers} hidden layer{'s' * (layers > 1)}, "
-            f"{ckpt.config.optimizer}); estimator {estimator!r} needs a checkpoint of kind {' or '.join(expected)}"
-        )
-    return ckpt
-
-
-def default_checkpoint_path(kind: str = "sdae") -> Path:
-    """Path of the checkpoint shipped for ``kind`` (``"sdae"``, ``"dae"`` or ``"sdae-sgd"``)."""
+def convert_legacy_checkpoint(old: str | Path, new: str | Path) -> Path:
+    """Rewrite a format-1 checkpoint (a torch pickle, ``.pt``) in the current format (safetensors + JSON)."""
+    old = Path(old)
     try:
-        return CHECKPOINT_DIR / DEFAULT_CHECKPOINT_FILES[kind]
-    except KeyError:
-        raise ValueError(
-            f"unknown checkpoint kind {kind!r}; expected one of: {', '.join(DEFAULT_CHECKPOINT_FILES)}"
-        ) from None
+        payload = torch.load(old, map_location="cpu", weights_only=True)
+    except Exception as exc:  # noqa: BLE001 - any unpickling failure means "not a checkpoint"
+        raise CheckpointError(f"checkpoint {old}: not a format-1 sdaenav checkpoint ({type(exc).__name__})") from None
+    legacy = isinstance(payload, dict) and payload.get("format") == CHECKPOINT_FORMAT
+    if not legacy or payload.get("format_version") != 1:
+        raise CheckpointError(f"checkpoint {old}: not a format-1 sdaenav checkpoint")
+    payload["state_dict"] = {k: v.detach().cpu().numpy().copy() for k, v in payload["state_dict"].items()}
+    payload["format_version"] = CHECKPOINT_FORMAT_VERSION
+    payload["history"] = _plain(payload.get("history", {}))
+    written = write_payload(payload, new)
+    load_checkpoint(written)  # the converted file reads back
+    return written
 
 
 def default_training_configs() -> dict[str, TrainingConfig]:

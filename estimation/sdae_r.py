@@ -24,7 +24,7 @@ import numpy as np
 
 from estimation.r_base import MeasurementNoiseEstimator, RContext
 from estimation.r_estimators import register_r_estimator
-from estimation.sdae import default_checkpoint_path, load_checkpoint
+from estimation.sdae_checkpoint import default_checkpoint_path, read_inference_checkpoint  # no torch needed
 from estimation.training_data import Normalisation
 
 R_FLOOR_M2 = 1e-6  # smallest variance put on the diagonal of R, keeps it positive definite [m^2] (1 mm std)
@@ -135,12 +135,12 @@ class WindowDenoiser:
 @functools.lru_cache(maxsize=16)
 def _cached_denoiser(path: str, mtime_ns: int) -> WindowDenoiser:
     """Load a checkpoint into a :class:`WindowDenoiser` (cached per file path and modification time)."""
-    ckpt = load_checkpoint(path)
+    ckpt = read_inference_checkpoint(path)
     calib = ckpt.calibration
     return WindowDenoiser(
-        ckpt.model.numpy_layers(),
+        ckpt.layers,
         ckpt.normalisation,
-        ckpt.config.window,
+        ckpt.window,
         None if calib is None else np.asarray(calib.sigma_m),
         None if calib is None else np.asarray(calib.mean_sq_residual_m2),
         Path(path),
@@ -153,7 +153,7 @@ def load_denoiser(checkpoint: str | Path | None = None, kind: str = "sdae") -> W
     try:
         mtime = path.stat().st_mtime_ns
     except OSError:
-        mtime = -1  # let load_checkpoint raise its CheckpointError
+        mtime = -1  # let read_inference_checkpoint raise its CheckpointError
     return _cached_denoiser(str(path.resolve()), mtime)
 
 

@@ -150,8 +150,8 @@ def _parser() -> argparse.ArgumentParser:
                            "viewer (one layout, each listed by scenario, estimator, planner and seed)")  # fmt: skip
     view.set_defaults(handler=cmd_view)
     train = sub.add_parser("train", help="train the paper's SDAE (or the DAE baseline) and write a checkpoint")
-    train.add_argument("--out", type=Path, default=Path("checkpoints/sdae.pt"), metavar="FILE",
-                       help="checkpoint to write (default: checkpoints/sdae.pt)")  # fmt: skip
+    train.add_argument("--out", type=Path, default=Path("checkpoints/sdae.safetensors"), metavar="FILE",
+                       help="checkpoint to write (default: checkpoints/sdae.safetensors)")  # fmt: skip
     train.add_argument("--optimizer", choices=("adam", "sgd"), default="adam", help="Adam (Table 1) or SGD")
     train.add_argument("--hidden", default="20,20", help="hidden layer widths, e.g. 20,20 (SDAE) or 20 (DAE)")
     train.add_argument("--epochs", type=int, default=None, help="fine-tuning epochs (default 100)")
@@ -393,10 +393,10 @@ def _network_settings(estimator: str, checkpoint: Path | None) -> dict:
 
 def _check_checkpoint(checkpoint: str | Path, estimator: str, where: str) -> None:
     """Load the checkpoint once: a damaged one, or one of another kind than ``estimator`` runs, is a usage error."""
-    from estimation.sdae import load_checkpoint_for
+    from estimation.sdae_checkpoint import read_inference_checkpoint  # no torch: only training needs it
 
     try:
-        load_checkpoint_for(checkpoint, estimator)
+        read_inference_checkpoint(checkpoint, estimator)
     except ValueError as exc:
         raise CliError(f"{where}: {exc}") from None
 

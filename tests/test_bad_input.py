@@ -116,16 +116,13 @@ def test_a_bad_scenario_is_refused_naming_file_and_field(tmp_path, capsys, text,
 
 def _dae_checkpoint(tmp_path, change=None) -> str:
     """The shipped DAE checkpoint, copied (``change`` edits its payload first)."""
-    import torch
+    from estimation.sdae_checkpoint import default_checkpoint_path, read_payload, write_payload
 
-    from estimation.sdae import default_checkpoint_path
-
-    payload = torch.load(default_checkpoint_path("dae"), weights_only=True)
+    payload = read_payload(default_checkpoint_path("dae"))
+    payload["state_dict"] = {k: v.copy() for k, v in payload["state_dict"].items()}
     if change is not None:
         change(payload)
-    path = tmp_path / "ckpt.pt"
-    torch.save(payload, path)
-    return str(path)
+    return str(write_payload(payload, tmp_path / "ckpt.pt"))
 
 
 def _nan_weight(payload):
@@ -133,7 +130,7 @@ def _nan_weight(payload):
 
 
 def _zero_weights(payload):
-    payload["state_dict"]["encoders.0.weight"].zero_()
+    payload["state_dict"]["encoders.0.weight"][:] = 0.0
 
 
 def _zero_scale(payload):

@@ -19,6 +19,7 @@ from estimation.sdae import (
     save_checkpoint,
     train_sdae,
 )
+from estimation.sdae_checkpoint import read_inference_checkpoint, read_payload, write_payload
 from estimation.sdae_r import SDAE_R_ESTIMATORS, PaperSdaeR, SdaeR, load_denoiser
 from estimation.training_data import (
     MOTION_MODELS,
@@ -163,20 +164,23 @@ def test_checkpoint_round_trip(tiny_trained, tmp_path):
 
 def _payload(tiny_trained, tmp_path):
     model, history = tiny_trained
-    return torch.load(save_checkpoint(tmp_path / "ok.pt", model, TINY, history=history), weights_only=True)
+    return read_payload(save_checkpoint(tmp_path / "ok.safetensors", model, TINY, history=history))
 
 
 def _corrupt(kind, payload, path):
     if kind == "garbage":
-        path.write_bytes(b"not a torch file at all")
+        path.write_bytes(b"not a checkpoint file at all")
+        return
+    if kind == "legacy":
+        torch.save({"format": "sdaenav-sdae-checkpoint", "format_version": 1}, path)
         return
     if kind == "no-marker":
         payload = {"state_dict": payload["state_dict"]}
     elif kind == "version":
         payload["format_version"] = CHECKPOINT_FORMAT_VERSION + 1
     elif kind == "shape":
-        payload["state_dict"]["encoders.1.weight"] = torch.zeros(20, 7)
-    torch.save(payload, path)
+        payload["state_dict"]["encoders.1.weight"] = np.zeros((20, 7), dtype=np.float32)
+    write_payload(payload, path)
 
 
 @pytest.mark.parametrize(
@@ -184,6 +188,7 @@ def _corrupt(kind, payload, path):
     [
         ("missing", "file not found"),
         ("garbage", "not an sdaenav SDAE checkpoint"),
+        ("legacy", "a format-1 torch checkpoint; convert it with estimation.sdae.convert_legacy_checkpoint"),
         ("no-marker", "not an sdaenav SDAE checkpoint"),
         ("version", f"format version {CHECKPOINT_FORMAT_VERSION + 1}, this sdaenav reads version"),
         ("shape", "weight 'encoders.1.weight' has shape (20, 7), the architecture expects (20, 20)"),
@@ -258,3 +263,31 @@ def test_sdae_estimators_are_registered_positive_definite_and_share_one_model():
             assert r.shape == (2, 2) and np.allclose(r, r.T) and np.all(np.linalg.eigvalsh(r) > 0)
     with pytest.raises(ValueError, match="forgetting"):
         SdaeR(forgetting=1.0)
+
+
+def test_running_a_network_never_imports_torch():
+    """Inference reads the checkpoint with numpy: a fresh interpreter running the sdae estimator has no torch."""
+    import subprocess
+    import sys
+
+    code = (
+        "import sys; from estimation.registry import make_estimator; import numpy as np;"
+        "from estimation.interfaces import EstimatorInput;"
+        "est = make_estimator('sdae'); est.reset();"
+        "[est.step(EstimatorInput(0.1 * k, np.array([[1.0 + 0.1 * k, 2.0]]), np.zeros(2), 0.02)) for k in range(15)];"
+        "print('torch' in sys.modules)"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "False"
+
+
+def test_the_inference_reader_and_the_torch_model_agree(tiny_trained, tmp_path):
+    model, history = tiny_trained
+    path = save_checkpoint(tmp_path / "m.safetensors", model, TINY, history=history)
+    ckpt = read_inference_checkpoint(path, "sdae")
+    for (w, b), (w2, b2) in zip(ckpt.layers, model.numpy_layers(), strict=True):
+        np.testing.assert_array_equal(w, w2)
+        np.testing.assert_array_equal(b, b2)
+    assert ckpt.window == TINY.window and ckpt.hidden == tuple(TINY.hidden)
+    with pytest.raises(CheckpointError, match="needs a checkpoint of kind dae"):
+        read_inference_checkpoint(path, "dae")
