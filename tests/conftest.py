@@ -9,6 +9,20 @@ import pytest  # noqa: E402
 REPO = Path(__file__).resolve().parents[1]
 SCENARIO_DIR = REPO / "scenarios"
 ETH_UCY_DIR = REPO.parent / "shared" / "data" / "eth_ucy"
+#: the smallest valid scenario file: one constant-velocity obstacle (tests edit it into invalid ones)
+MINIMAL_SCENARIO_TOML = """
+name = "t"
+duration_s = 5.0
+[robot]
+start = [0.0, 0.0]
+goal = [5.0, 5.0]
+[[moving_obstacles]]
+name = "a"
+radius_m = 0.3
+[moving_obstacles.motion]
+model = "constant_velocity"
+start = [3.0, 0.0]
+"""
 
 
 @pytest.fixture

@@ -10,6 +10,7 @@ import string
 
 import numpy as np
 import pytest
+from conftest import MINIMAL_SCENARIO_TOML
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
@@ -17,19 +18,7 @@ from sim.cli import main
 from sim.motion import read_eth_ucy, read_trajectory_csv
 from sim.scenario import ScenarioError, scenario_from_dict
 
-BASE = """
-name = "t"
-duration_s = 5.0
-[robot]
-start = [0.0, 0.0]
-goal = [5.0, 5.0]
-[[moving_obstacles]]
-name = "a"
-radius_m = 0.3
-[moving_obstacles.motion]
-model = "constant_velocity"
-start = [3.0, 0.0]
-"""
+BASE = MINIMAL_SCENARIO_TOML
 REPLAY = BASE.replace('model = "constant_velocity"\nstart = [3.0, 0.0]', 'model = "trajectory"\nfile = "traj.csv"')
 ETH = BASE.replace('model = "constant_velocity"\nstart = [3.0, 0.0]', 'model = "eth_ucy"\nfile = "eth.txt"')
 GOOD_CSV = "t,id,x,y\n0,1,3,0\n1,1,3,1\n"

@@ -5,24 +5,12 @@ import subprocess
 import sys
 
 import pytest
-from conftest import REPO, SCENARIO_DIR
+from conftest import MINIMAL_SCENARIO_TOML, REPO, SCENARIO_DIR
 
 from sim.generate import expand_generator
 from sim.scenario import ScenarioError, load_scenario
 
-VALID = """
-name = "t"
-duration_s = 5.0
-[robot]
-start = [0.0, 0.0]
-goal = [5.0, 5.0]
-[[moving_obstacles]]
-name = "a"
-radius_m = 0.3
-[moving_obstacles.motion]
-model = "constant_velocity"
-start = [3.0, 0.0]
-"""
+VALID = MINIMAL_SCENARIO_TOML
 
 BAD = [
     ("duration_s = 5.0", "duration_s = -1.0", "duration_s", "positive"),
