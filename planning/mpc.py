@@ -35,8 +35,12 @@ for the non-convex "outside the box" constraint.
 Built once (CasADi ``nlpsol`` with IPOPT, ``expand``), updated only through parameters, warm-started from the
 shifted previous solution (primal and dual). Only the ``max_obstacles`` obstacles nearest to the previous plan
 enter the problem (the others are parked far away), so its size is fixed however many obstacles the scene has.
+The slacks of that warm start are set to what makes it satisfy this tick's constraints (a feasible start). When
+the solve fails or its plan enters an obstacle's core (a local minimum on the wrong side of an obstacle), a second
+solve starts from the best command of the shield's sampled grid and the cheaper usable plan wins.
 A failed, infeasible or late solve is a value, not an exception: the planner sends the previous plan's next input
-(for at most ``max_plan_reuse`` ticks) or brakes, counts it and says why in the command's events.
+(for at most ``max_plan_reuse`` ticks) or brakes, counts it and says why in the command's events. Every command,
+solved or not, passes the collision shield (:mod:`planning.shield`) on its way out.
 
 The global path comes from the PRM (:mod:`planning.prm`, the paper's initial path) and is re-planned by the
 paper's rule: when the path ahead meets a predicted obstacle within the horizon (:func:`planning.prm.path_conflict`),
