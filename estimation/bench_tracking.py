@@ -27,10 +27,8 @@ generator per particle-filter run; every row of a cell sees the same noisy data.
 
 from __future__ import annotations
 
-import concurrent.futures
 import csv
 import math
-import multiprocessing
 import os
 import time
 import warnings
@@ -572,28 +570,73 @@ def make_cells(settings: BenchmarkSettings, n_eth_tracks: int) -> list[Cell]:
     return cells
 
 
-def _run_cells(cells: list[Cell], settings: BenchmarkSettings, rows, progress: bool) -> list[CellResult]:
-    """Run ``cells`` (in worker processes when ``settings.workers > 1``), in cell order, with a progress bar."""
-    from tqdm import tqdm
+def cell_unit_settings(cell: Cell, settings: BenchmarkSettings, row: EstimatorRow, seed: int) -> dict:
+    """The sweep unit (``sim.sweep_units``, kind ``tracking``) of one row and seed of ``cell``.
 
-    results: list[CellResult | None] = [None] * len(cells)
-    # the longest cells first, so the pool does not end on one straggler
-    order = sorted(range(len(cells)), key=lambda i: -len(cells[i].seeds) * (cells[i].experiment != "eth-ucy"))
-    with tqdm(total=len(cells), desc="tracking cells", unit="cell", disable=not progress) as bar:
-        if settings.workers <= 1:
-            for i in order:
-                results[i] = run_cell(cells[i], settings, rows)
-                bar.update()
-        else:
-            # fork where there is one: the workers inherit the loaded networks (numpy only, no torch call after the
-            # fork) and callers need no ``if __name__ == "__main__"`` guard; spawn elsewhere
-            method = "fork" if "fork" in multiprocessing.get_all_start_methods() else "spawn"
-            ctx = multiprocessing.get_context(method)
-            with concurrent.futures.ProcessPoolExecutor(settings.workers, mp_context=ctx) as pool:
-                futures = {pool.submit(run_cell, cells[i], settings, rows): i for i in order}
-                for fut in concurrent.futures.as_completed(futures):
-                    results[futures[fut]] = fut.result()
-                    bar.update()
+    Benchmark and filter settings enter only where they differ from the defaults, so a unit's id is the same
+    whatever settings object it came from.
+    """
+    from dataclasses import fields
+
+    from sim.sweep_units import TRACKING_BENCH_FIELDS
+
+    unit = {"experiment": cell.experiment, "motion": cell.motion, "noise": cell.noise, "sigma_m": cell.sigma_m,
+            "nominal_m": cell.nominal_m, "estimator": row.key, "seed": int(seed)}  # fmt: skip
+    defaults = BenchmarkSettings()
+    for name in TRACKING_BENCH_FIELDS:
+        value = getattr(settings, name)
+        if value != getattr(defaults, name):
+            unit[name] = str(Path(value).resolve()) if isinstance(value, Path) else _plain(value)
+    for f in fields(TrackerSettings):
+        value = getattr(settings.tracker, f.name)
+        if value != getattr(defaults.tracker, f.name):
+            unit[f"tracker.{f.name}"] = _plain(value)
+    return unit
+
+
+def _plain(value):
+    return list(value) if isinstance(value, tuple) else value
+
+
+def _run_cells(
+    cells: list[Cell], settings: BenchmarkSettings, rows, progress: bool, sweep_dir: Path | None = None
+) -> list[CellResult]:
+    """Run ``cells`` on the sweep runner (``sim.sweep``: one unit per row and seed, ``settings.workers`` processes).
+
+    The units' rows land in ``sweep_dir`` (``results.parquet``, ``results.csv``; a fresh folder every run, since a
+    code change keeps the units' ids) and come back as the cells' records (and, for the traced seeds, the per-step
+    series of the plots), in cell order; a failed unit raises.
+    """
+    import shutil
+    import tempfile
+
+    from sim.sweep import make_spec, run_sweep
+
+    points, owners = [], []
+    for i, cell in enumerate(cells):
+        for seed in cell.seeds:
+            for row in rows_for(cell.experiment, rows):
+                unit = cell_unit_settings(cell, settings, row, seed)
+                points.append(unit | {"record": ["trace"]} if seed in cell.trace else unit)  # the plots' series
+                owners.append((i, row.key, seed))
+    spec = make_spec("bench_tracking", "tracking", points, check=False)  # valid by construction
+    folder = Path(sweep_dir) if sweep_dir is not None else Path(tempfile.mkdtemp(prefix="bench_tracking_"))
+    shutil.rmtree(folder, ignore_errors=True)
+    run = run_sweep(spec, folder, workers=settings.workers, progress=progress)
+    by_id = {r["unit_id"]: r for r in run.rows}
+    results = [CellResult(cell, []) for cell in cells]
+    for unit, (i, key, seed) in zip(spec.units, owners, strict=True):
+        row = by_id.get(unit.unit_id, {"status": "failed", "error": "no result"})
+        if row["status"] != "ok":
+            raise RuntimeError(f"tracking run {key} seed {seed} of {cells[i]} failed: {row['error']}")
+        results[i].records += [(key, seed, metric, float(row[metric])) for metric in METRICS]
+        results[i].seconds += row["unit_wall_s"]
+        results[i].cpu_seconds += row.get("unit_cpu_s", row["unit_wall_s"])
+        if seed in cells[i].trace:
+            series = [np.asarray(row[f"trace_{k}"], dtype=float) for k in ("times_s", "truth_m", "x", "P", "R")]
+            results[i].traces[(key, seed)] = RunTrace(*series, np.asarray(row["trace_true_sigma_m"], dtype=float))
+    if sweep_dir is None:
+        shutil.rmtree(folder, ignore_errors=True)
     return results
 
 
@@ -1163,7 +1206,7 @@ def run_tracking_benchmark(
     out.mkdir(parents=True, exist_ok=True)
     rows, missing = available_rows()
     n_eth = len(eth_ucy_tracks(settings))
-    results = _run_cells(make_cells(settings, n_eth), settings, rows, progress)
+    results = _run_cells(make_cells(settings, n_eth), settings, rows, progress, out / "sweep")
     table = ResultTable(results)
     bars = [bar_oracle_match(table, settings), bar_fixed_gain(table, settings), bar_drift(table, settings)]
     paths = {"csv": write_results_csv(out / "results.csv", results, settings)}

@@ -27,15 +27,12 @@ planner on the paper scenarios (``fig11_scenario1_paths.png``, ``fig13_scenario2
 
 from __future__ import annotations
 
-import concurrent.futures
 import csv
 import functools
 import hashlib
 import json
 import math
-import multiprocessing
 import os
-import sys
 import time
 import traceback
 from collections import defaultdict
@@ -484,13 +481,15 @@ def _trial_columns(trial: Trial) -> dict[str, Any]:
     }
 
 
-def failed_row(trial: Trial, error: BaseException) -> dict[str, Any]:
-    """The row of an episode that raised: its settings, status ``failed`` and the error text."""
+def failed_row(trial: Trial, error: BaseException | str) -> dict[str, Any]:
+    """The row of an episode that raised: its settings, status ``failed`` and the error text (or the exception's)."""
     row = dict.fromkeys(CSV_COLUMNS)
     row |= _trial_columns(trial)
-    frames = traceback.extract_tb(error.__traceback__)
-    where = f" (at {'/'.join(Path(frames[-1].filename).parts[-2:])}:{frames[-1].lineno})" if frames else ""
-    text = f"{type(error).__name__}: {error}{where}".replace("\n", " ")
+    if isinstance(error, BaseException):
+        frames = traceback.extract_tb(error.__traceback__)
+        where = f" (at {'/'.join(Path(frames[-1].filename).parts[-2:])}:{frames[-1].lineno})" if frames else ""
+        error = f"{type(error).__name__}: {error}{where}"
+    text = error.replace("\n", " ")
     row |= {"status": "failed", "success": False, "collided": False, "timed_out": False, "error": text[:500]}
     return row
 
@@ -522,66 +521,77 @@ def run_trial(trial: Trial) -> TrialResult:
         return TrialResult(trial, failed_row(trial, exc))
 
 
-def _init_worker() -> None:
-    """Once per worker: headless MuJoCo, one torch thread, the heavy modules and the SDAE network loaded."""
-    os.environ.setdefault("MUJOCO_GL", "disable")
-    import sim.episode  # noqa: F401  (MuJoCo, dm_control, the estimators' and planners' registries)
-    from estimation.registry import estimator_names, make_estimator
+def trial_unit_settings(trial: Trial) -> dict[str, Any]:
+    """The sweep unit (``sim.sweep_units``, kind ``episode``) of a trial: per-tick planner times, paths if kept."""
+    record = ["planner_ms", "paths"] if trial.keep_trace else ["planner_ms"]
+    unit = {"scenario": trial.scenario, "seed": trial.seed, "planner": trial.planner, "estimator": trial.predictor,
+            "stop_on_collision": False, "record": record}  # fmt: skip
+    if trial.duration_s is not None:
+        unit["duration_s"] = trial.duration_s
+    return unit
 
-    if "sdae" in estimator_names():
-        try:
-            make_estimator("sdae")  # loads the network once; later episodes hit its cache
-        except Exception:  # noqa: BLE001 - a missing checkpoint fails the sdae episodes themselves, with the reason
-            pass
-    if "torch" in sys.modules:
-        sys.modules["torch"].set_num_threads(1)  # two workers on two cores: no thread oversubscription
+
+def trial_result(trial: Trial, unit_row: dict[str, Any]) -> TrialResult:
+    """The :class:`TrialResult` of a trial from its sweep row (the same row :func:`episode_row` makes)."""
+    if unit_row["status"] != "ok":
+        return TrialResult(trial, failed_row(trial, unit_row.get("error") or "failed"))
+    planner_ms = np.asarray(unit_row["tick_planner_ms"], dtype=float)
+    same = ("num_obstacles", "num_static", "start_goal_dist_m", "success", "collided", "timed_out", "collisions",
+            "first_collision_s", "time_to_goal_s", "path_length_m", "min_clearance_m", "final_goal_dist_m", "ticks",
+            "sim_time_s", "fallbacks", "waiting_ticks", "replans", "tracking_rmse_m", "wall_time_s")  # fmt: skip
+    row = {**_trial_columns(trial), **{k: unit_row.get(k) for k in same}}
+    row |= {
+        "duration_s": unit_row["scenario_duration_s"],
+        "status": unit_row["outcome"],
+        "planner_ms_median": _percentile(planner_ms, 50),
+        "planner_ms_p95": _percentile(planner_ms, 95),
+        "planner_ms_max": float(planner_ms.max()) if len(planner_ms) else None,
+        "planner_total_s": float(planner_ms.sum()) * 1e-3,
+        "error": "",
+    }
+    trace = None
+    if trial.keep_trace:
+        robot = np.asarray(unit_row["path_robot_xy_m"], dtype=float).reshape(-1, 2)
+        first = unit_row.get("first_contact_xy_m")
+        trace = EpisodeTrace(robot, np.asarray(unit_row["path_obstacles_xy_m"], dtype=float).reshape(len(robot), -1, 2),
+                             np.asarray(unit_row["obstacle_radii_m"], dtype=float),
+                             None if first is None else np.asarray(first, dtype=float))  # fmt: skip
+    return TrialResult(trial, {c: row.get(c) for c in CSV_COLUMNS}, planner_ms, trace)
 
 
 def run_trials(
     trials: Sequence[Trial],
     workers: int,
     progress: bool = True,
-    runner: Callable[[Trial], TrialResult] = run_trial,
+    runner: Callable[[Trial], TrialResult] | None = None,
+    sweep_dir: Path | None = None,
 ) -> list[TrialResult]:
-    """Run every trial (in worker processes when ``workers > 1``), results in trial order, with a progress bar.
+    """Run every trial on the sweep runner (``sim.sweep``, ``workers`` processes), results in trial order.
 
-    Workers start by forkserver (spawn where there is none), so they share nothing with this process but the
-    trials; a worker that dies turns its trial into a failed row.
+    Each trial is an ``episode`` unit; its rows land in ``sweep_dir`` (a fresh folder every run: a code change keeps
+    the units' ids). A unit that raises, or whose worker died, is a failed row. A custom ``runner`` runs every trial
+    in this process instead.
     """
-    from tqdm import tqdm
+    import shutil
+    import tempfile
 
-    results: list[TrialResult | None] = [None] * len(trials)
-    failed = 0
-    with tqdm(total=len(trials), desc="planning episodes", unit="ep", disable=not progress, dynamic_ncols=True) as bar:
+    from sim.sweep import make_spec, run_sweep
 
-        def done(i: int, res: TrialResult) -> None:
-            nonlocal failed
-            results[i] = res
-            failed += not res.ok
-            bar.set_postfix(done=sum(r is not None for r in results), failed=failed, refresh=False)
-            bar.update()
-
-        if workers <= 1:
-            for i, trial in enumerate(trials):
-                done(i, runner(trial))
-            return results
-        method = "forkserver" if "forkserver" in multiprocessing.get_all_start_methods() else "spawn"
-        ctx = multiprocessing.get_context(method)
-        pool = concurrent.futures.ProcessPoolExecutor(workers, mp_context=ctx, initializer=_init_worker)
-        try:
-            futures = {pool.submit(runner, trial): i for i, trial in enumerate(trials)}
-            for fut in concurrent.futures.as_completed(futures):
-                i = futures[fut]
-                try:
-                    res = fut.result()
-                except Exception as exc:  # noqa: BLE001 - a worker that died (BrokenProcessPool) or did not pickle
-                    res = TrialResult(trials[i], failed_row(trials[i], exc))
-                done(i, res)
-        except KeyboardInterrupt:
-            pool.shutdown(wait=False, cancel_futures=True)  # Ctrl-C: drop the queued episodes, do not wait for them
-            raise
-        pool.shutdown()
-    return results
+    if runner is not None:
+        return [runner(trial) for trial in trials]
+    points = [trial_unit_settings(t) for t in trials]
+    keys = [json.dumps(p, sort_keys=True) for p in points]
+    unique = list(dict.fromkeys(keys))  # two trials with the same settings are one unit
+    spec = make_spec("bench_planning", "episode", [json.loads(k) for k in unique], check=False)
+    folder = Path(sweep_dir) if sweep_dir is not None else Path(tempfile.mkdtemp(prefix="bench_planning_"))
+    shutil.rmtree(folder, ignore_errors=True)
+    run = run_sweep(spec, folder, workers=workers, progress=progress)
+    by_id = {r["unit_id"]: r for r in run.rows}
+    unit_of = {key: unit for key, unit in zip(unique, spec.units, strict=True)}
+    if sweep_dir is None:
+        shutil.rmtree(folder, ignore_errors=True)
+    missing = {"status": "failed", "error": "no result"}
+    return [trial_result(t, by_id.get(unit_of[k].unit_id, missing)) for t, k in zip(trials, keys, strict=True)]
 
 
 # --------------------------------------------------------------------------------------------------------------
@@ -1203,7 +1213,7 @@ def run_planning_benchmark(
     out_dir: str | Path,
     settings: PlanningBenchSettings | None = None,
     progress: bool = True,
-    runner: Callable[[Trial], TrialResult] = run_trial,
+    runner: Callable[[Trial], TrialResult] | None = None,
     extra_trials: Sequence[Trial] = (),
 ) -> PlanningBenchReport:
     """Run the planning benchmark and write ``tables.md``, ``results.csv`` and the figures into ``out_dir``.
@@ -1212,7 +1222,7 @@ def run_planning_benchmark(
         out_dir: output folder (created).
         settings: what to run (default: the full benchmark).
         progress: show a progress bar over episodes.
-        runner: the function that runs one trial in a worker (a module-level function, so it pickles).
+        runner: a function that runs one trial, in this process (default: the sweep runner's workers).
         extra_trials: more trials to run and report (tests use this to inject a failing one).
     """
     t0 = time.perf_counter()
@@ -1223,7 +1233,7 @@ def run_planning_benchmark(
     if settings.sweep_planner not in planners:
         missing[f"predictor sweep with {settings.sweep_planner}"] = f"{settings.sweep_planner} does not run"
     trials = make_trials(settings, planners, predictors) + list(extra_trials)
-    results = run_trials(trials, settings.workers, progress, runner)
+    results = run_trials(trials, settings.workers, progress, runner, out / "sweep")
     index = ResultIndex(results)
     bars = evaluate_bars(settings.bars, index)
     paths = {"csv": write_results_csv(out / "results.csv", results)}
