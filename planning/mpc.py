@@ -337,6 +337,7 @@ class _Solution:
     cost: float = np.inf
     lam_g: np.ndarray | None = None
     lam_x: np.ndarray | None = None
+    late: bool = False  # past ``max_solve_ms``: no time is left for a second start
 
 
 def chance_margin_m(covariances: np.ndarray, risk: float, cap_m: float) -> np.ndarray:
@@ -490,7 +491,7 @@ class MpcPlanner(_ProblemHolder, Planner):
         guess = (guess[0], guess[1], self._feasible_slacks(guess[0], obs_params, stat_params, margins))
         p = np.concatenate([x0, self._u_last, ref.ravel(), psi, obs_params, stat_params])
         sol = self._solve(guess, p, margins, x0, self._duals)
-        if not sol.ok or self._enters_a_core(sol.w):
+        if (not sol.ok and not sol.late) or (sol.ok and self._enters_a_core(sol.w)):
             sol = self._try_escape(sol, x0, ref, p, margins, (obs_params, stat_params), predictions, events)
         self._duals = (sol.lam_g, sol.lam_x) if sol.ok else None  # no dual warm start after a failed solve
         base = {"replanned": replanned, "global_path_m": self._path, "obstacle_discs_m": discs}
@@ -667,7 +668,7 @@ class MpcPlanner(_ProblemHolder, Planner):
         deadline = self.settings.max_solve_ms
         if deadline is not None and (ms > deadline or status == "Maximum_WallTime_Exceeded"):
             self._stats["late_solves"] += 1
-            return _Solution(None, False, f"late solve ({ms:.0f} ms > {deadline:.0f} ms)")
+            return _Solution(None, False, f"late solve ({ms:.0f} ms > {deadline:.0f} ms)", late=True)
         note = ""
         if status not in SUCCESS and np.all(np.isfinite(w)) and self._violation(sol, w, args) < FEASIBLE_TOL:
             # stopped early (iteration limit, slow progress) at a point that satisfies the dynamics and the input

@@ -77,7 +77,8 @@ class _FailingSolver:
 
 
 def test_an_injected_failed_solve_takes_the_fallback_and_the_episode_goes_on():
-    mpc = MpcPlanner(MpcSettings(max_plan_reuse=2))
+    # without the shield there is no second start from a sampled command: every injected failure is a fallback
+    mpc = MpcPlanner(MpcSettings(max_plan_reuse=2, shield=False))
     mpc.reset(EMPTY)
     mpc._ocp.solver = _FailingSolver(mpc._ocp.solver, fail_calls={10, 30, 31, 32, 33})
     result = run_kinematic(mpc, EMPTY, duration_s=25.0)
@@ -164,3 +165,14 @@ def test_a_cold_start_into_a_standing_obstacle_takes_a_sampled_way_round(ahead_m
     assert cmd.status == "ok" and any("sampled way round" in e for e in cmd.events)
     assert np.hypot(*(cmd.planned_path_m - [ahead_m, 0.0]).T).min() >= core_m
     assert mpc.statistics()["escapes"] == 1
+
+
+def test_a_failed_solve_rescued_by_the_second_start_is_no_fallback():
+    mpc = MpcPlanner()
+    mpc.reset(EMPTY)
+    mpc._ocp.solver = _FailingSolver(mpc._ocp.solver, fail_calls={10})
+    result = run_kinematic(mpc, EMPTY, duration_s=25.0)
+    assert result.status == "reached"
+    assert result.commands[9].status == "ok" and "the warm start's solve failed" in result.commands[9].events[0]
+    stats = mpc.statistics()
+    assert stats["solver_failures"] == 1 and stats["escapes"] == 1 and stats["fallbacks"] == 0
