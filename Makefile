@@ -5,6 +5,8 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 export MUJOCO_GL ?= disable
+# data a scenario names as ${SDAENAV_DATA}/... (the ETH/UCY pedestrians): the shared copy beside this repository
+export SDAENAV_DATA ?= $(abspath ../shared/data)
 
 .PHONY: setup run test lint bench clean
 

@@ -7,6 +7,7 @@ Every error is a :class:`ScenarioError` whose message names the file, the field 
 from __future__ import annotations
 
 import math
+import os
 import tomllib
 from dataclasses import MISSING, dataclass, field, fields, replace
 from pathlib import Path
@@ -32,6 +33,8 @@ MAX_SEED = 2**63 - 1  # seeds are non-negative 64-bit integers
 MAX_ANGLE_RAD = 1000.0  # headings, yaws and phases within +-1000 rad (beyond, float angles lose precision)
 MIN_OBSTACLE_RADIUS_M = 0.05  # a thinner moving obstacle slips between the rangefinder's rays [m]
 MIN_SIZE_M = 0.01  # smallest static half extent or radius [m]
+DATA_DIR_ENV = "SDAENAV_DATA"  # folder of data a scenario names as ${SDAENAV_DATA}/... (e.g. eth_ucy/*.txt)
+DATA_DIR_PLACEHOLDER = "${" + DATA_DIR_ENV + "}"
 ROBOT_CLEARANCE_M = 0.3  # start and goal keep the robot footprint (0.265 m) plus a little out of static obstacles
 
 MOTION_MODELS = (
@@ -272,8 +275,15 @@ class Scenario:
         return out
 
     def resolve_path(self, relative: str) -> Path:
-        """Resolve a path written in the scenario file relative to that file."""
-        p = Path(relative)
+        """Resolve a path written in the scenario file: ``${SDAENAV_DATA}`` expanded, then relative to the file.
+
+        The placeholder stays as it is when the variable is unset, so the file is missing (and validation says why).
+        """
+        text = str(relative)
+        root = os.environ.get(DATA_DIR_ENV)
+        if DATA_DIR_PLACEHOLDER in text and root:
+            text = text.replace(DATA_DIR_PLACEHOLDER, root)
+        p = Path(text)
         if p.is_absolute() or not self.source:
             return p
         return Path(self.source).parent / p
@@ -649,11 +659,21 @@ def _validate_motion(mo: MotionSpec, s: Scenario, radius_m: float, w: str, p: st
         _check(mo.stop_s >= 0, w, f"{p}.stop_s", "a non-negative duration [s]", mo.stop_s)
     elif mo.model in ("trajectory", "eth_ucy"):
         _check(bool(mo.file), w, f"{p}.file", "a path to a trajectory file")
-        _check(s.resolve_path(mo.file).is_file(), w, f"{p}.file", "an existing file", mo.file)
+        _check(s.resolve_path(mo.file).is_file(), w, f"{p}.file", _existing_file_hint(mo.file), mo.file)
         _check(0 <= mo.time_offset_s <= 1e6, w, f"{p}.time_offset_s", "a time in [0, 1e6] s", mo.time_offset_s)
         if mo.model == "eth_ucy":
             _check(0 < mo.frame_period_s <= 60.0, w, f"{p}.frame_period_s", "a period in (0, 60] s",
                    mo.frame_period_s)  # fmt: skip
+
+
+def _existing_file_hint(file: str) -> str:
+    """What a missing data file should be; for ``${SDAENAV_DATA}`` paths, how to point the variable at the data."""
+    if DATA_DIR_PLACEHOLDER not in file:
+        return "an existing file"
+    root = os.environ.get(DATA_DIR_ENV)
+    where = f"(now {root!r})" if root else "(unset)"
+    return (f"an existing file: set {DATA_DIR_ENV} {where} to the folder that holds eth_ucy/ (the ETH/UCY "
+            "pedestrian data, not part of this project; `make` sets it to ../shared/data)")  # fmt: skip
 
 
 def _validate_random_acceleration(mo: MotionSpec, a: Arena, radius_m: float, w: str, p: str) -> None:

@@ -8,7 +8,9 @@ import pytest  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 SCENARIO_DIR = REPO / "scenarios"
-ETH_UCY_DIR = REPO.parent / "shared" / "data" / "eth_ucy"
+# the ETH/UCY data (not part of the project): $SDAENAV_DATA/eth_ucy, by default the shared copy beside the repository
+os.environ.setdefault("SDAENAV_DATA", str(REPO.parent / "shared" / "data"))
+ETH_UCY_DIR = Path(os.environ["SDAENAV_DATA"]) / "eth_ucy"
 #: the smallest valid scenario file: one constant-velocity obstacle (tests edit it into invalid ones)
 MINIMAL_SCENARIO_TOML = """
 name = "t"

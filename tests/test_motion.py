@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import ETH_UCY_DIR
 from scipy.integrate import solve_ivp
 
 from sim.motion import (
@@ -19,7 +20,6 @@ from sim.motion import (
 )
 from sim.scenario import Arena, MotionSpec, MovingObstacleSpec, Scenario
 
-ETH_UCY_DIR = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "eth_ucy"
 DURATION_S = 20.0
 
 CSV_TEXT = """t,id,x,y

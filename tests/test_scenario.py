@@ -1,6 +1,7 @@
 """Scenario files: every shipped file loads; invalid files give one-line messages naming file and field."""
 
 import dataclasses
+import re
 import subprocess
 import sys
 
@@ -126,3 +127,13 @@ def test_static_distance_matches_the_planners_static_map(shape):
         expected = np.maximum(ref.signed_distance(points), 0.0)
         got = [static_distance_m(spec, (float(x), float(y))) for x, y in points]
         np.testing.assert_allclose(got, expected, atol=1e-9)
+
+
+def test_a_data_path_says_how_to_point_at_the_data_when_the_variable_is_unset(monkeypatch, tmp_path):
+    monkeypatch.delenv("SDAENAV_DATA", raising=False)
+    with pytest.raises(ScenarioError, match=r"set SDAENAV_DATA \(unset\) to the folder that holds eth_ucy/"):
+        load_scenario(SCENARIO_DIR / "eth_ucy_zara01.toml")
+    (tmp_path / "eth_ucy").mkdir()
+    monkeypatch.setenv("SDAENAV_DATA", str(tmp_path))
+    with pytest.raises(ScenarioError, match=re.escape(f"set SDAENAV_DATA (now {str(tmp_path)!r})")):
+        load_scenario(SCENARIO_DIR / "eth_ucy_zara01.toml")  # the variable is set, the file is not there
