@@ -499,5 +499,12 @@ def episode_metrics(ticks: list[TickRecord], scenario: Scenario, collided: bool,
 
 
 def run_episode(scenario: Scenario, settings: EpisodeSettings | None = None) -> EpisodeResult:
-    """Run one episode of ``scenario`` (see :class:`EpisodeSettings`)."""
-    return EpisodeRunner(scenario, settings or EpisodeSettings(seed=scenario.seed)).run()
+    """Run one episode of ``scenario`` (see :class:`EpisodeSettings`).
+
+    A scenario with a ``[generator]`` is expanded with the episode's seed first, as ``sdaenav run`` does, so the
+    same file and seed give the same episode from Python, the CLI and a sweep (an expanded scenario stays as it is).
+    """
+    from sim.generate import expand_generator
+
+    settings = settings or EpisodeSettings(seed=scenario.seed)
+    return EpisodeRunner(expand_generator(scenario, settings.seed), settings).run()

@@ -315,7 +315,11 @@ def _expand_mixed(scenario: Scenario, seed: int) -> Scenario:
 
 
 def expand_generator(scenario: Scenario, seed: int) -> Scenario:
-    """Return ``scenario`` with its generated content (unchanged if it has no generator)."""
+    """Return ``scenario`` with its generated content (unchanged if it has no generator).
+
+    The result's generator is ``kind = "none"``: it lists what was generated, and expanding it again changes nothing
+    (so the CLI, a sweep and :func:`sim.episode.run_episode` may each expand without doubling the obstacles).
+    """
     g = scenario.generator
     if g.kind == "mixed":
         out = _expand_mixed(scenario, seed)
@@ -323,5 +327,6 @@ def expand_generator(scenario: Scenario, seed: int) -> Scenario:
         out = _expand_crossing_flows(scenario, seed)
     else:
         return scenario
+    out = replace(out, generator=replace(g, kind="none"))
     validate_scenario(out)
     return out

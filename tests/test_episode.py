@@ -130,3 +130,17 @@ def test_sdae_tracker_follows_the_obstacles_from_rangefinder_detections(tmp_path
     for tid in tracks:
         for leaf in ("estimate", "covariance", "prediction"):
             assert f"world/tracks/{tid}/{leaf}" in ents
+
+
+def test_run_episode_expands_a_generator_like_the_cli():
+    """``run_episode(load_scenario(...))`` of a generated scenario runs its generated obstacles (issue 8, part 8)."""
+    from sim.generate import expand_generator
+
+    s = load_scenario(SCENARIO_DIR / "random_crossing.toml").with_overrides(duration_s=0.3)
+    expanded = expand_generator(s, 3)
+    assert len(expanded.moving_obstacles) == s.generator.num_obstacles > 0
+    assert expand_generator(expanded, 3) == expanded  # expanding twice changes nothing
+    direct = run_episode(s, EpisodeSettings(seed=3, estimator="ground-truth", planner="go-to-goal"))
+    via = run_episode(expanded, EpisodeSettings(seed=3, estimator="ground-truth", planner="go-to-goal"))
+    assert len(direct.ticks[-1].obstacle_xy_m) == s.generator.num_obstacles
+    np.testing.assert_array_equal(direct.ticks[-1].obstacle_xy_m, via.ticks[-1].obstacle_xy_m)
