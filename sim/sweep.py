@@ -80,6 +80,7 @@ RAY_GRACE_S = 30.0  # the Ray driver cancels a task this long after its budget (
 RAY_TASKS_PER_CPU = 2  # tasks handed out per cluster CPU at a time (one running, one waiting)
 POOL_TASKS_PER_WORKER = 3  # chunks submitted to the local pool per worker at a time
 POOL_IDLE_ROUNDS = 3  # pools in a row that broke before finishing any unit: the sweep stops
+POOL_CLOSE_TIMEOUT_S = 30.0  # after a round, workers that have not exited by then are killed [s]
 DEFAULT_CHUNK = {"episode": 1, "tracking": 11}  # units per worker round trip (a tracking run takes 10-100 ms)
 META_COLUMNS = ("unit_id", "cell_id", "kind", "version", "status", "error")
 
@@ -505,6 +506,23 @@ def _terminate_pool(pool: concurrent.futures.ProcessPoolExecutor) -> None:
         proc.terminate()
 
 
+def _close_pool(pool: concurrent.futures.ProcessPoolExecutor, timeout_s: float = POOL_CLOSE_TIMEOUT_S) -> None:
+    """Shut a pool whose work is all collected: its workers get ``timeout_s`` to exit, then are killed.
+
+    The stdlib's ``shutdown(wait=True)`` joins every worker without a timeout; after a worker of the pool was
+    killed it could wait forever on one that never exits (seen here, about once in a few dozen runs of the test
+    that SIGKILLs a worker).
+    """
+    processes = list(getattr(pool, "_processes", {}).values())
+    pool.shutdown(wait=False, cancel_futures=True)
+    deadline = time.monotonic() + timeout_s
+    for proc in processes:
+        proc.join(max(0.0, deadline - time.monotonic()))
+        if proc.is_alive():
+            proc.terminate()
+            proc.join(1.0)
+
+
 def chunked(tasks: Sequence[dict[str, Any]], size: int) -> list[list[dict[str, Any]]]:
     """Consecutive units in chunks of ``size``: one round trip to a worker each (units stay the rows' grain)."""
     size = max(1, int(size))
@@ -568,7 +586,7 @@ def _pool_round(chunks: list[list], workers: int, on_row, attempts: collections.
                 on_row(row)
         _terminate_pool(pool)
         raise
-    pool.shutdown()
+    _close_pool(pool)
     return again + [task for chunk in queue for task in chunk]
 
 
