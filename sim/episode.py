@@ -349,7 +349,7 @@ class EpisodeRunner:
 
             try:
                 with atomic_output(Path(self.settings.out_dir) / "episode.png") as tmp:
-                    plot_episode(ticks, self.scenario, status, tmp)
+                    plot_episode(ticks, self.scenario, status, tmp, self.physics.robot_radius_m)
             except KeyboardInterrupt:
                 late.count += 1
                 self.interrupted_during = self.interrupted_during or "picture"

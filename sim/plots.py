@@ -48,8 +48,13 @@ def _plot_plans(ax, ticks: list[TickRecord], period_s: float) -> None:
         labelled = True
 
 
-def plot_episode(ticks: list[TickRecord], scenario: Scenario, status: str, path: Path) -> Path:
-    """Write a two-panel PNG: the map (left) and clearance / tracking error over time (right)."""
+def plot_episode(
+    ticks: list[TickRecord], scenario: Scenario, status: str, path: Path, robot_radius_m: float = 0.265
+) -> Path:
+    """Write a two-panel PNG: the map (left) and clearance / tracking error over time (right).
+
+    ``robot_radius_m`` is the footprint drawn at the robot's last position [m] (the episode passes the model's).
+    """
     import matplotlib
 
     matplotlib.use("Agg")
@@ -83,7 +88,7 @@ def plot_episode(ticks: list[TickRecord], scenario: Scenario, status: str, path:
         ax.scatter(est[:, 0], est[:, 1], s=3, color="tab:green", label="track estimates", zorder=4)
         _plot_plans(ax, ticks, scenario.control_period_s)
         ax.plot(robot[:, 0], robot[:, 1], color="tab:red", lw=2, label="robot", zorder=5)
-        ax.add_patch(Circle(robot[-1], 0.23, color="tab:red", alpha=0.5))
+        ax.add_patch(Circle(robot[-1], robot_radius_m, color="tab:red", alpha=0.5))
         onsets = contact_onsets(np.array([r.min_clearance_m for r in ticks], dtype=float))
         if onsets.any():
             ax.scatter(robot[onsets, 0], robot[onsets, 1], marker="x", s=60, color="k", zorder=6,

@@ -118,7 +118,7 @@ def test_ctrl_c_between_the_two_csv_files_cuts_the_half_tick(tmp_path, monkeypat
 
 
 def test_ctrl_c_while_drawing_the_picture(tmp_path, monkeypatch):
-    def half_a_picture(ticks, scenario, status, path):
+    def half_a_picture(ticks, scenario, status, path, *args):
         path.write_bytes(b"\x89PNG half")
         raise KeyboardInterrupt
 
