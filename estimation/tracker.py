@@ -132,6 +132,12 @@ def _cv_f_q(dt_s: float, accel_psd_m2ps3: float) -> tuple[np.ndarray, np.ndarray
 _ADJ_SIGN = np.array([[1.0, -1.0], [-1.0, 1.0]])
 
 
+def _gate_d2(track: ObstacleTrack, z: np.ndarray) -> float:
+    """Squared Mahalanobis distance of a position z (2,) from a track, in its gate S = H P H^T + R (its last R)."""
+    y = z - track.filter.kf.x[:2, 0]
+    return float(y @ _inv_2x2(track.filter.kf.P[:2, :2] + track.last_r) @ y)
+
+
 def _inv_2x2(s: np.ndarray) -> np.ndarray:
     """Closed-form inverse of a stack (..., 2, 2) of 2x2 matrices (``np.linalg.inv`` costs several times more)."""
     det = s[..., 0, 0] * s[..., 1, 1] - s[..., 0, 1] * s[..., 1, 0]
@@ -605,14 +611,11 @@ class EkfTracker(ObstacleEstimator):
         """
         if not tr.confirmed or tr.last_update_s >= t_s or self.handover_d2 <= 0.0:
             return False
-        s_inv = _inv_2x2(tr.filter.kf.P[:2, :2] + tr.last_r)
-        for other in tracks:
-            if other is tr or not other.confirmed or other.last_update_s < t_s:
-                continue
-            y = other.filter.kf.x[:2, 0] - tr.filter.kf.x[:2, 0]
-            if float(y @ s_inv @ y) < self.handover_d2:
-                return True
-        return False
+        return any(
+            _gate_d2(tr, other.filter.kf.x[:2, 0]) < self.handover_d2
+            for other in tracks
+            if other is not tr and other.confirmed and other.last_update_s >= t_s
+        )
 
     def _coasting_track_at(self, new: ObstacleTrack, t_s: float) -> ObstacleTrack | None:
         """The confirmed track, missed this tick, whose own gate (at ``handover_probability``) holds ``new``.
@@ -627,9 +630,7 @@ class EkfTracker(ObstacleEstimator):
         for tr in self.tracks:
             if not tr.confirmed or tr.last_update_s >= t_s:
                 continue
-            y = z - tr.filter.kf.x[:2, 0]
-            d2 = float(y @ _inv_2x2(tr.filter.kf.P[:2, :2] + tr.last_r) @ y)
-            if d2 < best_d2:
+            if (d2 := _gate_d2(tr, z)) < best_d2:
                 best, best_d2 = tr, d2
         return best
 

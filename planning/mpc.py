@@ -72,7 +72,7 @@ from planning.interfaces import (
     stop_command,
 )
 from planning.prm import NoPathError, Roadmap, RoadmapSettings, path_conflict
-from planning.shield import CommandShield, ShieldSettings
+from planning.shield import CommandShield, ShieldSettings, stage_index
 from planning.unicycle import rk4_step
 
 FAR_AWAY_M = 1.0e3  # where unused obstacle slots are parked [m]
@@ -764,9 +764,7 @@ def make_mpc_planner(**settings: Any) -> MpcPlanner:
 
 def _stage_values(pred: PredictedPath, n: int) -> tuple[np.ndarray, np.ndarray] | None:
     """Means (N, 2) and covariances (N, 2, 2) of a prediction at the N stages (its last point held), or None."""
-    mu = np.asarray(pred.means_m, dtype=float).reshape(-1, 2)
     cov = np.asarray(pred.covariances, dtype=float).reshape(-1, 2, 2)
-    if len(mu) == 0 or not (np.all(np.isfinite(mu)) and np.all(np.isfinite(cov)) and np.isfinite(pred.radius_m)):
+    if (idx := stage_index(pred, n)) is None or not np.all(np.isfinite(cov)):
         return None
-    idx = np.minimum(np.arange(n), len(mu) - 1)
-    return mu[idx], cov[idx]
+    return np.asarray(pred.means_m, dtype=float).reshape(-1, 2)[idx], cov[idx]

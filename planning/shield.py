@@ -109,14 +109,24 @@ def unicycle_rollouts(pose: np.ndarray, inputs: np.ndarray, dt_s: float, heading
     return xy if headings else xy[..., :2]
 
 
+def stage_index(pred: PredictedPath, steps: int) -> np.ndarray | None:
+    """Indices of a prediction's points at ``steps`` stages (its last point held), or None if it is not finite.
+
+    Only the means and the radius are checked; the planners' stage alignment (point k is k + 1 periods ahead).
+    """
+    mu = np.asarray(pred.means_m, dtype=float).reshape(-1, 2)
+    if len(mu) == 0 or not (np.all(np.isfinite(mu)) and np.isfinite(pred.radius_m)):
+        return None
+    return np.minimum(np.arange(steps), len(mu) - 1)
+
+
 def stage_discs(predictions: list[PredictedPath], steps: int) -> tuple[np.ndarray, np.ndarray]:
     """Obstacle centres (M, steps, 2) at the look-ahead stages and their radii (M,), finite predictions only."""
     centres, radii = [], []
     for pred in predictions:
-        mu = np.asarray(pred.means_m, dtype=float).reshape(-1, 2)
-        if len(mu) == 0 or not (np.all(np.isfinite(mu)) and np.isfinite(pred.radius_m)):
+        if (idx := stage_index(pred, steps)) is None:
             continue
-        centres.append(mu[np.minimum(np.arange(steps), len(mu) - 1)])
+        centres.append(np.asarray(pred.means_m, dtype=float).reshape(-1, 2)[idx])
         radii.append(float(pred.radius_m))
     if not centres:
         return np.zeros((0, steps, 2)), np.zeros(0)

@@ -498,29 +498,21 @@ def run_inline(tasks: Sequence[dict[str, Any]], on_row: Callable[[dict], None], 
         on_row(run_unit(task))
 
 
-def _terminate_pool(pool: concurrent.futures.ProcessPoolExecutor) -> None:
-    """Stop a pool now: cancel what is queued and kill the workers (the stdlib's pool has no terminate before 3.14)."""
-    processes = list(getattr(pool, "_processes", {}).values())
-    pool.shutdown(wait=False, cancel_futures=True)
-    for proc in processes:
-        proc.terminate()
+def _close_pool(pool: concurrent.futures.ProcessPoolExecutor, grace_s: float = POOL_CLOSE_TIMEOUT_S) -> None:
+    """Shut a pool: cancel what is queued, give the workers ``grace_s`` to exit, then kill them (0: kill now).
 
-
-def _close_pool(pool: concurrent.futures.ProcessPoolExecutor, timeout_s: float = POOL_CLOSE_TIMEOUT_S) -> None:
-    """Shut a pool whose work is all collected: its workers get ``timeout_s`` to exit, then are killed.
-
-    The stdlib's ``shutdown(wait=True)`` joins every worker without a timeout; after a worker of the pool was
-    killed it could wait forever on one that never exits (seen here, about once in a few dozen runs of the test
-    that SIGKILLs a worker).
+    The stdlib's pool has no terminate before 3.14, and its ``shutdown(wait=True)`` joins every worker without a
+    timeout: after a worker of the pool was killed it could wait forever on one that never exits (seen here, about
+    once in a few dozen runs of the test that SIGKILLs a worker).
     """
     processes = list(getattr(pool, "_processes", {}).values())
     pool.shutdown(wait=False, cancel_futures=True)
-    deadline = time.monotonic() + timeout_s
+    deadline = time.monotonic() + grace_s
     for proc in processes:
-        proc.join(max(0.0, deadline - time.monotonic()))
+        if grace_s > 0:
+            proc.join(max(0.0, deadline - time.monotonic()))
         if proc.is_alive():
             proc.terminate()
-            proc.join(1.0)
 
 
 def chunked(tasks: Sequence[dict[str, Any]], size: int) -> list[list[dict[str, Any]]]:
@@ -584,7 +576,7 @@ def _pool_round(chunks: list[list], workers: int, on_row, attempts: collections.
         for fut in [f for f in futures if f.done() and not f.cancelled() and f.exception() is None]:
             for row in fut.result():
                 on_row(row)
-        _terminate_pool(pool)
+        _close_pool(pool, 0.0)
         raise
     _close_pool(pool)
     return again + [task for chunk in queue for task in chunk]
