@@ -34,7 +34,10 @@ for the non-convex "outside the box" constraint.
 
 Built once (CasADi ``nlpsol`` with IPOPT, ``expand``), updated only through parameters, warm-started from the
 shifted previous solution (primal and dual). Only the ``max_obstacles`` obstacles nearest to the previous plan
-enter the problem (the others are parked far away), so its size is fixed however many obstacles the scene has.
+enter the problem, so its size is bounded however many obstacles the scene has; the planner keeps one problem per
+slot count 1, 2, 4, ... ``max_obstacles`` and solves, each tick, the smallest that holds the relevant obstacles
+(unused slots are parked far away; the multipliers carry over between sizes). The problems are built once per
+process.
 The slacks of that warm start are set to what makes it satisfy this tick's constraints (a feasible start). When
 the solve fails or its plan enters an obstacle's core (a local minimum on the wrong side of an obstacle), a second
 solve starts from the best command of the shield's sampled grid and the cheaper usable plan wins.
@@ -49,6 +52,7 @@ or when the robot has strayed from it.
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import functools
 import time
@@ -201,7 +205,7 @@ class MpcSettings:
 # ==============================================================================================================
 
 
-@dataclass
+@dataclass(frozen=True)
 class _Layout:
     """Sizes of the problem and where each piece sits in the decision and parameter vectors."""
 
@@ -235,6 +239,7 @@ class _Ocp:
         obs = ca.SX.sym("obs", 3, no * n)  # column j * n + k: obstacle j at stage k + 1
         stat = ca.SX.sym("stat", 3, max(ns, 1) * n)  # column i * n + k: half-plane i at stage k + 1
         g, lbg, ubg = [], [], []
+        obstacle_rows = np.zeros((no, n), dtype=int)  # row of g of obstacle slot j at stage k + 1
 
         def add(expr, lo, hi):
             g.append(expr)
@@ -260,6 +265,7 @@ class _Ocp:
             p = x[:2, k + 1]
             for j in range(no):
                 o = obs[:, j * n + k]
+                obstacle_rows[j, k] = len(lbg)
                 add(ca.sqrt(ca.sumsqr(p - o[:2]) + 1e-6) + slack[0, k] + slack[1, k] - o[2], 0.0, ca.inf)
             for i in range(ns):
                 h = stat[:, i * n + k]
@@ -279,6 +285,8 @@ class _Ocp:
         nlp = {"x": w, "p": params, "f": cost, "g": ca.vertcat(*g)}
         self.solver = ca.nlpsol("mpc", s.solver, nlp, _solver_options(s))
         self.lbg, self.ubg = np.array(lbg), np.array(ubg)
+        self.obstacle_rows = obstacle_rows
+        self.other_rows = np.setdiff1d(np.arange(len(lbg)), obstacle_rows.ravel())
         self.n_w = w.numel()
         self.n_x = 3 * (n + 1)
         self.n_u = 2 * n
@@ -300,6 +308,45 @@ class _Ocp:
     def join(self, xs: np.ndarray, us: np.ndarray, slack: np.ndarray) -> np.ndarray:
         """The decision vector of states (N+1, 3), inputs (N, 2) and slacks (N, 3)."""
         return np.concatenate([xs.ravel(), us.ravel(), slack.ravel()])
+
+
+_OCP_CACHE: dict[tuple, _Ocp] = {}  # built problems of this process, by layout, step, limits and settings
+_OCP_CACHE_SIZE = 32
+
+
+def _ocp_for(layout: _Layout, dt_s: float, limits: dict[str, float], s: MpcSettings) -> _Ocp:
+    """The problem of this layout, built once per process (an episode's planner gets its own shallow copy).
+
+    Building one costs 50-100 ms (CasADi's expansion and IPOPT's set-up); a sweep worker runs hundreds of
+    episodes with the same few layouts.
+    """
+    key = (layout, dt_s, tuple(limits.items()), repr(s))
+    if key not in _OCP_CACHE:
+        if len(_OCP_CACHE) >= _OCP_CACHE_SIZE:
+            _OCP_CACHE.pop(next(iter(_OCP_CACHE)))
+        _OCP_CACHE[key] = _Ocp(layout, dt_s, limits, s)
+    return copy.copy(_OCP_CACHE[key])
+
+
+def slot_sizes(max_obstacles: int) -> tuple[int, ...]:
+    """Obstacle slot counts of the problems an MPC keeps: 1, 2, 4, ... up to ``max_obstacles``."""
+    sizes = {max_obstacles}
+    size = 1
+    while size < max_obstacles:
+        sizes.add(size)
+        size *= 2
+    return tuple(sorted(sizes))
+
+
+def map_duals(lam_g: np.ndarray, src: _Ocp, dst: _Ocp) -> np.ndarray:
+    """Constraint multipliers of a solve of ``src`` laid out for ``dst`` (obstacle slots beyond the smaller: 0)."""
+    if src is dst or src.layout == dst.layout:
+        return lam_g
+    out = np.zeros(len(dst.lbg))
+    out[dst.other_rows] = lam_g[src.other_rows]
+    m = min(src.layout.n_obs, dst.layout.n_obs)
+    out[dst.obstacle_rows[:m].ravel()] = lam_g[src.obstacle_rows[:m].ravel()]
+    return out
 
 
 def _solver_options(s: MpcSettings) -> dict[str, Any]:
@@ -392,8 +439,13 @@ class MpcPlanner(_ProblemHolder, Planner):
         n_static = min(s.max_static, len(problem.static_circles) + len(problem.static_boxes))
         key = (self._dt, n_static, *limits.values())
         if self._ocp is None or self._ocp_key != key:
-            self._ocp = _Ocp(_Layout(s.horizon_steps, s.max_obstacles, n_static), self._dt, limits, s)
+            # one problem per slot count: a tick with few relevant obstacles solves a smaller problem
+            self._ocps = {
+                m: _ocp_for(_Layout(s.horizon_steps, m, n_static), self._dt, limits, s)
+                for m in slot_sizes(s.max_obstacles)
+            }  # fmt: skip
             self._ocp_key = key
+        self._ocp = self._ocps[min(self._ocps)]
         self._static_map = problem.static_map()
         self._shield = None if s.shield is False else CommandShield(
             self._static_map, problem.robot_radius_m, (-s.reverse_speed_mps, problem.max_speed_mps),
@@ -487,10 +539,11 @@ class MpcPlanner(_ProblemHolder, Planner):
         ref, psi = self._reference(xy, x0[2])
         guess = self._warm_start(x0, ref)
         obs_params, discs, margins = self._obstacle_params(guess[0], predictions)
+        duals = self._select_problem(len(obs_params) // (3 * self.settings.horizon_steps))
         stat_params = self._static_params(guess[0])
         guess = (guess[0], guess[1], self._feasible_slacks(guess[0], obs_params, stat_params, margins))
         p = np.concatenate([x0, self._u_last, ref.ravel(), psi, obs_params, stat_params])
-        sol = self._solve(guess, p, margins, x0, self._duals)
+        sol = self._solve(guess, p, margins, x0, duals)
         if (not sol.ok and not sol.late) or (sol.ok and self._enters_a_core(sol.w)):
             sol = self._try_escape(sol, x0, ref, p, margins, (obs_params, stat_params), predictions, events)
         self._duals = (sol.lam_g, sol.lam_x) if sol.ok else None  # no dual warm start after a failed solve
@@ -511,6 +564,15 @@ class MpcPlanner(_ProblemHolder, Planner):
             kinds = [f"{kind} by {w:.2f} m" for kind, w in zip(SLACK_KINDS, worst, strict=True) if w > SOFTENED_M]
             events.append(f"constraints softened: {', '.join(kinds)}")
         return PlannerCommand(float(us[0, 0]), float(us[0, 1]), xs[:, :2].copy(), "ok", tuple(events), **base)
+
+    def _select_problem(self, n_slots: int) -> tuple[np.ndarray, np.ndarray] | None:
+        """Make the problem with ``n_slots`` obstacle slots the current one; the last multipliers, laid out for it."""
+        ocp = self._ocps[n_slots]
+        duals = self._duals
+        if duals is not None and ocp is not self._ocp:
+            duals = (map_duals(duals[0], self._ocp, ocp), duals[1])
+        self._ocp = ocp
+        return duals
 
     def _initial_state(self, robot: RobotState) -> np.ndarray:
         """Measured pose, with the heading unwrapped next to the previous plan's (the plan's heading is continuous)."""
@@ -554,12 +616,11 @@ class MpcPlanner(_ProblemHolder, Planner):
     def _obstacle_params(self, xs_guess: np.ndarray, predictions: list[PredictedPath]):
         """Obstacle slots for the most relevant predictions, their discs and the margin-slack bounds.
 
-        Returns the slots (3 x n_obs x N, column-major), the chosen discs (M N, 3) and, per stage, the smallest
-        margin (N,) of the chosen obstacles.
+        Returns the slots (3 x n_slots x N, column-major; n_slots is the smallest problem size that holds the
+        chosen obstacles), the chosen discs (M N, 3) and, per stage, the smallest margin (N,) of the chosen
+        obstacles.
         """
         s, pb, n = self.settings, self.problem, self.settings.horizon_steps
-        slots = np.zeros((s.max_obstacles, n, 3))
-        slots[..., :2] = FAR_AWAY_M
         reach = pb.max_speed_mps * self._dt * np.arange(1, n + 1)
         scored = []
         for pred in predictions:
@@ -575,6 +636,8 @@ class MpcPlanner(_ProblemHolder, Planner):
                 scored.append((gap_plan, mu, radius, margin))
         scored.sort(key=lambda item: item[0])
         chosen = scored[: s.max_obstacles]
+        slots = np.zeros((min(m for m in self._ocps if m >= len(chosen)), n, 3))
+        slots[..., :2] = FAR_AWAY_M
         margins = np.full(n, s.safety_margin_m)
         for j, (_, mu, radius, margin) in enumerate(chosen):
             slots[j, :, :2], slots[j, :, 2] = mu, radius
