@@ -28,6 +28,8 @@ from sim.world import SCENE_XML  # noqa: E402
 REPO = Path(__file__).resolve().parents[1]
 SCENARIO1 = REPO / "scenarios" / "paper_scenario1.toml"
 RT_BAR = 20.0  # scenario 1 with recording must run at least this many times faster than real time
+TICK_RATIO_BAR = 2.5  # a tick without the planner costs at most this many times its raw mj_step calls
+RECORDING_BAR_MS = 0.5  # recording adds at most this much per tick [ms]
 
 
 def raw_steps_per_second(n: int = 20000) -> float:
@@ -52,13 +54,31 @@ def env_steps_per_second(scenario, n_ticks: int = 200) -> float:
     return n_ticks * sub / (time.perf_counter() - t)
 
 
-def episode(scenario, record: bool, repeats: int, estimator: str | None = None) -> dict:
+def raw_tick_ms(scenario, n_ticks: int = 200) -> float:
+    """Wall time [ms] of one tick's bare ``mj_step`` calls on the scenario's own model, sensors off.
+
+    The reference of the tick-cost ratio: the same compiled model the episode steps (robot, obstacles, rays),
+    with nothing but MuJoCo in the loop.
+    """
+    env = make_environment(scenario, seed=0, end_on_collision=False)
+    env.reset()
+    model, data = env.physics.model.ptr, env.physics.data.ptr
+    model.opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_SENSOR)
+    data.ctrl[:] = 5.0
+    sub = int(round(scenario.control_period_s / scenario.physics_timestep_s))
+    t = time.perf_counter()
+    for _ in range(n_ticks * sub):
+        mujoco.mj_step(model, data)
+    return 1e3 * (time.perf_counter() - t) / n_ticks
+
+
+def episode(scenario, record: bool, repeats: int, estimator: str | None = None, planner: str = "go-to-goal") -> dict:
     """Median real-time factor and stage costs of full episodes (go-to-goal; the scenario's estimator by default)."""
     rtf, stages = [], []
     for _ in range(repeats):
         with tempfile.TemporaryDirectory() as tmp:
             res = run_episode(scenario, EpisodeSettings(seed=1, out_dir=Path(tmp), record=record, estimator=estimator,
-                                                        end_on_collision=False))  # fmt: skip
+                                                        planner=planner, end_on_collision=False))  # fmt: skip
         rtf.append(res.metrics["real_time_factor"])
         stages.append(res.metrics["stage_ms_per_tick"])
     med = {k: statistics.median(s[k] for s in stages) for k in stages[0]}
@@ -71,6 +91,18 @@ def with_rays_and_obstacles(base, num_rays: int, num_obstacles: int):
                 generator=replace(base.generator, kind="crossing_flows", num_obstacles=num_obstacles,
                                   keep_out_m=1.0))  # fmt: skip
     return expand_generator(s, seed=0)
+
+
+def tick_ratio(base, stages_off: dict, stages_on: dict) -> None:
+    """The tick's cost beside its raw physics (ratios: these machines vary 2x in speed within a session)."""
+    raw = raw_tick_ms(base)
+    non_planner = sum(v for k, v in stages_off.items() if k != "planner")
+    print(f"  one tick's raw mj_step calls (sensors off):       {raw:7.3f} ms")
+    print(f"  tick without the planner, recording off:          {non_planner:7.3f} ms = {non_planner / raw:4.2f}x raw "
+          f"physics (bar <= {TICK_RATIO_BAR}x: {'meets' if non_planner / raw <= TICK_RATIO_BAR else 'MISSES'})")
+    rec = stages_on.get("recording", 0.0)
+    print(f"  recording per tick:                               {rec:7.3f} ms (bar <= {RECORDING_BAR_MS} ms: "
+          f"{'meets' if rec <= RECORDING_BAR_MS else 'MISSES'})")  # fmt: skip
 
 
 def main() -> None:
@@ -98,6 +130,7 @@ def main() -> None:
     print(f"    {'total':<22}{sum(rows[True]['stages'].values()):8.3f}")
     verdict = "meets" if rows[True]["rtf"] >= RT_BAR else "MISSES"
     print(f"  bar: >= {RT_BAR:.0f}x real time with recording: {verdict} ({rows[True]['rtf']:.1f}x)")
+    tick_ratio(base, rows[(base.estimator.name, False)]["stages"], rows[True]["stages"])
 
     print(f"\nscaling ({base.estimator.name} estimator, recording on): real-time factor and tick cost [ms]")
     rays = (8, 36, 360)
