@@ -4,13 +4,17 @@ Each id of a measurement log is filtered on its own time stamps (missing rows ar
 across), with any estimator chosen by name: an R estimator name (``fixed``, ``oracle``, ``sage-husa``,
 ``innovation``, ``vb``, ``sdae``, ``sdae-paper``, ``dae``, ...) runs the EKF with that R; ``pf`` runs the particle
 filter with the fixed nominal R. Where the truth is known, metrics follow (:func:`estimation.metrics.tracking_metrics`).
+
+Large logs: the EKF estimators (constant-velocity model) filter all ids of a batch in lockstep
+(:mod:`estimation.trajectory_filter`), batches of about :data:`BATCH_ROWS` samples follow each other, and
+``estimates.csv`` is written batch by batch, so time and memory stay linear in rows with small constants.
 """
 
 from __future__ import annotations
 
-import csv
 import json
 import math
+import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -44,13 +48,26 @@ def add_noise(tracks: Tracks, kind: str, sigma_m: float, rng: np.random.Generato
     return out
 
 
+#: series filtered together in one lockstep batch hold at most about this many samples (memory: ~250 B each)
+BATCH_ROWS = 200_000
+
+
 @dataclass
 class TrackOutput:
-    """Estimates of every id and, where the truth is known, their metrics."""
+    """Estimates of every id and, where the truth is known, their metrics.
+
+    Attributes:
+        estimator: estimator name.
+        estimates: id -> :class:`~estimation.tracker.FilterResult`; empty when the estimates were streamed to a
+            file (``track_all(..., estimates_path=...)``).
+        metrics: the summary of :func:`summarise` (empty without truth).
+        num_filtered: ids filtered (those with at least ``min_samples`` samples).
+    """
 
     estimator: str
     estimates: dict[int, Any] = field(default_factory=dict)  # id -> FilterResult
     metrics: dict[str, Any] = field(default_factory=dict)
+    num_filtered: int = 0
 
 
 def _r_estimator(name: str, r_settings: dict[str, Any] | None = None):
@@ -76,6 +93,27 @@ def _truth_at(truth: Tracks, track_id: int, times: np.ndarray) -> tuple[np.ndarr
     return pos, vel
 
 
+def _batches(ids: list[int], measurements: Tracks, max_rows: int) -> list[list[int]]:
+    """Consecutive runs of ``ids`` holding about ``max_rows`` samples each (every run at least one id)."""
+    runs: list[list[int]] = [[]]
+    rows = 0
+    for i in ids:
+        if runs[-1] and rows + len(measurements[i][0]) > max_rows:
+            runs.append([])
+            rows = 0
+        runs[-1].append(i)
+        rows += len(measurements[i][0])
+    return [r for r in runs if r]
+
+
+def _progress_bar(total: int, enabled: bool):
+    """A tqdm bar on stderr counting samples (a no-op object when disabled)."""
+    from tqdm import tqdm
+
+    return tqdm(total=total, unit="sample", unit_scale=True, disable=not enabled, file=sys.stderr, mininterval=0.5,
+                desc="track", dynamic_ncols=True)  # fmt: skip
+
+
 def track_all(
     measurements: Tracks,
     estimator: str,
@@ -87,40 +125,103 @@ def track_all(
     seed: int = 0,
     min_samples: int = 2,
     r_settings: dict[str, Any] | None = None,
+    estimates_path: Path | None = None,
+    progress: bool = False,
+    batch_rows: int = BATCH_ROWS,
 ) -> TrackOutput:
     """Filter every id of ``measurements`` with ``estimator``; add metrics for ids present in ``truth``.
 
-    ``r_settings`` go to the R estimator (e.g. ``{"checkpoint": "my_sdae.safetensors"}`` for the network ones).
-    """
-    from estimation.metrics import tracking_metrics
-    from estimation.pf import PfSettings
-    from estimation.tracker import filter_trajectory
+    EKF estimators with the constant-velocity model filter the ids in lockstep batches
+    (:func:`estimation.trajectory_filter.filter_trajectories`, the same numbers as one id at a time); ``pf`` and
+    the unicycle model run one id at a time (:func:`estimation.tracker.filter_trajectory`).
 
+    Args:
+        measurements: {id: (times (T,), positions (T, 2))}.
+        estimator: a name of :func:`offline_estimator_names`.
+        nominal_sigma_m: nominal sensor sigma [m].
+        truth: true tracks for the metrics, or ``None``.
+        true_sigma_m: true sigma [m] (the oracle's), or ``None``.
+        model: ``"cv"`` or ``"unicycle"``.
+        seed: seed of the particle filter (one child generator per id).
+        min_samples: ids with fewer samples are skipped.
+        r_settings: settings of the R estimator (e.g. ``{"checkpoint": "my_sdae.safetensors"}``).
+        estimates_path: write ``estimates.csv`` here while filtering (then ``estimates`` stays empty: memory
+            stays bounded by one batch), else keep every :class:`~estimation.tracker.FilterResult`.
+        progress: show a progress bar (samples done) on stderr.
+        batch_rows: about this many samples per lockstep batch.
+    """
     if estimator not in offline_estimator_names():
         raise ValueError(f"unknown estimator {estimator!r}; expected one of: {', '.join(offline_estimator_names())}")
     _r_estimator(estimator, r_settings)  # fail before any work on a bad name, setting or checkpoint
     out = TrackOutput(estimator)
     per_id: dict[int, dict[str, float]] = {}
-    children = np.random.SeedSequence(seed).spawn(len(measurements))
-    for child, (i, (t, z)) in zip(children, sorted(measurements.items()), strict=True):
-        if len(t) < min_samples:
-            continue
-        res = filter_trajectory(
-            t, z, model, _r_estimator(estimator, r_settings), nominal_sigma_m=nominal_sigma_m,
-            true_sigma_m=true_sigma_m, method="pf" if estimator == "pf" else "ekf",
-            pf_settings=PfSettings(n_particles=500), rng=np.random.default_rng(child),
-        )  # fmt: skip
-        out.estimates[i] = res
-        known = _truth_at(truth, i, t) if truth else None
-        if known is not None:
-            pos, vel = known
-            ok = np.all(np.isfinite(pos), axis=1)
-            if ok.sum() >= 2:
-                per_id[i] = tracking_metrics(t[ok], pos[ok], res.x[ok, :2], res.P[ok], vel[ok], res.x[ok, 2:],
-                                             res.innovation[ok], res.S[ok])  # fmt: skip
+    children = dict(zip(sorted(measurements), np.random.SeedSequence(seed).spawn(len(measurements)), strict=True))
+    ids = [i for i in sorted(measurements) if len(measurements[i][0]) >= min_samples]
+    out.num_filtered = len(ids)
+    runner = _batch_runner if (estimator != "pf" and model == "cv") else _single_runner
+    sink = open(estimates_path, "w", encoding="utf-8", newline="") if estimates_path is not None else None  # noqa: SIM115
+    try:
+        if sink is not None:
+            sink.write(",".join(ESTIMATE_COLUMNS) + "\n")
+        with _progress_bar(sum(len(measurements[i][0]) for i in ids), progress) as bar:
+            for run in _batches(ids, measurements, batch_rows):
+                results = runner(run, measurements, estimator, nominal_sigma_m, true_sigma_m, model, r_settings,
+                                 children, bar.update)  # fmt: skip
+                for i, res in zip(run, results, strict=True):
+                    _add_metrics(per_id, i, res, truth)
+                    if sink is not None:
+                        sink.write(estimate_lines(i, res))
+                    else:
+                        out.estimates[i] = res
+                del results, res  # streaming: free this batch's arrays before the next one is allocated
+    finally:
+        if sink is not None:
+            sink.close()
     if per_id:
         out.metrics = summarise(per_id)
     return out
+
+
+def _batch_runner(run, measurements, estimator, nominal, true_sigma, model, r_settings, children, advance):
+    """FilterResults of the ids ``run``, filtered together in lockstep (constant velocity, EKF)."""
+    from estimation.trajectory_filter import filter_trajectories
+
+    batch = filter_trajectories(
+        [measurements[i] for i in run], _r_estimator(estimator, r_settings), model=model, nominal_sigma_m=nominal,
+        true_sigma_m=true_sigma, r_factory=lambda: _r_estimator(estimator, r_settings), on_step=advance,
+    )  # fmt: skip
+    return [batch.track(n) for n in range(len(run))]
+
+
+def _single_runner(run, measurements, estimator, nominal, true_sigma, model, r_settings, children, advance):
+    """FilterResults of the ids ``run``, one id at a time (the particle filter, the unicycle model)."""
+    from estimation.pf import PfSettings
+    from estimation.tracker import filter_trajectory
+
+    results = []
+    for i in run:
+        t, z = measurements[i]
+        results.append(filter_trajectory(
+            t, z, model, _r_estimator(estimator, r_settings), nominal_sigma_m=nominal, true_sigma_m=true_sigma,
+            method="pf" if estimator == "pf" else "ekf", pf_settings=PfSettings(n_particles=500),
+            rng=np.random.default_rng(children[i]),
+        ))  # fmt: skip
+        advance(len(t))
+    return results
+
+
+def _add_metrics(per_id: dict[int, dict[str, float]], i: int, res, truth: Tracks | None) -> None:
+    """Metrics of id ``i`` against the truth, when it is known there."""
+    from estimation.metrics import tracking_metrics
+
+    known = _truth_at(truth, i, res.times_s) if truth else None
+    if known is None:
+        return
+    pos, vel = known
+    ok = np.all(np.isfinite(pos), axis=1)
+    if ok.sum() >= 2:
+        per_id[i] = tracking_metrics(res.times_s[ok], pos[ok], res.x[ok, :2], res.P[ok], vel[ok], res.x[ok, 2:],
+                                     res.innovation[ok], res.S[ok])  # fmt: skip
 
 
 def summarise(per_id: dict[int, dict[str, float]]) -> dict[str, Any]:
@@ -141,17 +242,29 @@ def _fmt(v: float) -> str:
     return f"{v:.6g}" if math.isfinite(v) else ""
 
 
+def estimate_lines(track_id: int, res) -> str:
+    """The ``estimates.csv`` lines of one id's FilterResult (rows whose state is not finite are left out).
+
+    Numbers are written ``%.6g`` (as :func:`_fmt`); a non-finite number (R where no update) is an empty field.
+    """
+    keep = np.all(np.isfinite(res.x), axis=1)
+    if not keep.any():
+        return ""
+    p, r = res.P[keep], res.R[keep]
+    cols = np.column_stack([res.times_s[keep], res.x[keep], p[:, 0, 0], p[:, 0, 1], p[:, 1, 1], r[:, 0, 0], r[:, 1, 1]])
+    template = "%.6g," + str(int(track_id)) + ",%.6g,%.6g,%.6g,%.6g,%.6g,%.6g,%.6g,%.6g,%.6g\n"
+    text = "".join(template % tuple(row) for row in cols.tolist())
+    if not np.all(np.isfinite(cols)):  # %g writes nan / inf / -inf where _fmt leaves the field empty
+        text = text.replace("-inf", "").replace("inf", "").replace("nan", "")
+    return text
+
+
 def write_estimates(path: Path, output: TrackOutput) -> None:
     """``estimates.csv``: one row per measurement time per track (columns :data:`ESTIMATE_COLUMNS`)."""
     with open(path, "w", newline="", encoding="utf-8") as f:
-        w = csv.writer(f, lineterminator="\n")
-        w.writerow(ESTIMATE_COLUMNS)
+        f.write(",".join(ESTIMATE_COLUMNS) + "\n")
         for i, res in sorted(output.estimates.items()):
-            for k, t in enumerate(res.times_s):
-                x, p, r = res.x[k], res.P[k], res.R[k]
-                if not np.all(np.isfinite(x)):
-                    continue
-                w.writerow([_fmt(t), str(i), *(_fmt(v) for v in (*x, p[0, 0], p[0, 1], p[1, 1], r[0, 0], r[1, 1]))])
+            f.write(estimate_lines(i, res))
 
 
 def write_metrics(path: Path, output: TrackOutput, config: dict[str, Any]) -> None:

@@ -11,6 +11,10 @@ zero-argument factory) and is registered by name in :data:`R_ESTIMATORS`:
 
 Adaptive estimators start from the nominal sigma of the first :class:`~estimation.r_base.RContext` they see and
 never return anything below their floor (default (1e-4 m)^2 per axis), so every R is symmetric positive definite.
+
+Each has a batched twin (``estimator.batched()``, a :class:`~estimation.r_base.BatchNoiseEstimator`) holding the
+state of N tracks in stacked arrays, for the offline filter of many tracks at once; the twin's equations are the
+per-track ones written on arrays, and ``tests/test_batched_filtering.py`` checks both give the same numbers.
 """
 
 from __future__ import annotations
@@ -21,7 +25,7 @@ from collections.abc import Callable
 import numpy as np
 
 from estimation.factories import FactoryRegistry
-from estimation.r_base import MeasurementNoiseEstimator, RContext
+from estimation.r_base import BatchNoiseEstimator, BatchRContext, MeasurementNoiseEstimator, RContext
 
 DEFAULT_FLOOR_M2 = 1e-8  # smallest variance any estimator returns, (1e-4 m)^2 [m^2]
 
@@ -36,6 +40,36 @@ def clip_to_floor(r: np.ndarray, floor_m2: float) -> np.ndarray:
         return r
     clipped = (eigvec * np.maximum(eigval, floor_m2)) @ eigvec.T
     return 0.5 * (clipped + clipped.T)
+
+
+def clip_to_floor_batch(r: np.ndarray, floor_m2: float) -> np.ndarray:
+    """:func:`clip_to_floor` of a stack (U, 2, 2): symmetrise, raise eigenvalues below ``floor_m2`` (same numbers)."""
+    r = 0.5 * (np.asarray(r, dtype=float) + np.asarray(r, dtype=float).swapaxes(-1, -2))
+    out = r.copy()
+    bad = ~np.isfinite(r).all(axis=(1, 2))
+    out[bad] = floor_m2 * np.eye(2)
+    good = np.flatnonzero(~bad)
+    if good.size:
+        eigval, eigvec = np.linalg.eigh(r[good])
+        low = eigval[:, 0] < floor_m2
+        if low.any():
+            vec = eigvec[low]
+            clipped = (vec * np.maximum(eigval[low], floor_m2)[:, None, :]) @ vec.swapaxes(-1, -2)
+            out[good[low]] = 0.5 * (clipped + clipped.swapaxes(-1, -2))
+    return out
+
+
+def _diag_batch(diagonal: np.ndarray) -> np.ndarray:
+    """(U, 2, 2) diagonal matrices from their diagonals (U, 2)."""
+    out = np.zeros((len(diagonal), 2, 2))
+    out[:, 0, 0], out[:, 1, 1] = diagonal[:, 0], diagonal[:, 1]
+    return out
+
+
+def _isotropic_batch(sigma_m: np.ndarray, floor_m2: float) -> np.ndarray:
+    """:func:`_isotropic` of (U,) sigmas: (U, 2, 2)."""
+    var = np.maximum(np.asarray(sigma_m, dtype=float) ** 2, floor_m2)
+    return _diag_batch(np.column_stack([var, var]))
 
 
 def _isotropic(sigma_m: float, floor_m2: float) -> np.ndarray:
@@ -65,6 +99,27 @@ class FixedR(MeasurementNoiseEstimator):
         sigma = ctx.nominal_sigma_m if self.sigma_m is None else self.sigma_m
         return _isotropic(sigma, self.floor_m2)
 
+    def batched(self) -> BatchFixedR:
+        """The batched twin."""
+        return BatchFixedR(self.sigma_m, self.floor_m2)
+
+
+class BatchFixedR(BatchNoiseEstimator):
+    """:class:`FixedR` for N tracks (stateless)."""
+
+    def __init__(self, sigma_m: float | None = None, floor_m2: float = DEFAULT_FLOOR_M2):
+        self.sigma_m = sigma_m
+        self.floor_m2 = floor_m2
+
+    def _fresh_state(self, n_tracks: int) -> dict[str, np.ndarray]:
+        """Stateless."""
+        return {}
+
+    def estimate(self, rows: np.ndarray, ctx: BatchRContext) -> np.ndarray:
+        """sigma^2 I per update."""
+        sigma = ctx.nominal_sigma_m if self.sigma_m is None else np.full(len(rows), float(self.sigma_m))
+        return _isotropic_batch(sigma, self.floor_m2)
+
 
 class OracleR(MeasurementNoiseEstimator):
     """R = sigma_true^2 I where the simulation knows the true noise level, else the nominal sigma^2 I.
@@ -85,6 +140,26 @@ class OracleR(MeasurementNoiseEstimator):
         """True sigma^2 I (nominal when unknown)."""
         sigma = ctx.nominal_sigma_m if ctx.true_sigma_m is None else ctx.true_sigma_m
         return _isotropic(sigma, self.floor_m2)
+
+    def batched(self) -> BatchOracleR:
+        """The batched twin."""
+        return BatchOracleR(self.floor_m2)
+
+
+class BatchOracleR(BatchNoiseEstimator):
+    """:class:`OracleR` for N tracks (stateless)."""
+
+    def __init__(self, floor_m2: float = DEFAULT_FLOOR_M2):
+        self.floor_m2 = floor_m2
+
+    def _fresh_state(self, n_tracks: int) -> dict[str, np.ndarray]:
+        """Stateless."""
+        return {}
+
+    def estimate(self, rows: np.ndarray, ctx: BatchRContext) -> np.ndarray:
+        """True sigma^2 I per update (nominal where unknown)."""
+        sigma = ctx.nominal_sigma_m if ctx.true_sigma_m is None else ctx.true_sigma_m
+        return _isotropic_batch(sigma, self.floor_m2)
 
 
 class SageHusaR(MeasurementNoiseEstimator):
@@ -134,6 +209,45 @@ class SageHusaR(MeasurementNoiseEstimator):
         candidate = (1.0 - d) * self._r + d * (e * e - np.diag(np.asarray(ctx.hph, dtype=float)))
         self._r = np.where(candidate >= self.floor_m2, candidate, self._r)
         return np.diag(self._r)
+
+    def batched(self) -> BatchSageHusaR:
+        """The batched twin."""
+        return BatchSageHusaR(self.forgetting, self.floor_m2)
+
+
+class BatchSageHusaR(BatchNoiseEstimator):
+    """:class:`SageHusaR` for N tracks: R diagonals (N, 2) and update counts (N,) in arrays."""
+
+    def __init__(self, forgetting: float = 0.97, floor_m2: float = DEFAULT_FLOOR_M2):
+        self.forgetting = forgetting
+        self.floor_m2 = floor_m2
+        self.reset(0)
+
+    def _fresh_state(self, n_tracks: int) -> dict[str, np.ndarray]:
+        """R diagonals (unset), started flags, update counts."""
+        return {
+            "_r": np.full((n_tracks, 2), np.nan),
+            "_started": np.zeros(n_tracks, dtype=bool),
+            "_k": np.zeros(n_tracks, dtype=np.int64),
+        }
+
+    def estimate(self, rows: np.ndarray, ctx: BatchRContext) -> np.ndarray:
+        """The per-axis blend of :meth:`SageHusaR.estimate`, for each listed track."""
+        new = rows[~self._started[rows]]
+        if new.size:
+            first = ~self._started[rows]
+            var0 = np.maximum(ctx.nominal_sigma_m[first] ** 2, self.floor_m2)
+            self._r[new] = var0[:, None]
+            self._started[new] = True
+        b = self.forgetting
+        self._k[rows] += 1
+        d = ((1.0 - b) / (1.0 - b ** (self._k[rows] + 1).astype(float)))[:, None]
+        e = ctx.z - ctx.z_pred
+        r_old = self._r[rows]
+        candidate = (1.0 - d) * r_old + d * (e * e - np.diagonal(ctx.hph, axis1=1, axis2=2))
+        r_new = np.where(candidate >= self.floor_m2, candidate, r_old)
+        self._r[rows] = r_new
+        return _diag_batch(r_new)
 
 
 class InnovationR(MeasurementNoiseEstimator):
@@ -199,6 +313,67 @@ class InnovationR(MeasurementNoiseEstimator):
         if np.all(np.isfinite(r)) and np.all(np.isfinite(p_post)):
             self._outer.append(np.outer(r, r))
             self._last_hpph = np.asarray(p_post, dtype=float).copy()
+
+    def batched(self) -> BatchInnovationR:
+        """The batched twin."""
+        return BatchInnovationR(self.window, self.variant, self.min_samples, self.floor_m2)
+
+
+class BatchInnovationR(BatchNoiseEstimator):
+    """:class:`InnovationR` for N tracks: each track's window is a ring buffer (N, window, 2, 2) of outer products."""
+
+    def __init__(
+        self, window: int = 30, variant: str = "residual", min_samples: int = 5, floor_m2: float = DEFAULT_FLOOR_M2
+    ):
+        self.window = window
+        self.variant = variant
+        self.min_samples = max(1, min(min_samples, window))
+        self.floor_m2 = floor_m2
+        self.reset(0)
+
+    def _fresh_state(self, n_tracks: int) -> dict[str, np.ndarray]:
+        """Empty windows (``_count``: entries ever pushed; the ring slot is count % window), no H P^+ H^T yet."""
+        return {
+            "_outer": np.zeros((n_tracks, self.window, 2, 2)),
+            "_count": np.zeros(n_tracks, dtype=np.int64),
+            "_last_hpph": np.full((n_tracks, 2, 2), np.nan),
+            "_has_hpph": np.zeros(n_tracks, dtype=bool),
+        }
+
+    def _push(self, rows: np.ndarray, v: np.ndarray) -> None:
+        """Append the outer products v v^T (U, 2, 2) to the windows of ``rows``."""
+        self._outer[rows, self._count[rows] % self.window] = v[:, :, None] * v[:, None, :]
+        self._count[rows] += 1
+
+    def _window_mean(self, rows: np.ndarray) -> np.ndarray:
+        """Mean of each listed window's entries (U, 2, 2) (unfilled slots are zeros and not counted)."""
+        held = np.minimum(self._count[rows], self.window).astype(float)
+        return self._outer[rows].sum(axis=1) / held[:, None, None]
+
+    def estimate(self, rows: np.ndarray, ctx: BatchRContext) -> np.ndarray:
+        """:meth:`InnovationR.estimate` for each listed track."""
+        nominal = _isotropic_batch(ctx.nominal_sigma_m, self.floor_m2)
+        if self.variant == "innovation":
+            self._push(rows, ctx.z - ctx.z_pred)
+            ready = np.minimum(self._count[rows], self.window) >= self.min_samples
+            if ready.any():
+                nominal[ready] = clip_to_floor_batch(self._window_mean(rows[ready]) - ctx.hph[ready], self.floor_m2)
+            return nominal
+        ready = (np.minimum(self._count[rows], self.window) >= self.min_samples) & self._has_hpph[rows]
+        if ready.any():
+            est = self._window_mean(rows[ready]) + self._last_hpph[rows[ready]]
+            nominal[ready] = clip_to_floor_batch(est, self.floor_m2)
+        return nominal
+
+    def feedback(self, rows: np.ndarray, ctx: BatchRContext, residual: np.ndarray, p_post: np.ndarray) -> None:
+        """Store each residual z - H x^+ and H P^+ H^T (residual variant; non-finite ones are skipped)."""
+        if self.variant != "residual":
+            return
+        ok = np.isfinite(residual).all(axis=1) & np.isfinite(p_post).all(axis=(1, 2))
+        rows = rows[ok]
+        self._push(rows, residual[ok])
+        self._last_hpph[rows] = p_post[ok]
+        self._has_hpph[rows] = True
 
 
 class VariationalBayesR(MeasurementNoiseEstimator):
@@ -270,6 +445,57 @@ class VariationalBayesR(MeasurementNoiseEstimator):
             beta = beta_prior + 0.5 * (z - hm) ** 2 + 0.5 * np.diag(hph_post)
         self._alpha, self._beta = alpha, beta
         return np.diag(np.maximum(beta / alpha, self.floor_m2))
+
+    def batched(self) -> BatchVariationalBayesR:
+        """The batched twin."""
+        return BatchVariationalBayesR(self.forgetting, self.iterations, self.prior_strength, self.floor_m2)
+
+
+class BatchVariationalBayesR(BatchNoiseEstimator):
+    """:class:`VariationalBayesR` for N tracks: inverse-gamma parameters alpha, beta (N, 2) in arrays."""
+
+    def __init__(
+        self,
+        forgetting: float = 0.97,
+        iterations: int = 5,
+        prior_strength: float = 1.0,
+        floor_m2: float = DEFAULT_FLOOR_M2,
+    ):
+        self.forgetting = forgetting
+        self.iterations = max(1, int(iterations))
+        self.prior_strength = prior_strength
+        self.floor_m2 = floor_m2
+        self.reset(0)
+
+    def _fresh_state(self, n_tracks: int) -> dict[str, np.ndarray]:
+        """Inverse-gamma parameters (unset until the first update) and started flags."""
+        return {
+            "_alpha": np.full((n_tracks, 2), np.nan),
+            "_beta": np.full((n_tracks, 2), np.nan),
+            "_started": np.zeros(n_tracks, dtype=bool),
+        }
+
+    def estimate(self, rows: np.ndarray, ctx: BatchRContext) -> np.ndarray:
+        """The fixed-point iterations of :meth:`VariationalBayesR.estimate`, all listed tracks at once."""
+        first = ~self._started[rows]
+        if first.any():
+            var0 = np.maximum(ctx.nominal_sigma_m[first] ** 2, self.floor_m2)
+            self._alpha[rows[first]] = float(self.prior_strength)
+            self._beta[rows[first]] = float(self.prior_strength) * var0[:, None]
+            self._started[rows[first]] = True
+        alpha_prior = self.forgetting * self._alpha[rows]
+        beta_prior = self.forgetting * self._beta[rows]
+        alpha = alpha_prior + 0.5
+        beta = beta_prior.copy()
+        innovation = (ctx.z - ctx.z_pred)[:, :, None]
+        for _ in range(self.iterations):
+            r = _diag_batch(np.maximum(beta / alpha, self.floor_m2))
+            gain = ctx.hph @ np.linalg.inv(ctx.hph + r)
+            hm = ctx.z_pred + (gain @ innovation)[:, :, 0]
+            hph_post = ctx.hph - gain @ ctx.hph
+            beta = beta_prior + 0.5 * (ctx.z - hm) ** 2 + 0.5 * np.diagonal(hph_post, axis1=1, axis2=2)
+        self._alpha[rows], self._beta[rows] = alpha, beta
+        return _diag_batch(np.maximum(beta / alpha, self.floor_m2))
 
 
 #: R estimators by name; each value is a factory taking the estimator's keyword settings (other modules, such as

@@ -9,7 +9,9 @@ window with the network (S_nf = net(S_n), Algorithm 2) and turns the residual d 
 The network runs in numpy from weights copied out of the checkpoint once: a forward pass of a 20-wide MLP on a
 single window costs a few microseconds in numpy against tens in torch, whose per-call overhead dominates at
 this size. Loaded networks are cached per checkpoint file (path and modification time), so the eight
-estimators of eight tracks read the file once.
+estimators of eight tracks read the file once. For many tracks at once (offline filtering of a large log) each
+estimator has a batched twin (``estimator.batched()``) that runs one forward pass over the (U, 2W) windows of all
+the tracks updating at a step.
 """
 
 from __future__ import annotations
@@ -22,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
-from estimation.r_base import MeasurementNoiseEstimator, RContext
+from estimation.r_base import BatchNoiseEstimator, BatchRContext, MeasurementNoiseEstimator, RContext
 from estimation.r_estimators import register_r_estimator
 from estimation.sdae_checkpoint import default_checkpoint_path, read_inference_checkpoint  # no torch needed
 from estimation.training_data import Normalisation
@@ -94,6 +96,15 @@ class WindowDenoiser:
         a, b = self._out
         return (a @ t + b - self._center @ s).reshape(self.window, 2)
 
+    def residual_batch(self, windows_m: np.ndarray) -> np.ndarray:
+        """Residuals (U, W, 2) [m] of U windows (U, W, 2), one forward pass over the stacked batch."""
+        s = windows_m.reshape(len(windows_m), -1)
+        t = s
+        for a, b in self._hidden:
+            t = np.tanh(t @ a.T + b)
+        a, b = self._out
+        return (t @ a.T + b - s @ self._center.T).reshape(len(windows_m), self.window, 2)
+
     def denoise(self, window_m: np.ndarray) -> np.ndarray:
         """S_nf (W, 2) [m]: the denoised window of measured positions (W, 2)."""
         return window_m + self.residual(window_m)
@@ -115,6 +126,16 @@ class WindowDenoiser:
         if self._log_g is None:
             return np.asarray(log_mean_sq, float)
         return np.array([self._log_variance(float(q)) for q in np.ravel(log_mean_sq)]).reshape(np.shape(log_mean_sq))
+
+    def log_variance_batch(self, log_mean_sq: np.ndarray) -> np.ndarray:
+        """:meth:`_log_variance` of an array of log residuals (the same piecewise-linear curve, on arrays)."""
+        q = np.asarray(log_mean_sq, dtype=float)
+        if self._log_g is None:
+            return q.copy()
+        g, v = np.asarray(self._log_g), np.asarray(self._log_var)
+        i = np.clip(np.searchsorted(g, q, side="right"), 1, len(g) - 1)  # bisect_right, kept inside the curve
+        inner = v[i - 1] + (v[i] - v[i - 1]) * (q - g[i - 1]) / (g[i] - g[i - 1])
+        return np.where(q <= g[0], v[0] + q - g[0], np.where(q >= g[-1], v[-1] + q - g[-1], inner))
 
     def log_variance(self, mean_sq_m2: float) -> float:
         """Calibrated log sigma^2 [log m^2] for one mean squared residual (uncalibrated: its log)."""
@@ -179,6 +200,27 @@ class _WindowedR(MeasurementNoiseEstimator):
         return self._buffer if self._count >= self.denoiser.window else None
 
 
+class _BatchWindowedR(BatchNoiseEstimator):
+    """Keeps the last W measurements of each of N tracks in a (N, W, 2) array (fed by :meth:`estimate`)."""
+
+    def __init__(self, denoiser: WindowDenoiser):
+        self.denoiser = denoiser
+        self.reset(0)
+
+    def _fresh_state(self, n_tracks: int) -> dict[str, np.ndarray]:
+        """Empty windows."""
+        return {"_buffer": np.zeros((n_tracks, self.denoiser.window, 2)), "_count": np.zeros(n_tracks, dtype=np.int64)}
+
+    def _push(self, rows: np.ndarray, z: np.ndarray) -> np.ndarray:
+        """Append z (U, 2) to the windows of ``rows``; return which of them now hold W measurements (U,)."""
+        buf = self._buffer[rows]
+        buf[:, :-1] = buf[:, 1:]
+        buf[:, -1] = z
+        self._buffer[rows] = buf
+        self._count[rows] += 1
+        return self._count[rows] >= self.denoiser.window
+
+
 class PaperSdaeR(_WindowedR):
     """Eq. 15 / Algorithm 2 literally: d = S_nf - S_n at the newest sample, R = diag(dx^2, dy^2).
 
@@ -203,6 +245,30 @@ class PaperSdaeR(_WindowedR):
             return np.eye(2) * ctx.nominal_sigma_m**2
         d = self.denoiser.residual(window)[-1]
         return np.diag(np.maximum(d * d, self.floor_m2))
+
+    def batched(self) -> BatchPaperSdaeR:
+        """The batched twin (same network and settings)."""
+        return BatchPaperSdaeR(self.denoiser, self.floor_m2)
+
+
+class BatchPaperSdaeR(_BatchWindowedR):
+    """:class:`PaperSdaeR` for N tracks: one forward pass over the full windows of the tracks updating."""
+
+    def __init__(self, denoiser: WindowDenoiser, floor_m2: float = R_FLOOR_M2):
+        super().__init__(denoiser)
+        self.floor_m2 = floor_m2
+
+    def estimate(self, rows: np.ndarray, ctx: BatchRContext) -> np.ndarray:
+        """R from the squared residual of each track's newest measurement (nominal while its window fills)."""
+        full = self._push(rows, ctx.z)
+        var = ctx.nominal_sigma_m**2
+        out = np.zeros((len(rows), 2, 2))
+        out[:, 0, 0] = out[:, 1, 1] = var
+        if full.any():
+            d = self.denoiser.residual_batch(self._buffer[rows[full]])[:, -1]
+            dd = np.maximum(d * d, self.floor_m2)
+            out[full, 0, 0], out[full, 1, 1] = dd[:, 0], dd[:, 1]
+        return out
 
 
 class PaperDaeR(PaperSdaeR):
@@ -287,6 +353,55 @@ class SdaeR(_WindowedR):
             for s in self._sum.tolist()
         ]
         return np.array([[var[0], 0.0], [0.0, var[1]]])
+
+    def batched(self) -> BatchSdaeR:
+        """The batched twin (same network and settings)."""
+        return BatchSdaeR(self.denoiser, self.forgetting, self.prior_weight, self.isotropic, self.floor_m2)
+
+
+class BatchSdaeR(_BatchWindowedR):
+    """:class:`SdaeR` for N tracks: windows, forgetting sums (N, 2) and weights (N,) in arrays, one forward pass."""
+
+    def __init__(
+        self,
+        denoiser: WindowDenoiser,
+        forgetting: float = 0.9,
+        prior_weight: float = 0.5,
+        isotropic: bool = False,
+        floor_m2: float = R_FLOOR_M2,
+    ):
+        super().__init__(denoiser)
+        self.forgetting = forgetting
+        self.prior_weight = prior_weight
+        self.isotropic = isotropic
+        self.floor_m2 = floor_m2
+
+    def _fresh_state(self, n_tracks: int) -> dict[str, np.ndarray]:
+        """Empty windows and time averages."""
+        return {**super()._fresh_state(n_tracks), "_sum": np.zeros((n_tracks, 2)), "_weight": np.zeros(n_tracks)}
+
+    def estimate(self, rows: np.ndarray, ctx: BatchRContext) -> np.ndarray:
+        """:meth:`SdaeR.estimate` for each listed track."""
+        nominal_var = ctx.nominal_sigma_m**2
+        full = self._push(rows, ctx.z)
+        out = np.zeros((len(rows), 2, 2))
+        out[:, 0, 0] = out[:, 1, 1] = nominal_var
+        if not full.any():
+            return out
+        ready = rows[full]
+        d = self.denoiser.residual_batch(self._buffer[ready])
+        q = np.einsum("uij,uij->uj", d, d) / self.denoiser.window
+        if self.isotropic:
+            q[:] = q.mean(axis=1, keepdims=True)
+        total = self.forgetting * self._sum[ready] + q
+        n = self.forgetting * self._weight[ready] + 1.0
+        self._sum[ready], self._weight[ready] = total, n
+        w0 = self.prior_weight
+        log_prior = w0 * np.log(np.maximum(nominal_var[full], self.floor_m2))
+        log_var = self.denoiser.log_variance_batch(np.log(np.maximum(total / n[:, None], 1e-30)))
+        var = np.maximum(np.exp((log_prior[:, None] + n[:, None] * log_var) / (w0 + n[:, None])), self.floor_m2)
+        out[full, 0, 0], out[full, 1, 1] = var[:, 0], var[:, 1]
+        return out
 
 
 class DaeR(SdaeR):

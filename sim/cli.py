@@ -179,6 +179,8 @@ def _parser() -> argparse.ArgumentParser:
                        help="SDAE/DAE checkpoint for the network estimators (default: the shipped one)")  # fmt: skip
     track.add_argument("--seed", type=int, default=0, help="seed of the added noise and of the particle filter")
     track.add_argument("--out", type=Path, default=Path("out/track"), metavar="DIR", help="output directory")
+    track.add_argument("--progress", action=argparse.BooleanOptionalAction, default=None,
+                       help="progress bar on stderr (default: when stderr is a terminal)")  # fmt: skip
     track.set_defaults(handler=cmd_track)
 
     bench = sub.add_parser("bench", help="reproduce the paper's tables")
@@ -267,7 +269,7 @@ def _track_inputs(args: argparse.Namespace) -> tuple[dict, dict | None, float | 
 
 def cmd_track(args: argparse.Namespace) -> int:
     """``sdaenav track``: estimates.csv (and metrics.json when the truth is known)."""
-    from estimation.offline import offline_estimator_names, track_all, write_estimates, write_metrics
+    from estimation.offline import offline_estimator_names, track_all, write_metrics
     from sim.outputs import atomic_output
 
     if args.estimator not in offline_estimator_names():
@@ -284,10 +286,11 @@ def cmd_track(args: argparse.Namespace) -> int:
     output_dir(args.out)
     measurements, truth, true_sigma = _track_inputs(args)
     nominal = args.nominal_sigma if args.nominal_sigma is not None else (true_sigma or 0.1)
-    output = _checked(lambda: track_all(measurements, args.estimator, nominal, truth=truth, true_sigma_m=true_sigma,
-                                        model=args.model, seed=args.seed, r_settings=r_settings))  # fmt: skip
-    with atomic_output(args.out / "estimates.csv") as tmp:
-        write_estimates(tmp, output)
+    progress = sys.stderr.isatty() if args.progress is None else args.progress
+    with atomic_output(args.out / "estimates.csv") as tmp:  # written while filtering, renamed when complete
+        output = _checked(lambda: track_all(measurements, args.estimator, nominal, truth=truth,
+                                            true_sigma_m=true_sigma, model=args.model, seed=args.seed,
+                                            r_settings=r_settings, estimates_path=tmp, progress=progress))  # fmt: skip
     files = ["estimates.csv"]
     if output.metrics:
         config = {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items() if k != "handler"}
@@ -303,7 +306,7 @@ def cmd_track(args: argparse.Namespace) -> int:
             (args.out / "metrics.json").unlink()
             print(f"removed {args.out / 'metrics.json'} of an earlier run (no truth given: no metrics)",
                   file=sys.stderr)  # fmt: skip
-        print(f"{args.estimator}: {len(output.estimates)} tracks filtered (no truth given: no metrics)")
+        print(f"{args.estimator}: {output.num_filtered} tracks filtered (no truth given: no metrics)")
     print(f"outputs: {args.out}/ ({', '.join(files)})")
     return 0
 
@@ -364,6 +367,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
             raise CliError(f"--{flag}: only for bench planning")
     check_count(args.seeds, "--seeds", 2, 10_000)  # at least 2 seeds for an interval
     args.out = output_dir(args.out or Path("out/bench_tracking"))
+    os.environ.setdefault("SDAENAV_DATA", str(Path(__file__).resolve().parents[2] / "shared" / "data"))  # ETH/UCY
     report = run_tracking_benchmark(args.out, quick=args.quick, seeds=args.seeds, progress=True)
     for bar in report.bars:
         print(bar.line())
