@@ -1,8 +1,10 @@
 """Tracking benchmark (the paper's Tables 2-3 with honest peers), tracker tick cost and SDAE training time.
 
 Run: ``.venv/bin/python benchmarks/bench_tracking.py [--quick] [--out DIR] [--no-train]`` (or ``sdaenav bench
-tracking``). Writes ``tables.md``, ``results.csv`` and the figures into ``--out`` (default ``out/bench_tracking``)
-and prints the tables and the PASS/FAIL line of every bar. Asserts nothing: the bars are measured and reported.
+tracking``); the ETH/UCY files are read from ``$SDAENAV_DATA/eth_ucy`` (default ``../shared/data`` beside the
+repository). Writes ``tables.md``, ``results.csv`` and the figures into ``--out`` (default ``out/bench_tracking``)
+and prints the tables and the PASS/FAIL line of every bar (the paper's, then issue 7's against the hindsight
+limit). Asserts nothing: the bars are measured and reported.
 
 Timing: one :class:`estimation.tracker.EkfTracker` tick with 8 confirmed tracks, for the ``fixed`` and ``sdae``
 R estimators (median over 500 ticks after 50 warm-up ticks; the bar is < 1 ms per tick for ``sdae``), and the
@@ -12,13 +14,14 @@ wall time of training the paper's SDAE configuration once (``train_sdae(Training
 from __future__ import annotations
 
 import argparse
+import os
 import statistics
 import time
 from pathlib import Path
 
 import numpy as np
 
-from estimation.bench_tracking import BenchmarkSettings, r_estimator_factory, run_tracking_benchmark
+from estimation.bench_tracking import DATA_DIR_ENV, BenchmarkSettings, r_estimator_factory, run_tracking_benchmark
 from estimation.interfaces import EstimatorInput
 from estimation.r_estimators import R_ESTIMATORS
 from estimation.tracker import EkfTracker, TrackerSettings, make_tracker
@@ -83,6 +86,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     args = parser.parse_args(argv)
 
+    os.environ.setdefault(DATA_DIR_ENV, str(REPO.parent / "shared" / "data"))  # the ETH/UCY copy beside the repo
     overrides = {} if args.workers is None else {"workers": args.workers}
     settings = BenchmarkSettings.quick(**overrides) if args.quick else BenchmarkSettings(**overrides)
     report = run_tracking_benchmark(args.out, seeds=args.seeds, progress=not args.no_progress, settings=settings)
@@ -93,7 +97,7 @@ def main(argv: list[str] | None = None) -> int:
     if report.missing_rows:
         print("MISSING ROWS (R estimator not available):", report.missing_rows)
     print("\n## Bars")
-    for bar in report.bars:
+    for bar in report.bars + report.limit_bars:
         print(bar.line())
 
     print(f"\n## Timing (one tracker tick, {N_TRACKS} tracks, median of 500 after 50 warm-up)")

@@ -14,9 +14,19 @@ Every experiment runs the single-target filter of :func:`estimation.tracker.filt
   initial velocity from the filter's prior) under white noise, nominal = true: the one setting where ANEES has a
   textbook target (2 for the position) and bounds.
 * ``eth-ucy``        real pedestrian tracks (ETH/UCY, at their native frame period) with white and pink noise.
+* ``maneuver``       what a planner meets: piecewise coordinated turns, a figure-of-eight and stop-and-go motion,
+  CV Kalman filter, nominal sigma ``maneuver_nominal_m`` and a true sigma of 1, 1/3 and 3 times it.
+* ``eth-ucy-0.4``    the ETH/UCY tracks of the files recorded at 0.4 s (every file but ``biwi_eth.txt``), at that
+  period, white noise: the period the SDAE was not trained at.
+
+Rows: the filters of :data:`ROWS`, plus ``hindsight`` (:mod:`estimation.hindsight`: the same Kalman filter with q
+and the R scale tuned on the truth of the very run, the limit every other row is measured against as RMSE /
+hindsight) and the interacting-multiple-model filters ``imm`` / ``imm-sdae`` (:mod:`estimation.imm`).
 
 Metrics per run (:func:`estimation.metrics.tracking_metrics`): ISE, IAE (eq. 20-21), MAE, RMSE of the position,
-and the position ANEES. Summaries are the mean over seeds (tracks, for ETH/UCY) with a two-sided 95 %
+the position ANEES, and the prediction error a planner sees (:func:`prediction_errors`): ADE and FDE of the path
+predicted 1 s and 2 s ahead from the filter state every ``PREDICTION_EVERY_S`` (constant velocity from the state,
+or the IMM's own mixture prediction). Summaries are the mean over seeds (tracks, for ETH/UCY) with a two-sided 95 %
 Student-t interval, mean +- t_{0.975, n-1} s / sqrt(n).
 
 Determinism: every random draw of run ``seed`` of an experiment comes from
@@ -47,16 +57,27 @@ from estimation.r_base import MeasurementNoiseEstimator
 from estimation.r_estimators import R_ESTIMATORS
 from estimation.tracker import TrackerSettings, filter_trajectory
 
-ETH_UCY_DIR = Path(__file__).resolve().parents[2] / "shared" / "data" / "eth_ucy"  # default ETH/UCY folder
+DATA_DIR_ENV = "SDAENAV_DATA"  # folder holding eth_ucy/ (the entry points default it to ../shared/data)
+ETH_UCY_SOURCE = "the Trajectron++ repository, experiments/pedestrians/raw/raw/all_data"  # where to get the files
 NEES_DECORRELATION_STEPS = 10  # NEES of the CV filter decorrelates over ~4-7 ticks (measured): ANEES bounds use T / 10
-METRICS = ("ise", "iae", "mae", "rmse", "anees")  # metric names of results.csv
+PREDICTION_HORIZONS_S = (1.0, 2.0)  # horizons of the ADE/FDE metrics [s]
+PREDICTION_POINTS = 10  # points per horizon at which ADE averages the displacement (evenly spaced in (0, H]) [-]
+PREDICTION_EVERY_S = 0.8  # a prediction starts from the filter state every this long (every k-th step) [s]
+PREDICTION_WARMUP_S = 1.0  # no prediction from the first second of a track (a planner sees confirmed tracks) [s]
+PREDICTION_METRICS = tuple(f"{m}_{h:g}s" for h in PREDICTION_HORIZONS_S for m in ("ade", "fde"))
+FILTER_METRICS = ("ise", "iae", "mae", "rmse", "anees")  # the filtering metrics (the drift table's columns)
+METRICS = (*FILTER_METRICS, *PREDICTION_METRICS)  # metric names of results.csv
 TABLE_METRICS = ("ise", "iae", "mae", "rmse")  # columns per noise kind in Tables 2 and 3
 METRIC_LABELS = {"ise": "ISE", "iae": "IAE", "mae": "MAE", "rmse": "RMSE", "anees": "ANEES"}
 CSV_HEADER = ("experiment", "motion", "noise", "sigma", "nominal", "estimator", "seed", "metric", "value")
 
 #: spawn-key codes of the experiments and motions (part of every seed: changing them changes every number)
-EXPERIMENT_CODES = {"matched": 1, "wrong-nominal": 2, "drift": 3, "consistency": 4, "eth-ucy": 5}
-MOTION_CODES = {"linear": 1, "unicycle": 2, "circular": 3, "cv-white-accel": 4, "pedestrian": 5}
+EXPERIMENT_CODES = {"matched": 1, "wrong-nominal": 2, "drift": 3, "consistency": 4, "eth-ucy": 5, "maneuver": 6,
+                    "eth-ucy-0.4": 7}  # fmt: skip
+MOTION_CODES = {"linear": 1, "unicycle": 2, "circular": 3, "cv-white-accel": 4, "pedestrian": 5, "turns": 6,
+                "figure-eight": 7, "stop-and-go": 8}  # fmt: skip
+ETH_EXPERIMENTS = ("eth-ucy", "eth-ucy-0.4")  # experiments on the ETH/UCY tracks (the seed is the track index)
+MANEUVER_MOTIONS = ("turns", "figure-eight", "stop-and-go")  # motions of the maneuver experiment (CV filter)
 NOISE_CODES = {"white": 0, "pink": 1, "brown": 2, "blue": 3}
 #: clean trajectory generator (``training_data.clean_trajectories``) and filter model of each simulated motion
 MOTION_SOURCES = {"linear": ("constant-velocity", "cv"), "unicycle": ("unicycle", "unicycle"),
@@ -71,7 +92,8 @@ class EstimatorRow:
         label: row label in the tables (the paper's names where it has one).
         key: short name used in ``results.csv`` and the plots.
         r_name: registered R estimator name (``estimation.r_estimators.R_ESTIMATORS``).
-        method: ``"ekf"`` or ``"pf"``.
+        method: ``"ekf"``, ``"pf"``, ``"hindsight"`` (:mod:`estimation.hindsight`, R from ``r_name`` is unused)
+            or ``"imm"`` (:mod:`estimation.imm` with the R estimator ``r_name``).
     """
 
     label: str
@@ -92,14 +114,24 @@ ROWS: tuple[EstimatorRow, ...] = (
     EstimatorRow("Sage-Husa KF", "sage-husa", "sage-husa"),
     EstimatorRow("Innovation-based KF", "innovation", "innovation"),
     EstimatorRow("Variational-Bayes KF", "vb", "vb"),
-)
+    EstimatorRow("Hindsight-tuned KF (limit)", "hindsight", "fixed", "hindsight"),
+    EstimatorRow("IMM (CV/CT/stationary)", "imm", "fixed", "imm"),
+    EstimatorRow("IMM with SDAE R", "imm-sdae", "sdae", "imm"),
+)  # new rows go at the end: a row's index is part of the particle filter's seed
 ROW_BY_KEY = {row.key: row for row in ROWS}
 #: rows run only in the paper's own settings (matched, ETH/UCY): the particle filter uses the fixed nominal R, so
 #: elsewhere it would repeat the conventional KF at several times the cost; dae-paper only feeds Fig. 9c
 PAPER_ONLY_KEYS = ("pf", "dae-paper")
 PAPER_EXPERIMENTS = ("matched", "eth-ucy")
 CLASSICAL_PEERS = ("sage-husa", "innovation", "vb")  # the classical adaptive peers of the drift bar
+LIMIT_PEERS = ("sage-husa", "innovation", "vb", "imm")  # the classical adaptive peers of the hindsight bar
 ADAPTIVE_KEYS = ("sdae", "sdae-sgd", "sdae-paper", "dae", "dae-paper", "sage-husa", "innovation", "vb")
+
+
+def default_eth_dir() -> Path | None:
+    """``$SDAENAV_DATA/eth_ucy``, or ``None`` when the variable is unset."""
+    root = os.environ.get(DATA_DIR_ENV)
+    return Path(root) / "eth_ucy" if root else None
 
 
 @dataclass(frozen=True)
@@ -123,7 +155,13 @@ class BenchmarkSettings:
         eth_noise_kinds: noise kinds added to the ETH/UCY tracks.
         eth_sigma_m: sigma of the noise added to the ETH/UCY tracks [m].
         eth_chunk: ETH/UCY tracks per work unit.
-        eth_dir: folder of the ETH/UCY text files.
+        eth_dir: folder of the ETH/UCY text files (default ``$SDAENAV_DATA/eth_ucy``).
+        eth_native_period_s: frame period of the files of the ``eth-ucy-0.4`` experiment [s].
+        eth04_noise_kinds: noise kinds added to the tracks of the ``eth-ucy-0.4`` experiment.
+        maneuver_motions: motions of the maneuver experiment.
+        maneuver_nominal_m: nominal sigma of the maneuver experiment [m].
+        maneuver_sigma_factors: true sigma / nominal sigma of the maneuver experiment.
+        hindsight_refine_evaluations: most filter runs of the hindsight row's Nelder-Mead refinement.
         pf_particles: particles of the particle-filter row.
         tracker: filter settings (process noise, priors) of every row.
         matched_accel_psd_m2ps3: white-acceleration PSD of the ``cv-white-accel`` truth and of its filters
@@ -152,7 +190,13 @@ class BenchmarkSettings:
     eth_noise_kinds: tuple[str, ...] = ("white", "pink")
     eth_sigma_m: float = 0.1
     eth_chunk: int = 50
-    eth_dir: Path = ETH_UCY_DIR
+    eth_dir: Path | None = field(default_factory=default_eth_dir)
+    eth_native_period_s: float = 0.4
+    eth04_noise_kinds: tuple[str, ...] = ("white",)
+    maneuver_motions: tuple[str, ...] = MANEUVER_MOTIONS
+    maneuver_nominal_m: float = 0.1
+    maneuver_sigma_factors: tuple[float, ...] = (1.0, 1.0 / 3.0, 3.0)
+    hindsight_refine_evaluations: int = 24
     pf_particles: int = 500
     tracker: TrackerSettings = field(default_factory=TrackerSettings)
     matched_accel_psd_m2ps3: float = 0.02
@@ -287,6 +331,7 @@ class BenchmarkReport:
         settings: what ran.
         cell_seconds: summed wall time of the cells of each experiment [s] (over all workers).
         cell_cpu_seconds: summed CPU time of the cells of each experiment [s].
+        limit_bars: the bars against the hindsight limit and on ETH/UCY at 0.4 s (issue 7).
     """
 
     out_dir: Path
@@ -300,6 +345,7 @@ class BenchmarkReport:
     settings: BenchmarkSettings
     cell_seconds: dict[str, float] = field(default_factory=dict)
     cell_cpu_seconds: dict[str, float] = field(default_factory=dict)
+    limit_bars: list[BarVerdict] = field(default_factory=list)
 
 
 # --------------------------------------------------------------------------------------------------------------
@@ -385,11 +431,59 @@ def tracker_settings_for(cell: Cell, settings: BenchmarkSettings) -> TrackerSett
     )
 
 
+def piecewise_turn_trajectory(n_steps: int, dt_s: float, rng: np.random.Generator) -> np.ndarray:
+    """Positions (n, 2) of piecewise coordinated turns: constant speed, a new turn rate every 2-5 s.
+
+    Speed U(0.5, 1.5) m/s; each segment is straight (probability 1/3) or turns at +-U(0.3, 1.0) rad/s; integrated
+    exactly per step (:func:`estimation.models.unicycle_motion`, state [x, y, theta, v, omega]).
+    """
+    x = np.array([*rng.uniform(-5.0, 5.0, 2), rng.uniform(-math.pi, math.pi), rng.uniform(0.5, 1.5), 0.0])
+    out = np.empty((n_steps, 2))
+    segment_end_s = 0.0
+    for k in range(n_steps):
+        if k * dt_s >= segment_end_s:
+            segment_end_s += rng.uniform(2.0, 5.0)
+            turning = rng.uniform() >= 1.0 / 3.0
+            x[4] = rng.choice([-1.0, 1.0]) * rng.uniform(0.3, 1.0) if turning else 0.0
+        out[k] = x[:2]
+        x = models.unicycle_motion(x, dt_s)
+    return out
+
+
+def figure_eight_trajectory(n_steps: int, dt_s: float, rng: np.random.Generator) -> np.ndarray:
+    """Positions (n, 2) on a figure-of-eight (lemniscate of Gerono) p = c + A Rot(a) [sin(phi), sin(phi) cos(phi)].
+
+    A U(3, 5) m, phi = phi0 + w t with w U(0.15, 0.25) rad/s (speeds about 0.3-1.4 m/s), random rotation a.
+    """
+    amplitude, w = rng.uniform(3.0, 5.0), rng.uniform(0.15, 0.25)
+    phi = rng.uniform(0.0, 2.0 * math.pi) + w * dt_s * np.arange(n_steps)
+    a = rng.uniform(-math.pi, math.pi)
+    local = amplitude * np.stack([np.sin(phi), np.sin(phi) * np.cos(phi)], axis=1)
+    rot = np.array([[math.cos(a), -math.sin(a)], [math.sin(a), math.cos(a)]])
+    return rng.uniform(-5.0, 5.0, 2) + local @ rot.T
+
+
+def stop_and_go_trajectory(n_steps: int, dt_s: float, rng: np.random.Generator) -> np.ndarray:
+    """Positions (n, 2) of ``sim.motion.StopAndGoMotion``: U(0.5, 1.5) m/s for U(2, 4) s, then standing U(1, 3) s."""
+    from sim.motion import StopAndGoMotion
+
+    heading, speed = rng.uniform(-math.pi, math.pi), rng.uniform(0.5, 1.5)
+    velocity = (speed * math.cos(heading), speed * math.sin(heading))
+    motion = StopAndGoMotion(tuple(rng.uniform(-5.0, 5.0, 2)), velocity, rng.uniform(2.0, 4.0), rng.uniform(1.0, 3.0))
+    return motion.states(dt_s * np.arange(n_steps))[0]
+
+
+MANEUVER_TRUTHS = {"turns": piecewise_turn_trajectory, "figure-eight": figure_eight_trajectory,
+                   "stop-and-go": stop_and_go_trajectory}  # fmt: skip
+
+
 def simulated_truth(settings: BenchmarkSettings, cell: Cell, seed: int) -> np.ndarray:
     """The clean trajectory (T, 2) of ``seed`` for the motion of ``cell``."""
     from estimation.training_data import clean_trajectories
 
     rng = _rng(settings, cell, seed, 0)
+    if cell.motion in MANEUVER_TRUTHS:
+        return MANEUVER_TRUTHS[cell.motion](settings.n_steps, settings.dt_s, rng)
     if cell.motion == "cv-white-accel":
         trk = tracker_settings_for(cell, settings)
         return cv_white_acceleration_trajectory(
@@ -412,18 +506,41 @@ def unit_noise(settings: BenchmarkSettings, cell: Cell, seed: int, n_steps: int)
     return colored_noise(cell.noise, (2, n_steps), rng).T
 
 
-def eth_ucy_tracks(settings: BenchmarkSettings) -> list[tuple[str, np.ndarray, np.ndarray]]:
-    """The ETH/UCY tracks used: (file name, times (n,), positions (n, 2)), spread evenly over the files.
+def eth_ucy_files(settings: BenchmarkSettings, frame_period_s: float | None = None) -> list[Path]:
+    """The ETH/UCY text files of ``settings.eth_dir`` (only those recorded at ``frame_period_s`` when given).
+
+    Raises ``FileNotFoundError`` (one line: where to get the data) when there are none.
+    """
+    from estimation.training_data import eth_ucy_frame_period_s
+
+    folder = settings.eth_dir
+    files = sorted(Path(folder).glob("*.txt")) if folder is not None else []
+    if frame_period_s is not None:
+        files = [f for f in files if abs(eth_ucy_frame_period_s(f) - frame_period_s) < 1e-9]
+    if not files:
+        where = f"in {folder}" if folder is not None else f"({DATA_DIR_ENV} is unset)"
+        raise FileNotFoundError(f"no ETH/UCY track files (*.txt) {where}: set {DATA_DIR_ENV} to the folder that holds "
+                                f"eth_ucy/ (the text files 'frame ped x y' from {ETH_UCY_SOURCE})")  # fmt: skip
+    return files
+
+
+def eth_ucy_tracks(
+    settings: BenchmarkSettings, experiment: str = "eth-ucy"
+) -> list[tuple[str, np.ndarray, np.ndarray]]:
+    """The ETH/UCY tracks of ``experiment``: (file name, times (n,), positions (n, 2)), spread evenly over the files.
 
     Every track with at least ``eth_min_samples`` samples is eligible; each file contributes up to
-    ceil(eth_tracks / n_files) tracks drawn at random (seeded), and the pool is cut to ``eth_tracks``.
+    ceil(eth_tracks / n_files) tracks drawn at random (seeded), and the pool is cut to ``eth_tracks``. ``eth-ucy``
+    reads every file at its own frame period, ``eth-ucy-0.4`` only the files recorded at ``eth_native_period_s``.
+    No tracks when ``eth_tracks`` is 0; ``FileNotFoundError`` when the files are missing.
     """
     from estimation.training_data import read_eth_ucy
 
-    files = sorted(Path(settings.eth_dir).glob("*.txt"))
-    if not files:
+    if settings.eth_tracks <= 0:
         return []
-    rng = np.random.default_rng(seed_sequence(settings.base_seed, "eth-ucy", "pedestrian", 0, 9))
+    period = settings.eth_native_period_s if experiment == "eth-ucy-0.4" else None
+    files = eth_ucy_files(settings, period)
+    rng = np.random.default_rng(seed_sequence(settings.base_seed, experiment, "pedestrian", 0, 9))
     quota = math.ceil(settings.eth_tracks / len(files))
     pool = []
     for path in files:
@@ -453,10 +570,28 @@ def run_row(
     settings: BenchmarkSettings,
     pf_rng: np.random.Generator | None = None,
     tracker: TrackerSettings | None = None,
+    truth_m: np.ndarray | None = None,
 ):
-    """Filter one noisy series with ``row``; returns the :class:`estimation.tracker.FilterResult`."""
+    """Filter one noisy series with ``row``; returns the :class:`estimation.tracker.FilterResult`.
+
+    The ``hindsight`` row needs ``truth_m`` (T, 2): it tunes its q and R scale on it.
+    """
     from estimation.pf import PfSettings
 
+    if row.method == "hindsight":
+        from estimation.hindsight import HindsightSettings, hindsight_filter
+
+        if truth_m is None:
+            raise ValueError("the hindsight row needs the truth (truth_m)")
+        search = HindsightSettings(refine_evaluations=settings.hindsight_refine_evaluations)
+        return hindsight_filter(times_s, measurements_m, truth_m, model, nominal_m, tracker or settings.tracker,
+                                search).result  # fmt: skip
+    if row.method == "imm":
+        from estimation.imm import filter_trajectory_imm
+
+        return filter_trajectory_imm(times_s, measurements_m, r_estimator_factory(row.r_name)(),
+                                     nominal_sigma_m=nominal_m, true_sigma_m=true_sigma_m,
+                                     snapshot_steps=prediction_origins(times_s))  # fmt: skip
     return filter_trajectory(
         times_s,
         measurements_m,
@@ -486,14 +621,60 @@ def position_nees(err_m: np.ndarray, cov: np.ndarray) -> np.ndarray:
     return np.where(singular, np.inf, nees)
 
 
+def prediction_origins(times_s: np.ndarray) -> tuple[int, ...]:
+    """Steps a prediction starts from: every k-th step (k dt ~ ``PREDICTION_EVERY_S``) after the warm-up.
+
+    Only steps with the whole longest horizon inside the run count (the truth must be known there).
+    """
+    times = np.asarray(times_s, dtype=float)
+    if len(times) < 2:
+        return ()
+    dt = float(np.median(np.diff(times)))
+    every = max(1, int(round(PREDICTION_EVERY_S / dt)))
+    first = int(np.searchsorted(times, times[0] + PREDICTION_WARMUP_S - 1e-9))
+    last_t = times[-1] - max(PREDICTION_HORIZONS_S) + 1e-9
+    return tuple(k for k in range(first, len(times), every) if times[k] <= last_t)
+
+
+def prediction_errors(times_s: np.ndarray, truth_m: np.ndarray, result) -> dict[str, float]:
+    """ADE and FDE [m] of the predicted path ``PREDICTION_HORIZONS_S`` ahead, averaged over the prediction origins.
+
+    From each origin step k the path is predicted at ``PREDICTION_POINTS`` evenly spaced lead times in (0, H]: with
+    the filter's own mixture (``result.snapshots``, the IMM) where it has one, else by constant velocity from the
+    state [x, y, vx, vy]. The truth between samples is linearly interpolated. ADE is the mean displacement over the
+    lead times, FDE the displacement at H. NaN when no origin has the whole horizon inside the run.
+    """
+    times, truth = np.asarray(times_s, dtype=float), np.asarray(truth_m, dtype=float)
+    snapshots = getattr(result, "snapshots", None) or {}
+    errors: dict[str, list[float]] = {m: [] for m in PREDICTION_METRICS}
+    for k in prediction_origins(times):
+        if not np.all(np.isfinite(result.x[k])):
+            continue
+        for horizon in PREDICTION_HORIZONS_S:
+            lead = horizon * np.arange(1, PREDICTION_POINTS + 1) / PREDICTION_POINTS
+            if k in snapshots:
+                from estimation.imm import predict_path
+
+                means = predict_path(snapshots[k], lead)[0]
+            else:
+                means = result.x[k, :2] + lead[:, None] * result.x[k, 2:4]
+            t = times[k] + lead
+            true_xy = np.stack([np.interp(t, times, truth[:, 0]), np.interp(t, times, truth[:, 1])], axis=1)
+            dist = np.linalg.norm(means - true_xy, axis=1)
+            errors[f"ade_{horizon:g}s"].append(float(np.mean(dist)))
+            errors[f"fde_{horizon:g}s"].append(float(dist[-1]))
+    return {m: float(np.mean(v)) if v else math.nan for m, v in errors.items()}
+
+
 def run_metrics(times_s: np.ndarray, truth_m: np.ndarray, result) -> dict[str, float]:
-    """ISE, IAE, MAE, RMSE and position ANEES (+inf if the filter ever claims a singular P) of one filter result."""
+    """ISE, IAE, MAE, RMSE, position ANEES (+inf if the filter ever claims a singular P), ADE/FDE of one run."""
     est = result.x[:, :2]
     m = tracking_metrics(times_s, truth_m, est)
     ok = np.all(np.isfinite(est), axis=1) & np.all(np.isfinite(result.P[:, :2, :2].reshape(len(est), 4)), axis=1)
     nees = position_nees(est[ok] - truth_m[ok], result.P[ok][:, :2, :2])
     anees = float(np.mean(nees)) if nees.size else math.nan
-    return {"ise": m["ise"], "iae": m["iae"], "mae": m["mae"], "rmse": m["rmse"], "anees": anees}
+    out = {"ise": m["ise"], "iae": m["iae"], "mae": m["mae"], "rmse": m["rmse"], "anees": anees}
+    return out | prediction_errors(times_s, truth_m, result)
 
 
 def _run_series(cell, seed, times, truth, sigma, settings, rows, out: CellResult) -> None:
@@ -504,7 +685,7 @@ def _run_series(cell, seed, times, truth, sigma, settings, rows, out: CellResult
         pf_rng = _rng(settings, cell, seed, 2, NOISE_CODES[cell.noise], i, round(1e6 * cell.nominal_m))
         pf_rng = pf_rng if row.method == "pf" else None
         res = run_row(
-            row, times, z, model, cell.nominal_m, sigma, settings, pf_rng, tracker_settings_for(cell, settings)
+            row, times, z, model, cell.nominal_m, sigma, settings, pf_rng, tracker_settings_for(cell, settings), truth
         )
         for metric, value in run_metrics(times, truth, res).items():
             out.records.append((row.key, seed, metric, float(value)))
@@ -522,8 +703,8 @@ def run_cell(cell: Cell, settings: BenchmarkSettings, rows: Sequence[EstimatorRo
     t0, cpu0 = time.perf_counter(), time.process_time()
     rows = rows_for(cell.experiment, rows)
     out = CellResult(cell, [])
-    if cell.experiment == "eth-ucy":
-        tracks = eth_ucy_tracks(settings)
+    if cell.experiment in ETH_EXPERIMENTS:
+        tracks = eth_ucy_tracks(settings, cell.experiment)
         for seed in cell.seeds:
             _, times, truth = tracks[seed]
             sigma = np.full(len(times), cell.sigma_m)
@@ -554,7 +735,7 @@ def _matched_and_wrong_cells(settings: BenchmarkSettings, seeds: tuple[int, ...]
     return cells
 
 
-def make_cells(settings: BenchmarkSettings, n_eth_tracks: int) -> list[Cell]:
+def make_cells(settings: BenchmarkSettings, n_eth_tracks: int, n_eth04_tracks: int = 0) -> list[Cell]:
     """Every cell of the benchmark, in table order (ETH/UCY tracks in chunks of ``eth_chunk``)."""
     seeds = tuple(range(settings.seeds))
     cells = _matched_and_wrong_cells(settings, seeds)
@@ -567,6 +748,14 @@ def make_cells(settings: BenchmarkSettings, n_eth_tracks: int) -> list[Cell]:
     for kind in settings.eth_noise_kinds:
         for chunk in chunks:
             cells.append(Cell("eth-ucy", "pedestrian", kind, settings.eth_sigma_m, settings.eth_sigma_m, chunk))
+    nominal = settings.maneuver_nominal_m
+    for motion in settings.maneuver_motions:
+        for factor in settings.maneuver_sigma_factors:
+            cells.append(Cell("maneuver", motion, "white", round(factor * nominal, 12), nominal, seeds))
+    chunks = [tuple(range(i, min(i + step, n_eth04_tracks))) for i in range(0, n_eth04_tracks, step)]
+    for kind in settings.eth04_noise_kinds:
+        for chunk in chunks:
+            cells.append(Cell("eth-ucy-0.4", "pedestrian", kind, settings.eth_sigma_m, settings.eth_sigma_m, chunk))
     return cells
 
 
@@ -760,8 +949,11 @@ def drift_table(table: ResultTable, rows, settings: BenchmarkSettings) -> str:
     header, keys = ["Algorithm"], []
     for motion in settings.drift_motions:
         keys.append(("drift", motion, "white", round(settings.drift_sigma_m[0], 9), round(settings.drift_nominal_m, 9)))
-        header += [f"{METRIC_LABELS[m]} {motion}" for m in METRICS]
-    body = [[row.label] + [fmt_value(*table.summary(k, row.key, m)[:2]) for k in keys for m in METRICS] for row in rows]
+        header += [f"{METRIC_LABELS[m]} {motion}" for m in FILTER_METRICS]
+    body = [
+        [row.label] + [fmt_value(*table.summary(k, row.key, m)[:2]) for k in keys for m in FILTER_METRICS]
+        for row in rows
+    ]
     return markdown_table(header, body)
 
 
@@ -802,6 +994,97 @@ def eth_table(table: ResultTable, rows, settings: BenchmarkSettings) -> str:
             cells += [fmt_value(*table.summary(key, row.key, m)[:2]) for m in TABLE_METRICS]
         body.append([row.label, *cells])
     return markdown_table(header, body)
+
+
+def maneuver_keys(settings: BenchmarkSettings) -> list[CellKey]:
+    """Cell keys of the maneuver experiment (motion x true sigma factor)."""
+    nominal = round(settings.maneuver_nominal_m, 9)
+    return [
+        ("maneuver", motion, "white", round(factor * settings.maneuver_nominal_m, 9), nominal)
+        for motion in settings.maneuver_motions
+        for factor in settings.maneuver_sigma_factors
+    ]
+
+
+def eth_keys(settings: BenchmarkSettings, experiment: str = "eth-ucy") -> list[CellKey]:
+    """Cell keys of an ETH/UCY experiment (one per noise kind)."""
+    kinds = settings.eth_noise_kinds if experiment == "eth-ucy" else settings.eth04_noise_kinds
+    sigma = round(settings.eth_sigma_m, 9)
+    return [(experiment, "pedestrian", kind, sigma, sigma) for kind in kinds]
+
+
+def cell_label(key: CellKey) -> str:
+    """Short column label of a cell: motion, noise, true and nominal sigma."""
+    experiment, motion, noise, sigma, nominal = key
+    where = "" if experiment in ("matched", "wrong-nominal", "maneuver") else f"{experiment} "
+    return f"{where}{motion} {noise} σ={sigma:.3g}" + ("" if sigma == nominal else f" nom={nominal:.3g}")
+
+
+def hindsight_ratio(table: ResultTable, key: CellKey, est: str) -> float:
+    """Mean RMSE of ``est`` over mean RMSE of ``hindsight`` in one cell (NaN when either is missing)."""
+    limit = table.mean(key, "hindsight", "rmse")
+    return table.mean(key, est, "rmse") / limit if limit > 0 else math.nan
+
+
+def geometric_mean(values: Sequence[float]) -> float:
+    """Geometric mean of the finite positive ``values`` (NaN when there are none)."""
+    v = np.asarray([x for x in values if math.isfinite(x) and x > 0], dtype=float)
+    return float(np.exp(np.mean(np.log(v)))) if v.size else math.nan
+
+
+def ratio_table(table: ResultTable, rows, keys: Sequence[CellKey]) -> str:
+    """Rows x cells: RMSE / hindsight RMSE (ratio of the means over seeds), and their geometric mean per row."""
+    keys = [k for k in keys if k in table.cells]
+    header = ["Algorithm", *(cell_label(k) for k in keys), "geo. mean"]
+    body = []
+    for row in rows:
+        ratios = [hindsight_ratio(table, k, row.key) for k in keys]
+        body.append([row.label, *(f"{r:.3f}" if math.isfinite(r) else "n/a" for r in ratios),
+                     f"{geometric_mean(ratios):.3f}"])  # fmt: skip
+    return "**RMSE / hindsight** (1 = the limit)\n\n" + markdown_table(header, body)
+
+
+def metric_table(table: ResultTable, rows, keys: Sequence[CellKey], metric: str) -> str:
+    """Rows x cells of one metric (mean ± 95 % t-interval over seeds)."""
+    keys = [k for k in keys if k in table.cells]
+    header = ["Algorithm", *(cell_label(k) for k in keys)]
+    body = [[row.label] + [fmt_value(*table.summary(k, row.key, metric)[:2]) for k in keys] for row in rows]
+    return markdown_table(header, body)
+
+
+def prediction_table(table: ResultTable, rows, key: CellKey) -> str:
+    """Rows x (RMSE, ADE and FDE at each horizon) of one cell: the filtering error beside what a planner sees."""
+    metrics = ("rmse", *PREDICTION_METRICS)
+    labels = ["RMSE"] + [f"{m[:3].upper()} {m.split('_')[1]}" for m in PREDICTION_METRICS]
+    body = [[row.label] + [fmt_value(*table.summary(key, row.key, m)[:2]) for m in metrics] for row in rows]
+    return f"**{cell_label(key)}**\n\n" + markdown_table(["Algorithm", *labels], body)
+
+
+def experiment_group(key: CellKey) -> str:
+    """The group of a cell in the limit summary (matched cells split by filter model)."""
+    if key[0] == "matched":
+        return "matched-cv" if key[1] == "linear" else "matched-unicycle"
+    return key[0]
+
+
+def limit_summary_table(table: ResultTable, rows) -> str:
+    """Rows x experiment groups: geometric mean of RMSE / hindsight over the group's cells; overall; worst cell."""
+    groups: dict[str, list[CellKey]] = defaultdict(list)
+    for key in table.cells:
+        groups[experiment_group(key)].append(key)
+    header = ["Algorithm", *groups, "all cells", "worst cell"]
+    body = []
+    for row in rows:
+        per = {g: [hindsight_ratio(table, k, row.key) for k in keys] for g, keys in groups.items()}
+        every = [(hindsight_ratio(table, k, row.key), k) for k in table.cells]
+        finite = [(r, k) for r, k in every if math.isfinite(r)]
+        worst = max(finite) if finite else (math.nan, None)
+        worst_text = f"{worst[0]:.3f} ({worst[1][0]} {cell_label(worst[1])})" if worst[1] else "n/a"
+        body.append([row.label, *(f"{geometric_mean(v):.3f}" for v in per.values()),
+                     f"{geometric_mean([r for r, _ in every]):.3f}", worst_text])  # fmt: skip
+    note = ("Geometric mean over the cells of each group of (mean RMSE / mean hindsight RMSE); rows that run only in "
+            "the paper's experiments (particle filter, DAE-KF eq. 15) average over those cells only.")  # fmt: skip
+    return markdown_table(header, body) + "\n\n" + note
 
 
 #: the paper's claimed orderings (a better than b), checked cell by cell on ISE
@@ -898,6 +1181,50 @@ def bar_drift(table: ResultTable, settings: BenchmarkSettings) -> BarVerdict:
             figures.append(f"{peer} {peer_rmse:.4f} ({sig})")
         parts.append(f"{motion}: sdae {sdae:.4f} vs " + ", ".join(figures))
     return BarVerdict("drift: sdae RMSE below sage-husa, innovation, vb", ok and bool(parts), "; ".join(parts))
+
+
+def bar_hindsight(table: ResultTable, tolerance: float = 0.05, fixed_slack: float = 0.02) -> BarVerdict:
+    """Bar (issue 7): sdae within ``tolerance`` of hindsight in every cell, never ``fixed_slack`` worse than fixed."""
+    over, behind = [], []
+    for key in table.cells:
+        ratio = hindsight_ratio(table, key, "sdae")
+        vs_fixed = table.mean(key, "sdae", "rmse") / table.mean(key, "fixed", "rmse")
+        if not ratio <= 1.0 + tolerance:
+            over.append(f"{key[0]} {cell_label(key)} {ratio:.3f}")
+        if not vs_fixed <= 1.0 + fixed_slack:
+            behind.append(f"{key[0]} {cell_label(key)} {vs_fixed:.3f}")
+    name = (f"sdae RMSE within {100 * tolerance:.0f}% of hindsight in every cell and never more than "
+            f"{100 * fixed_slack:.0f}% above fixed")  # fmt: skip
+    detail = (f"{len(over)}/{len(table.cells)} cells above hindsight +{100 * tolerance:.0f}%"
+              + (f" (worst: {', '.join(sorted(over, key=lambda t: -float(t.split()[-1]))[:4])})" if over else "")
+              + f"; {len(behind)} cells above fixed +{100 * fixed_slack:.0f}%"
+              + (f" ({', '.join(behind[:4])})" if behind else ""))  # fmt: skip
+    return BarVerdict(name, not over and not behind and bool(table.cells), detail)
+
+
+def bar_limit_peers(table: ResultTable, rows) -> BarVerdict:
+    """Bar (issue 7): sdae's geometric mean of RMSE / hindsight over all cells below every classical adaptive peer."""
+    ran = {r.key for r in rows}
+    score = {k: geometric_mean([hindsight_ratio(table, c, k) for c in table.cells]) for k in ("sdae", *LIMIT_PEERS)}
+    peers = [k for k in LIMIT_PEERS if k in ran]
+    ok = all(score["sdae"] < score[k] for k in peers) and bool(peers)
+    detail = f"sdae {score['sdae']:.3f} vs " + ", ".join(f"{k} {score[k]:.3f}" for k in peers)
+    return BarVerdict("geometric mean of RMSE / hindsight: sdae below " + ", ".join(peers), ok, detail)
+
+
+def bar_eth_native(table: ResultTable, settings: BenchmarkSettings, gain: float = 0.10) -> BarVerdict:
+    """Bar (issue 7): on ETH/UCY at 0.4 s sdae RMSE and 2 s FDE at least ``gain`` below the fixed-R filter's."""
+    parts, ok = [], True
+    fde = f"fde_{max(PREDICTION_HORIZONS_S):g}s"
+    for key in eth_keys(settings, "eth-ucy-0.4"):
+        if key not in table.cells:
+            continue
+        for metric in ("rmse", fde):
+            change = table.mean(key, "sdae", metric) / table.mean(key, "fixed", metric) - 1.0
+            ok &= bool(change <= -gain)
+            parts.append(f"{key[2]} {METRIC_LABELS.get(metric, metric.upper())} {100 * change:+.1f}%")
+    name = f"ETH/UCY at 0.4 s: sdae RMSE and 2 s FDE >= {100 * gain:.0f}% below fixed (sdae/fixed - 1)"
+    return BarVerdict(name, ok and bool(parts), "; ".join(parts) or "no data")
 
 
 # --------------------------------------------------------------------------------------------------------------
@@ -1123,13 +1450,26 @@ def build_tables(table: ResultTable, rows, settings: BenchmarkSettings, bars: li
     wrong = "**RMSE [m]**\n\n" + wrong_nominal_table(table, side, settings, "rmse")
     wrong += "\n\n**ANEES (position; target 2 only for cv-white-accel, where the model matches)**\n\n"
     wrong += wrong_nominal_table(table, side, settings, "anees")
+    groups = {k: [key for key in table.cells if experiment_group(key) == k] for k in ("matched-cv", "matched-unicycle")}
+    drift_keys = [key for key in table.cells if key[0] == "drift"]
+    consistency_keys = [key for key in table.cells if key[0] == "consistency"]
+    maneuver = "**RMSE [m]**\n\n" + metric_table(table, side, maneuver_keys(settings), "rmse")
+    maneuver += "\n\n**ANEES (position)**\n\n" + metric_table(table, side, maneuver_keys(settings), "anees")
+    eth04 = "**RMSE [m]**\n\n" + metric_table(table, rows, eth_keys(settings, "eth-ucy-0.4"), "rmse")
+    nominal = round(settings.maneuver_nominal_m, 9)
+    predicted = [("maneuver", m, "white", nominal, nominal) for m in settings.maneuver_motions]
+    predicted += eth_keys(settings, "eth-ucy-0.4")[:1] + eth_keys(settings)[:1]
     return {
-        "table2": "\n\n".join(t2),
-        "table3": "\n\n".join(t3),
-        "wrong_nominal": wrong,
-        "drift": drift_table(table, side, settings),
-        "consistency": consistency_table(table, side, settings),
-        "eth_ucy": eth_table(table, rows, settings),
+        "table2": "\n\n".join(t2) + "\n\n" + ratio_table(table, rows, groups["matched-cv"]),
+        "table3": "\n\n".join(t3) + "\n\n" + ratio_table(table, rows, groups["matched-unicycle"]),
+        "wrong_nominal": wrong + "\n\n" + ratio_table(table, side, _wrong_nominal_keys(settings)),
+        "drift": drift_table(table, side, settings) + "\n\n" + ratio_table(table, side, drift_keys),
+        "consistency": consistency_table(table, side, settings) + "\n\n" + ratio_table(table, side, consistency_keys),
+        "eth_ucy": eth_table(table, rows, settings) + "\n\n" + ratio_table(table, rows, eth_keys(settings)),
+        "maneuver": maneuver + "\n\n" + ratio_table(table, side, maneuver_keys(settings)),
+        "eth_ucy_04": eth04 + "\n\n" + ratio_table(table, rows, eth_keys(settings, "eth-ucy-0.4")),
+        "prediction": "\n\n".join(prediction_table(table, rows, k) for k in predicted if k in table.cells),
+        "limit": limit_summary_table(table, rows),
         "ordering": ordering_table(table, rows),
         "bars": "\n".join(f"- {b.line()}" for b in bars),
     }
@@ -1176,6 +1516,24 @@ def _tables_markdown(
             f"added noise σ = {s.eth_sigma_m:g} m; mean ± 95 % t over tracks; CV KF)",
             tables["eth_ucy"],
         ),
+        (
+            f"Maneuvering targets (CV KF; nominal σ {s.maneuver_nominal_m:g} m, true σ "
+            + ", ".join(f"{f:.3g}x" for f in s.maneuver_sigma_factors)
+            + " of it; white noise)",
+            tables["maneuver"],
+        ),
+        (
+            f"ETH/UCY pedestrians at their own {s.eth_native_period_s:g} s period (every file recorded at it; CV KF)",
+            tables["eth_ucy_04"],
+        ),
+        (
+            "Prediction error a planner sees: ADE / FDE [m] of the path predicted "
+            + " and ".join(f"{h:g} s" for h in PREDICTION_HORIZONS_S)
+            + f" ahead, from the filter state every {PREDICTION_EVERY_S:g} s (constant velocity; the IMM rows: their "
+            "own mixture)",
+            tables["prediction"],
+        ),
+        ("Against the hindsight limit (RMSE / hindsight, geometric mean per experiment)", tables["limit"]),
         ("The paper's orderings, cell by cell (ISE)", tables["ordering"]),
     ]
     body = [f"## {title}\n\n{text}" for title, text in sections]
@@ -1205,10 +1563,11 @@ def run_tracking_benchmark(
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     rows, missing = available_rows()
-    n_eth = len(eth_ucy_tracks(settings))
-    results = _run_cells(make_cells(settings, n_eth), settings, rows, progress, out / "sweep")
+    n_eth, n_eth04 = (len(eth_ucy_tracks(settings, e)) for e in ETH_EXPERIMENTS)
+    results = _run_cells(make_cells(settings, n_eth, n_eth04), settings, rows, progress, out / "sweep")
     table = ResultTable(results)
     bars = [bar_oracle_match(table, settings), bar_fixed_gain(table, settings), bar_drift(table, settings)]
+    limit_bars = [bar_hindsight(table), bar_limit_peers(table, rows), bar_eth_native(table, settings)]
     paths = {"csv": write_results_csv(out / "results.csv", results, settings)}
     ran = {r.key for r in rows}
     sdae_dae = [k for k in ("sdae", "dae", "sdae-paper", "dae-paper") if k in ran]
@@ -1225,7 +1584,7 @@ def run_tracking_benchmark(
     }
     paths |= {k: v for k, v in figures.items() if v is not None}
     elapsed = time.perf_counter() - t0
-    tables = build_tables(table, rows, settings, bars)
+    tables = build_tables(table, rows, settings, bars + limit_bars)
     text = _tables_markdown(tables, settings, rows, missing, n_eth, elapsed)
     paths["tables"] = out / "tables.md"
     paths["tables"].write_text(text)
@@ -1233,4 +1592,6 @@ def run_tracking_benchmark(
     for res in results:
         wall[res.cell.experiment] += res.seconds
         cpu[res.cell.experiment] += res.cpu_seconds
-    return BenchmarkReport(out, tables, text, bars, paths, rows, missing, elapsed, settings, dict(wall), dict(cpu))
+    return BenchmarkReport(
+        out, tables, text, bars, paths, rows, missing, elapsed, settings, dict(wall), dict(cpu), limit_bars
+    )

@@ -17,7 +17,8 @@ Episode settings (``kind = "episode"``):
   ``robot.max_speed_mps``, ``generator.num_obstacles``, ``planner.horizon_steps``, ``estimator.r_settings``, ...
 
 Tracking settings (``kind = "tracking"``), the tracking benchmark's run (``estimation.bench_tracking``):
-``experiment`` (``matched``, ``wrong-nominal``, ``drift``, ``consistency``, ``eth-ucy``), ``motion``, ``noise``
+``experiment`` (``matched``, ``wrong-nominal``, ``drift``, ``consistency``, ``eth-ucy``, ``maneuver``,
+``eth-ucy-0.4``), ``motion``, ``noise``
 (a kind), ``sigma_m``, ``nominal_m`` (default: ``nominal_factor``, default 1, times ``sigma_m``), ``estimator``
 (a row key: ``sdae``, ``fixed``, ``pf``, ...), ``seed`` (the ETH/UCY track index for ``eth-ucy``), and optionally
 any field of :data:`TRACKING_BENCH_FIELDS` (``duration_s``, ``pf_particles``, ``eth_dir``, ...) and
@@ -236,7 +237,8 @@ TRACKING_KEYS = ("experiment", "motion", "noise", "sigma_m", "nominal_m", "nomin
 #: fields of ``estimation.bench_tracking.BenchmarkSettings`` a tracking unit may set (``tracker.<field>`` too)
 TRACKING_BENCH_FIELDS = (
     "duration_s", "dt_s", "base_seed", "eth_dir", "eth_tracks", "eth_min_samples", "pf_particles", "drift_sigma_m",
-    "drift_nominal_m", "matched_accel_psd_m2ps3", "matched_speed_sigma_mps",
+    "drift_nominal_m", "matched_accel_psd_m2ps3", "matched_speed_sigma_mps", "eth_native_period_s",
+    "hindsight_refine_evaluations",
 )  # fmt: skip
 
 
@@ -294,24 +296,28 @@ def check_tracking_settings(settings: dict[str, Any]) -> None:
     unknown = sorted(set(settings.get("record", ())) - {"trace"})
     if unknown:
         raise UnitError(f"record: unknown {unknown[0]!r}; a tracking unit records only 'trace'")
+    from estimation import bench_tracking as bt
+
     bench, cell, _, _ = _tracking_setup(settings)
-    if cell.experiment == "eth-ucy" and not any(Path(bench.eth_dir).glob("*.txt")):
+    if cell.experiment in bt.ETH_EXPERIMENTS and not any(Path(bench.eth_dir or "").glob("*.txt")):
         raise UnitError(f"eth_dir: no ETH/UCY files (*.txt) in {bench.eth_dir}; point eth_dir (relative to the "
                         "spec's folder) at a copy of the ETH/UCY text files (frame ped x y)")  # fmt: skip
 
 
-def _eth_ucy_tracks(bench):
+def _eth_ucy_tracks(bench, experiment: str = "eth-ucy"):
     """The benchmark's ETH/UCY tracks, read once per process (every eth-ucy unit of a worker shares them)."""
-    return _eth_ucy_tracks_cached(bench.eth_dir, bench.eth_tracks, bench.eth_min_samples, bench.base_seed)
+    return _eth_ucy_tracks_cached(bench.eth_dir, bench.eth_tracks, bench.eth_min_samples, bench.base_seed,
+                                  bench.eth_native_period_s, experiment)  # fmt: skip
 
 
 @functools.lru_cache(maxsize=4)
-def _eth_ucy_tracks_cached(eth_dir: Path, eth_tracks: int, eth_min_samples: int, base_seed: int):
+def _eth_ucy_tracks_cached(eth_dir: Path, eth_tracks: int, eth_min_samples: int, base_seed: int, period_s: float,
+                           experiment: str):  # fmt: skip
     from estimation import bench_tracking as bt
 
     settings = bt.BenchmarkSettings(eth_dir=eth_dir, eth_tracks=eth_tracks, eth_min_samples=eth_min_samples,
-                                    base_seed=base_seed, workers=1)  # fmt: skip
-    return bt.eth_ucy_tracks(settings)
+                                    base_seed=base_seed, eth_native_period_s=period_s, workers=1)  # fmt: skip
+    return bt.eth_ucy_tracks(settings, experiment)
 
 
 @functools.lru_cache(maxsize=8)
@@ -338,8 +344,8 @@ def run_tracking_unit(settings: dict[str, Any]) -> dict[str, Any]:
 
     bench, cell, row_index, row = _tracking_setup(settings)
     seed = cell.seeds[0]
-    if cell.experiment == "eth-ucy":
-        tracks = _eth_ucy_tracks(bench)
+    if cell.experiment in bt.ETH_EXPERIMENTS:
+        tracks = _eth_ucy_tracks(bench, cell.experiment)
         if seed >= len(tracks):
             raise ValueError(f"ETH/UCY track {seed}: only {len(tracks)} tracks in {bench.eth_dir}")
         _, times, truth = tracks[seed]
@@ -352,7 +358,8 @@ def run_tracking_unit(settings: dict[str, Any]) -> dict[str, Any]:
     z = truth + sigma[:, None] * _unit_noise(bench, cell.experiment, cell.motion, cell.noise, seed, len(times))
     pf_rng = bt._rng(bench, cell, seed, 2, bt.NOISE_CODES[cell.noise], row_index, round(1e6 * cell.nominal_m))
     result = bt.run_row(row, times, z, bt.filter_model(cell), cell.nominal_m, sigma, bench,
-                        pf_rng if row.method == "pf" else None, bt.tracker_settings_for(cell, bench))  # fmt: skip
+                        pf_rng if row.method == "pf" else None, bt.tracker_settings_for(cell, bench),
+                        truth)  # fmt: skip
     row = {k: float(v) for k, v in bt.run_metrics(times, truth, result).items()}
     if settings.get("record"):
         series = {"times_s": times, "truth_m": truth, "x": result.x, "P": result.P, "R": result.R,

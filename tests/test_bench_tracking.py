@@ -13,6 +13,7 @@ also offsets the filter's too-large process noise), so the model-matched truth i
 import csv
 import math
 
+import numpy as np
 import pytest
 
 from estimation import bench_tracking as bt
@@ -112,3 +113,63 @@ def test_paper_table_layout():
     labels = [line.split("|")[1].strip() for line in lines[4:]]
     assert labels == [row.label for row in bt.ROWS]
     assert "0.6 ± 6.4" in lines[4]  # mean of 0.1 and 1.1, t-interval half-width 12.706 * 0.5
+
+
+# --------------------------------------------------------------------------------------------------------------
+# Issue 7: the hindsight limit, maneuvering cells, ETH/UCY at 0.4 s, the prediction error a planner sees
+# --------------------------------------------------------------------------------------------------------------
+
+
+def test_hindsight_row_is_never_worse_than_the_fixed_row_and_its_ratio_is_one():
+    short = bt.BenchmarkSettings(seeds=3, duration_s=10.0, workers=1, hindsight_refine_evaluations=6)
+    cell = bt.Cell("maneuver", "turns", "white", 0.1, 0.1, (0, 1, 2))
+    table = bt.ResultTable([bt.run_cell(cell, short, [bt.ROW_BY_KEY[k] for k in ("fixed", "hindsight")])])
+    key = bt.ResultTable.key(cell)
+    fixed, limit = (table.per_seed(key, k, "rmse") for k in ("fixed", "hindsight"))
+    assert all(limit[s] <= fixed[s] + 1e-12 for s in cell.seeds)  # its search starts at the fixed row's (q, R)
+    assert bt.hindsight_ratio(table, key, "hindsight") == 1.0
+    text = bt.ratio_table(table, [bt.ROW_BY_KEY[k] for k in ("fixed", "hindsight")], [key])
+    assert "| Hindsight-tuned KF (limit) | 1.000 | 1.000 |" in text
+    assert bt.geometric_mean([2.0, 8.0, float("nan")]) == pytest.approx(4.0)
+
+
+def test_maneuver_truths_turn_and_stop():
+    short = bt.BenchmarkSettings(duration_s=30.0)
+    speeds = {}
+    for motion in bt.MANEUVER_MOTIONS:
+        cell = bt.Cell("maneuver", motion, "white", 0.1, 0.1, (0,))
+        truth = bt.simulated_truth(short, cell, 0)
+        assert truth.shape == (short.n_steps, 2) and np.all(np.isfinite(truth))
+        assert np.array_equal(truth, bt.simulated_truth(short, cell, 0))  # seeded
+        assert not np.array_equal(truth, bt.simulated_truth(short, cell, 1))
+        speeds[motion] = np.linalg.norm(np.diff(truth, axis=0), axis=1) / short.dt_s
+        heading = np.unwrap(np.arctan2(*np.diff(truth, axis=0)[speeds[motion] > 0.05].T[::-1]))
+        if motion == "stop-and-go":
+            assert np.ptp(heading) < 1e-6  # a straight line
+        else:
+            assert np.ptp(heading) > 2.0  # turns through more than 115 degrees in 30 s
+    assert np.mean(speeds["stop-and-go"] < 1e-9) > 0.15  # stands still a good part of the time
+    assert 0.2 < np.median(speeds["figure-eight"]) < 1.6 and np.max(speeds["turns"]) < 1.6
+
+
+def test_prediction_errors_of_constant_velocity_extrapolation():
+    times = 0.1 * np.arange(60)
+    truth = np.stack([0.5 * times, np.zeros_like(times)], axis=1)
+    x = np.column_stack([truth, np.full(60, 0.5), np.full(60, 0.2)])  # exact position, vy off by 0.2 m/s
+    result = bt.RunTrace(times, truth, x, np.zeros((60, 4, 4)), np.zeros((60, 2, 2)), np.zeros(60))
+    errors = bt.prediction_errors(times, truth, result)
+    assert errors["fde_1s"] == pytest.approx(0.2) and errors["fde_2s"] == pytest.approx(0.4)
+    assert errors["ade_2s"] == pytest.approx(0.2 * 2.0 * np.mean(np.arange(1, 11) / 10))
+    origins = bt.prediction_origins(times)
+    assert origins[0] == 10 and times[origins[-1]] <= times[-1] - 2.0 and np.all(np.diff(origins) == 8)
+
+
+def test_eth_ucy_at_04_s_reads_only_the_files_recorded_at_04_s(tmp_path):
+    short = bt.BenchmarkSettings(eth_tracks=30)
+    tracks = bt.eth_ucy_tracks(short, "eth-ucy-0.4")
+    assert len(tracks) == 30 and "biwi_eth.txt" not in {name for name, _, _ in tracks}
+    assert all(np.allclose(np.diff(t), 0.4) for _, t, _ in tracks)
+    assert "biwi_eth.txt" in {p.name for p in bt.eth_ucy_files(short)}
+    with pytest.raises(FileNotFoundError, match="set SDAENAV_DATA to the folder that holds eth_ucy/"):
+        bt.eth_ucy_tracks(bt.BenchmarkSettings(eth_dir=tmp_path))
+    assert bt.eth_ucy_tracks(bt.BenchmarkSettings(eth_dir=tmp_path, eth_tracks=0)) == []
