@@ -7,15 +7,20 @@ Steps of :func:`detect_obstacles`:
    or inside it (beyond a wall or within a static obstacle: noise pushed a hit on that surface through it);
 3. cluster the remaining points in ray order (the ring wraps around from the last ray to the first): a point
    joins the previous one's cluster when they are at most ``cluster_gap_m`` apart (rays without a kept hit in
-   between are skipped, so a dropout does not split an obstacle);
+   between are skipped, so a dropout does not split an obstacle) and no ray between them returned from more
+   than ``see_through_m`` beyond both (such a ray passed between two objects: a ray between two hits on one
+   convex obstacle hits that obstacle too, no farther than the two hits plus its diameter's curvature); a
+   cluster wider than ``cluster_gap_m`` end to end (more than one obstacle's diameter) is split at its widest
+   gap between consecutive points, again until every part fits;
 4. one centre per cluster: with a known radius r, least squares of |p_i - c| = r (Gauss-Newton)
    from the mean point pushed away from the sensor by r; a single hit gives c = p + r u (u the ray direction);
    without a known radius and with >= 3 points an algebraic circle fit (Kasa), falling back to the mean point
    pushed away by half the cluster's chord when the fit is implausible.
 
-Each cluster is taken to be one obstacle: two obstacles closer than ``cluster_gap_m`` (touching, or one just
-behind the other's edge) merge into one detection between them. Points on one cylinder are never more than its
-diameter apart, so ``cluster_gap_m`` at about the largest obstacle diameter never splits an obstacle.
+Each cluster is taken to be one obstacle: two obstacles that together look no wider than ``cluster_gap_m``, with
+no ray seen passing between them (one partly hidden behind the other), merge into one detection between them.
+Points on one cylinder are never more than its diameter apart, so ``cluster_gap_m`` at about the largest obstacle
+diameter never splits an obstacle.
 With few rays the error of a single-hit detection is set by where the ray meets the cylinder: up to ~r for a
 ray grazing the edge (e.g. 36 rays, r = 0.3 m, beyond ~2.5 m); this geometric noise grows with distance.
 """
@@ -42,6 +47,8 @@ class DetectionSettings:
         assumed_radius_m: known obstacle radius [m] (0.3 m, the scene default), or ``None`` to fit it from the points.
         min_hits: clusters with fewer hit points are discarded.
         max_radius_m: a fitted radius above this is implausible and triggers the fallback [m].
+        see_through_m: two hits are on different objects when a ray between them returned from this much
+            farther than both [m] (it went between them; e.g. a wall hit behind a gap). ``inf``: never split so.
     """
 
     cluster_gap_m: float = 0.6
@@ -49,10 +56,12 @@ class DetectionSettings:
     assumed_radius_m: float | None = 0.3
     min_hits: int = 1
     max_radius_m: float = 2.0
+    see_through_m: float = 0.3
 
     def __post_init__(self) -> None:
         """Reject settings that cannot work."""
-        if self.cluster_gap_m <= 0 or self.static_tolerance_m < 0 or self.min_hits < 1 or self.max_radius_m <= 0:
+        if (self.cluster_gap_m <= 0 or self.static_tolerance_m < 0 or self.min_hits < 1 or self.max_radius_m <= 0
+                or not self.see_through_m > 0):  # fmt: skip
             raise ValueError(f"invalid detection settings: {self}")
         if self.assumed_radius_m is not None and not 0 < self.assumed_radius_m <= self.max_radius_m:
             raise ValueError(f"assumed_radius_m must lie in (0, max_radius_m], got {self.assumed_radius_m}")
@@ -79,16 +88,46 @@ class Detections:
         return len(self.centers_m)
 
 
-def _clusters(points: np.ndarray, gap_m: float) -> list[np.ndarray]:
-    """Split points (K, 2), in ring order, into runs of consecutive points at most ``gap_m`` apart (with wrap)."""
+def _clusters(points: np.ndarray, gap_m: float, apart: np.ndarray | None = None) -> list[np.ndarray]:
+    """Split points (K, 2), in ring order, into runs of consecutive points at most ``gap_m`` apart (with wrap).
+
+    ``apart`` (K,) marks point k and the next (point 0 after the last) as on different objects whatever their
+    distance.
+    """
     if len(points) == 0:
         return []
+    apart = np.zeros(len(points), dtype=bool) if apart is None else apart
     steps = np.linalg.norm(np.diff(points, axis=0), axis=1)
-    breaks = np.flatnonzero(steps > gap_m) + 1
+    breaks = np.flatnonzero((steps > gap_m) | apart[:-1]) + 1
     groups = np.split(np.arange(len(points)), breaks)
-    if len(groups) > 1 and np.linalg.norm(points[0] - points[-1]) <= gap_m:
+    if len(groups) > 1 and np.linalg.norm(points[0] - points[-1]) <= gap_m and not apart[-1]:
         groups[0] = np.concatenate([groups.pop(), groups[0]])
     return groups
+
+
+def _split_wide(points: np.ndarray, group: np.ndarray, width_m: float) -> list[np.ndarray]:
+    """``group`` (indices into ``points``, in ring order) cut at its widest gaps until no part spans > ``width_m``."""
+    pts = points[group]
+    diff = pts[:, None, :] - pts[None, :, :]
+    if len(group) < 2 or np.max(np.hypot(diff[..., 0], diff[..., 1])) <= width_m:
+        return [group]
+    cut = int(np.argmax(np.hypot(*np.diff(pts, axis=0).T))) + 1
+    return _split_wide(points, group[:cut], width_m) + _split_wide(points, group[cut:], width_m)
+
+
+def _seen_between(rays: np.ndarray, ranges: np.ndarray, returned: np.ndarray, margin_m: float) -> np.ndarray:
+    """(K,) per kept ray: did a ray between it and the next kept one (ring order) return from beyond both?
+
+    ``rays`` are the kept rays' indices (ascending), ``ranges`` and ``returned`` cover every ray of the scan.
+    """
+    far = np.where(returned, ranges, -np.inf)
+    out = np.zeros(len(rays), dtype=bool)
+    for i, a in enumerate(rays):
+        b = rays[(i + 1) % len(rays)]
+        # the rays after a and before b, round the ring (every other ray when a is the only kept one)
+        between = far[a + 1 : b] if b > a else np.concatenate([far[a + 1 :], far[:b]])
+        out[i] = between.size > 0 and between.max() > max(ranges[a], ranges[b]) + margin_m
+    return out
 
 
 def _pushed_mean(points: np.ndarray, origin: np.ndarray, radius_m: float) -> np.ndarray:
@@ -166,9 +205,11 @@ def detect_obstacles(
     ends = origin[None, :] + ranges[rays, None] * np.stack([np.cos(angles[rays]), np.sin(angles[rays])], axis=1)
     keep = static_map.signed_distance(ends) >= settings.static_tolerance_m
     rays, ends = rays[keep], ends[keep]
+    apart = _seen_between(rays, ranges, hits, settings.see_through_m) if np.isfinite(settings.see_through_m) else None
 
     centers, radii, counts, indices = [], [], [], []
-    for group in _clusters(ends, settings.cluster_gap_m):
+    groups = _clusters(ends, settings.cluster_gap_m, apart)
+    for group in (part for g in groups for part in _split_wide(ends, g, settings.cluster_gap_m)):
         if len(group) < settings.min_hits:
             continue
         points = ends[group]

@@ -130,11 +130,20 @@ def test_two_separated_obstacles_and_wrap_around() -> None:
         assert 0 in first and num_rays - 1 in first and found.num_hits[order[0]] == len(first)
 
 
-def test_touching_obstacles_merge() -> None:
-    """Documented limitation: touching obstacles form one cluster and give one detection between them."""
-    found = detect(scan(np.zeros(2), 360, [((2.0, 0.3), 0.3), ((2.0, -0.3), 0.3)]), assumed_radius_m=0.3)
+def test_touching_obstacles_side_by_side_are_split_by_their_width() -> None:
+    """Touching obstacles form one cluster of gaps, wider than one obstacle: it is cut between them."""
+    a, b = (2.0, 0.3), (2.0, -0.3)
+    found = detect(scan(np.zeros(2), 360, [(a, 0.3), (b, 0.3)]), assumed_radius_m=0.3)
+    assert len(found) == 2
+    order = np.argsort(found.centers_m[:, 1])[::-1]
+    np.testing.assert_allclose(found.centers_m[order], [a, b], atol=0.05)
+
+
+def test_two_obstacles_no_wider_than_one_merge() -> None:
+    """Documented limitation: two obstacles that together look no wider than one are one detection between them."""
+    found = detect(scan(np.zeros(2), 360, [((2.0, 0.12), 0.12), ((2.0, -0.12), 0.12)]), assumed_radius_m=0.3)
     assert len(found) == 1
-    assert abs(found.centers_m[0, 1]) < 0.2
+    assert abs(found.centers_m[0, 1]) < 0.05
 
 
 def test_empty_scan_and_min_hits() -> None:
@@ -155,3 +164,31 @@ def test_free_radius_fallback_on_a_flat_cluster() -> None:
                              DetectionSettings(assumed_radius_m=None, max_radius_m=1.0))  # fmt: skip
     assert len(found) == 1 and np.all(np.isfinite(found.centers_m)) and found.centers_m[0, 0] > 2.0
     assert 0.0 < found.radii_m[0] <= 1.0
+
+
+def test_a_ray_seen_passing_between_two_close_obstacles_splits_them() -> None:
+    """As on seed 1069 of random_mixed: two obstacles 0.18 m apart about 1 m away; the ray between them hits a wall."""
+    origin = np.array([11.0, 5.0])  # the wall x = 14 is 3.2 m behind the gap
+    walls = StaticMap(BOUNDS)
+    a = origin + 1.05 * np.array([1.0, 0.0])  # hit by the rays at -10, 0, 10 degrees
+    b = origin + 1.20 * np.array([np.cos(np.deg2rad(40.0)), np.sin(np.deg2rad(40.0))])  # by those at 30, 40, 50
+    settings = {"assumed_radius_m": 0.3, "cluster_gap_m": 2.0}  # wide enough for the pair: only the ray splits them
+
+    split = detect(scan(origin, 36, [(a, 0.3), (b, 0.3)], walls=BOUNDS), walls, **settings)
+    assert len(split) == 2
+    assert min(np.linalg.norm(split.centers_m - a, axis=1)) < 0.05
+    assert min(np.linalg.norm(split.centers_m - b, axis=1)) < 0.05
+    # the ray between them returned nothing (no wall in range): no evidence of a gap, one merged detection
+    assert len(detect(scan(origin, 36, [(a, 0.3), (b, 0.3)]), walls, **settings)) == 1
+    assert len(detect(scan(origin, 36, [(a, 0.3), (b, 0.3)], walls=BOUNDS), walls, see_through_m=np.inf,
+                      **settings)) == 1  # fmt: skip
+
+
+def test_a_cluster_wider_than_one_obstacle_is_split_at_its_widest_gaps() -> None:
+    """As on seed 1069 of random_mixed: three obstacles in a row, each gap under cluster_gap_m, no ray between."""
+    origin = np.zeros(2)
+    centres = [1.6 * np.array([np.cos(np.deg2rad(d)), np.sin(np.deg2rad(d))]) for d in (-32.0, 0.0, 32.0)]
+    found = detect(scan(origin, 36, [(c, 0.3) for c in centres]), assumed_radius_m=0.3, cluster_gap_m=0.85)
+    assert len(found) == 3
+    for c in centres:
+        assert min(np.linalg.norm(found.centers_m - c, axis=1)) < 0.1
