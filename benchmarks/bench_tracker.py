@@ -1,16 +1,18 @@
-"""Tracker speed: one ``EkfTracker.step`` and one ``predict_paths`` call with 8 confirmed tracks.
+"""Tracker speed: one ``EkfTracker.step`` and one ``predict_paths`` call with 8 and with 32 confirmed tracks.
 
-Run: ``.venv/bin/python benchmarks/bench_tracker.py [--ticks 500] [--repeats 1] [--save out.npz]``.
+Run: ``.venv/bin/python benchmarks/bench_tracker.py [--ticks 500] [--repeats 1] [--tracks 8,32] [--save out.npz]``.
 
-Scenario: 8 obstacles in parallel lanes 3 m apart, each at its own constant velocity, detected every tick
+Scenario: N obstacles in parallel lanes 3 m apart, each at its own constant velocity, detected every tick
 (0.1 s) with white noise of 0.05 m and in a shuffled order; the tracker (``fixed`` and ``sdae`` R, motion models
-``cv`` and ``unicycle``) warms up 20 ticks so all 8 tracks are confirmed, then ``step`` and
+``cv`` and ``unicycle``) warms up 20 ticks so all N tracks are confirmed, then ``step`` and
 ``predict_paths(tracks, 10, 0.1, t)`` are timed per call over ``--ticks`` ticks (median and p90 in microseconds).
-Prints its figures and a PASS/FAIL line for the bar "one tracker update with SDAE R estimation for 8 tracks costs
-under 1 ms" (median ``step`` of ``sdae``, each motion model); asserts nothing.
+Prints its figures and PASS/FAIL lines for the bars of issue 7 part 6, "one tracker tick with 8 tracks under
+0.4 ms and with 32 tracks under 1.2 ms" (median ``step`` of ``sdae``, each motion model; ``step + predict`` is
+printed beside it); asserts nothing.
 
 ``--save`` writes every tracker output of the run (track ids, positions, velocities, covariances, R, predicted
-paths per tick) to an ``.npz``, so two versions of the tracker can be compared number for number.
+paths per tick) to an ``.npz``, so two versions of the tracker can be compared number for number (the 8-track
+keys are those of the earlier single-count version of this script).
 """
 
 from __future__ import annotations
@@ -27,35 +29,36 @@ import estimation.sdae_r  # noqa: E402, F401 - registers the "sdae" R estimator
 from estimation.interfaces import EstimatorInput, ObstacleTruth  # noqa: E402
 from estimation.tracker import make_tracker  # noqa: E402
 
-N_OBSTACLES = 8
 DT_S = 0.1
 NOISE_SIGMA_M = 0.05
 WARMUP_TICKS = 20
 HORIZON_STEPS = 10
-BAR_US = 1000.0
+BAR_US = {8: 400.0, 32: 1200.0}  # issue 7 part 6: median tick per track count [us]
 R_NAMES = ("fixed", "sdae")
 MODELS = ("cv", "unicycle")
 
 
-def scenario(n_ticks: int, seed: int = 0):
-    """Per tick: (time, shuffled noisy detections (8, 2), truth) for 8 constant-velocity obstacles."""
+def scenario(n_ticks: int, seed: int = 0, n_obstacles: int = 8):
+    """Per tick: (time, shuffled noisy detections (N, 2), truth) for N constant-velocity obstacles."""
     rng = np.random.default_rng(seed)
-    p0 = np.column_stack([rng.uniform(-5.0, 5.0, N_OBSTACLES), 3.0 * np.arange(N_OBSTACLES)])
-    speed = rng.uniform(0.5, 1.5, N_OBSTACLES) * rng.choice([-1.0, 1.0], N_OBSTACLES)
-    vel = np.column_stack([speed, rng.uniform(-0.02, 0.02, N_OBSTACLES)])
-    ids = np.arange(N_OBSTACLES)
-    radii = np.full(N_OBSTACLES, 0.3)
+    p0 = np.column_stack([rng.uniform(-5.0, 5.0, n_obstacles), 3.0 * np.arange(n_obstacles)])
+    speed = rng.uniform(0.5, 1.5, n_obstacles) * rng.choice([-1.0, 1.0], n_obstacles)
+    vel = np.column_stack([speed, rng.uniform(-0.02, 0.02, n_obstacles)])
+    ids = np.arange(n_obstacles)
+    radii = np.full(n_obstacles, 0.3)
     ticks = []
     for k in range(n_ticks):
         t = (k + 1) * DT_S
         pos = p0 + t * vel
         det = pos + NOISE_SIGMA_M * rng.standard_normal(pos.shape)
-        det = det[rng.permutation(N_OBSTACLES)]
+        det = det[rng.permutation(n_obstacles)]
         ticks.append((t, det, ObstacleTruth(ids, pos.copy(), vel.copy(), radii)))
     return ticks
 
 
-def run(r_name: str, model: str, ticks, record: dict | None = None) -> tuple[np.ndarray, np.ndarray, int]:
+def run(
+    r_name: str, model: str, ticks, record: dict | None = None, prefix: str = ""
+) -> tuple[np.ndarray, np.ndarray, int]:
     """Per-call times [us] of ``step`` and ``predict_paths`` after the warm-up; also the confirmed-track count."""
     tracker = make_tracker(r_name, motion_model=model)
     tracker.reset()
@@ -74,7 +77,7 @@ def run(r_name: str, model: str, ticks, record: dict | None = None) -> tuple[np.
             t_pred.append((c - b) / 1e3)
             n_confirmed = len(tracks)
         if record is not None:
-            _record(record, f"{r_name}/{model}/{k}", tracks, paths)
+            _record(record, f"{prefix}{r_name}/{model}/{k}", tracks, paths)
     return np.array(t_step), np.array(t_pred), n_confirmed
 
 
@@ -93,36 +96,43 @@ def _record(record: dict, key: str, tracks, paths) -> None:
 
 
 def main() -> None:
+    """Time every configuration at every track count; print the figures and the bar verdicts."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--ticks", type=int, default=500, help="timed ticks per run (after the warm-up)")
     parser.add_argument("--repeats", type=int, default=1, help="runs per configuration (times are pooled)")
+    parser.add_argument("--tracks", default="8,32", help="comma-separated obstacle counts")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--save", default=None, help="write every output of the first run to this .npz")
     args = parser.parse_args()
-    ticks = scenario(WARMUP_TICKS + args.ticks, args.seed)
     record = {} if args.save else None
-    print(f"8 obstacles, {args.ticks} timed ticks x {args.repeats}, predict_paths horizon {HORIZON_STEPS} x {DT_S} s")
-    print(f"{'R':>6} {'model':>9} {'tracks':>6} | {'step med':>9} {'p90':>8} | {'predict med':>11} {'p90':>8}  [us]")
     verdicts = []
-    for r_name in R_NAMES:
-        for model in MODELS:
-            steps, preds = [], []
-            for rep in range(args.repeats):
-                s, p, n = run(r_name, model, ticks, record if rep == 0 else None)
-                steps.append(s)
-                preds.append(p)
-            s, p = np.concatenate(steps), np.concatenate(preds)
-            s_med, p_med = np.median(s), np.median(p)
-            print(
-                f"{r_name:>6} {model:>9} {n:>6} | {s_med:9.0f} {np.percentile(s, 90):8.0f} |"
-                f" {p_med:11.0f} {np.percentile(p, 90):8.0f}"
-            )
-            if r_name == "sdae":
-                verdicts.append((model, s_med, n))
-    for model, s_med, n in verdicts:
-        ok = s_med < BAR_US and n == N_OBSTACLES
-        verdict = "PASS" if ok else "FAIL"
-        print(f"{verdict}: sdae/{model} step with {n} tracks, median {s_med:.0f} us vs bar {BAR_US:.0f} us")
+    for n_obstacles in (int(n) for n in args.tracks.split(",")):
+        ticks = scenario(WARMUP_TICKS + args.ticks, args.seed, n_obstacles)
+        print(f"{n_obstacles} obstacles, {args.ticks} timed ticks x {args.repeats}, predict_paths horizon "
+              f"{HORIZON_STEPS} x {DT_S} s")  # fmt: skip
+        print(f"{'R':>6} {'model':>9} {'tracks':>6} | {'step med':>9} {'p90':>8} | {'predict med':>11} {'p90':>8} |"
+              f" {'step+predict med':>16}  [us]")  # fmt: skip
+        for r_name in R_NAMES:
+            for model in MODELS:
+                steps, preds = [], []
+                for rep in range(args.repeats):
+                    rec = record if rep == 0 else None
+                    prefix = "" if n_obstacles == 8 else f"n{n_obstacles}/"
+                    s, p, n = run(r_name, model, ticks, rec, prefix)
+                    steps.append(s)
+                    preds.append(p)
+                s, p = np.concatenate(steps), np.concatenate(preds)
+                s_med, p_med = np.median(s), np.median(p)
+                print(f"{r_name:>6} {model:>9} {n:>6} | {s_med:9.0f} {np.percentile(s, 90):8.0f} |"
+                      f" {p_med:11.0f} {np.percentile(p, 90):8.0f} | {np.median(s + p):16.0f}")  # fmt: skip
+                if r_name == "sdae":
+                    verdicts.append((n_obstacles, model, s_med, n))
+    for n_obstacles, model, s_med, n in verdicts:
+        bar = BAR_US.get(n_obstacles)
+        if bar is None:
+            continue
+        verdict = "PASS" if s_med < bar and n == n_obstacles else "FAIL"
+        print(f"{verdict}: sdae/{model} step with {n} tracks, median {s_med:.0f} us vs bar {bar:.0f} us")
     if args.save:
         np.savez(args.save, **record)
         print(f"outputs saved to {args.save}")

@@ -208,9 +208,13 @@ class BenchmarkSettings:
 
     @classmethod
     def quick(cls, **overrides) -> BenchmarkSettings:
-        """A small version: 5 seeds, 20 s runs, one sigma level (0.1 m), no circular path, 40 ETH/UCY tracks."""
+        """A small version: 5 seeds, 20 s runs, one sigma level (0.1 m), no circular path, 40 ETH/UCY tracks.
+
+        The hindsight row refines with 6 Nelder-Mead runs instead of 24 (its RMSE about 1 % above the full search's).
+        """
         values = dict(
             seeds=5,
+            hindsight_refine_evaluations=6,
             duration_s=20.0,
             sigmas_m=(0.1,),
             fig12_sigma_m=0.1,
@@ -1014,10 +1018,14 @@ def eth_keys(settings: BenchmarkSettings, experiment: str = "eth-ucy") -> list[C
 
 
 def cell_label(key: CellKey) -> str:
-    """Short column label of a cell: motion, noise, true and nominal sigma."""
-    experiment, motion, noise, sigma, nominal = key
-    where = "" if experiment in ("matched", "wrong-nominal", "maneuver") else f"{experiment} "
-    return f"{where}{motion} {noise} σ={sigma:.3g}" + ("" if sigma == nominal else f" nom={nominal:.3g}")
+    """Short column label of a cell: motion, noise, true and nominal sigma (the experiment is the table's)."""
+    _, motion, noise, sigma, nominal = key
+    return f"{motion} {noise} σ={sigma:.3g}" + ("" if sigma == nominal else f" nom={nominal:.3g}")
+
+
+def fmt_ratio(value: float) -> str:
+    """A ratio with three decimals (``n/a`` when missing)."""
+    return f"{value:.3f}" if math.isfinite(value) else "n/a"
 
 
 def hindsight_ratio(table: ResultTable, key: CellKey, est: str) -> float:
@@ -1039,8 +1047,7 @@ def ratio_table(table: ResultTable, rows, keys: Sequence[CellKey]) -> str:
     body = []
     for row in rows:
         ratios = [hindsight_ratio(table, k, row.key) for k in keys]
-        body.append([row.label, *(f"{r:.3f}" if math.isfinite(r) else "n/a" for r in ratios),
-                     f"{geometric_mean(ratios):.3f}"])  # fmt: skip
+        body.append([row.label, *map(fmt_ratio, ratios), fmt_ratio(geometric_mean(ratios))])
     return "**RMSE / hindsight** (1 = the limit)\n\n" + markdown_table(header, body)
 
 
@@ -1080,8 +1087,8 @@ def limit_summary_table(table: ResultTable, rows) -> str:
         finite = [(r, k) for r, k in every if math.isfinite(r)]
         worst = max(finite) if finite else (math.nan, None)
         worst_text = f"{worst[0]:.3f} ({worst[1][0]} {cell_label(worst[1])})" if worst[1] else "n/a"
-        body.append([row.label, *(f"{geometric_mean(v):.3f}" for v in per.values()),
-                     f"{geometric_mean([r for r, _ in every]):.3f}", worst_text])  # fmt: skip
+        body.append([row.label, *(fmt_ratio(geometric_mean(v)) for v in per.values()),
+                     fmt_ratio(geometric_mean([r for r, _ in every])), worst_text])  # fmt: skip
     note = ("Geometric mean over the cells of each group of (mean RMSE / mean hindsight RMSE); rows that run only in "
             "the paper's experiments (particle filter, DAE-KF eq. 15) average over those cells only.")  # fmt: skip
     return markdown_table(header, body) + "\n\n" + note

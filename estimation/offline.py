@@ -58,8 +58,8 @@ class TrackOutput:
 
     Attributes:
         estimator: estimator name.
-        estimates: id -> :class:`~estimation.tracker.FilterResult`; empty when the estimates were streamed to a
-            file (``track_all(..., estimates_path=...)``).
+        estimates: id -> :class:`~estimation.trajectory_filter.FilterResult`; empty when the estimates were
+            streamed to a file (``track_all(..., estimates_path=...)``).
         metrics: the summary of :func:`summarise` (empty without truth).
         num_filtered: ids filtered (those with at least ``min_samples`` samples).
     """
@@ -133,7 +133,7 @@ def track_all(
 
     EKF estimators with the constant-velocity model filter the ids in lockstep batches
     (:func:`estimation.trajectory_filter.filter_trajectories`, the same numbers as one id at a time); ``pf`` and
-    the unicycle model run one id at a time (:func:`estimation.tracker.filter_trajectory`).
+    the unicycle model run one id at a time (:func:`estimation.trajectory_filter.filter_trajectory`).
 
     Args:
         measurements: {id: (times (T,), positions (T, 2))}.
@@ -146,7 +146,7 @@ def track_all(
         min_samples: ids with fewer samples are skipped.
         r_settings: settings of the R estimator (e.g. ``{"checkpoint": "my_sdae.safetensors"}``).
         estimates_path: write ``estimates.csv`` here while filtering (then ``estimates`` stays empty: memory
-            stays bounded by one batch), else keep every :class:`~estimation.tracker.FilterResult`.
+            stays bounded by one batch), else keep every :class:`~estimation.trajectory_filter.FilterResult`.
         progress: show a progress bar (samples done) on stderr.
         batch_rows: about this many samples per lockstep batch.
     """
@@ -196,7 +196,7 @@ def _batch_runner(run, measurements, estimator, nominal, true_sigma, model, r_se
 def _single_runner(run, measurements, estimator, nominal, true_sigma, model, r_settings, children, advance):
     """FilterResults of the ids ``run``, one id at a time (the particle filter, the unicycle model)."""
     from estimation.pf import PfSettings
-    from estimation.tracker import filter_trajectory
+    from estimation.trajectory_filter import filter_trajectory
 
     results = []
     for i in run:

@@ -5,23 +5,20 @@ process noise sampled per particle; the likelihood is Gaussian, N(z; H x_i, R), 
 :class:`~estimation.r_base.MeasurementNoiseEstimator` interface as the EKF. Resampling (systematic or residual)
 happens when the effective sample size 1 / sum w_i^2 drops below a fraction of the particle count.
 
-:class:`ParticleFilter` has the per-target filter interface of ``tracker.KalmanTrackFilter`` (``predict``,
-``predicted_measurement``, ``update``, ``position_velocity``), so ``tracker.filter_trajectory(..., method="pf")``
-runs it and returns the same ``FilterResult``.
+:class:`ParticleFilter` has the per-target filter interface of ``kalman.KalmanTrackFilter`` (``predict``,
+``predicted_measurement``, ``update``, ``position_velocity``), so
+``trajectory_filter.filter_trajectory(..., method="pf")`` runs it and returns the same ``FilterResult``.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
 
 import numpy as np
 from scipy.special import logsumexp
 
 from estimation import models
-
-if TYPE_CHECKING:
-    from estimation.tracker import TrackerSettings
+from estimation.kalman import TrackerSettings
 
 
 @dataclass(frozen=True)

@@ -88,6 +88,11 @@ class BatchRContext:
     true_sigma_m: np.ndarray | None = None
     range_m: np.ndarray | None = None
 
+    def take(self, keep: np.ndarray) -> BatchRContext:
+        """The rows ``keep`` (a mask or indices) as a new batch context."""
+        values = (self.t_s, self.z, self.z_pred, self.hph, self.nominal_sigma_m, self.true_sigma_m, self.range_m)
+        return BatchRContext(*(None if v is None else v[keep] for v in values))
+
     def row(self, u: int) -> RContext:
         """The single-track context of row ``u`` (own copies of its arrays)."""
         return RContext(

@@ -241,7 +241,7 @@ class BatchSageHusaR(BatchNoiseEstimator):
             self._started[new] = True
         b = self.forgetting
         self._k[rows] += 1
-        d = ((1.0 - b) / (1.0 - b ** (self._k[rows] + 1).astype(float)))[:, None]
+        d = np.array([(1.0 - b) / (1.0 - b ** (k + 1)) for k in self._k[rows].tolist()])[:, None]  # as SageHusaR
         e = ctx.z - ctx.z_pred
         r_old = self._r[rows]
         candidate = (1.0 - d) * r_old + d * (e * e - np.diagonal(ctx.hph, axis1=1, axis2=2))
@@ -346,9 +346,15 @@ class BatchInnovationR(BatchNoiseEstimator):
         self._count[rows] += 1
 
     def _window_mean(self, rows: np.ndarray) -> np.ndarray:
-        """Mean of each listed window's entries (U, 2, 2) (unfilled slots are zeros and not counted)."""
-        held = np.minimum(self._count[rows], self.window).astype(float)
-        return self._outer[rows].sum(axis=1) / held[:, None, None]
+        """Mean of each listed window's entries (U, 2, 2), summed oldest first as :class:`InnovationR` does.
+
+        A window not yet full holds its entries in slots 0..count-1 and zeros after them (adding zeros is exact).
+        """
+        count = self._count[rows]
+        start = np.where(count >= self.window, count % self.window, 0)
+        chronological = (start[:, None] + np.arange(self.window)) % self.window
+        held = np.minimum(count, self.window).astype(float)
+        return self._outer[rows[:, None], chronological].sum(axis=1) / held[:, None, None]
 
     def estimate(self, rows: np.ndarray, ctx: BatchRContext) -> np.ndarray:
         """:meth:`InnovationR.estimate` for each listed track."""

@@ -97,13 +97,18 @@ class WindowDenoiser:
         return (a @ t + b - self._center @ s).reshape(self.window, 2)
 
     def residual_batch(self, windows_m: np.ndarray) -> np.ndarray:
-        """Residuals (U, W, 2) [m] of U windows (U, W, 2), one forward pass over the stacked batch."""
-        s = windows_m.reshape(len(windows_m), -1)
+        """Residuals (U, W, 2) [m] of U windows (U, W, 2), one forward pass over the stacked batch.
+
+        Each product is a stack of matrix-vector products (the weights broadcast over the batch), which numpy
+        computes window by window exactly as :meth:`residual` does (a matrix-matrix product would sum in another
+        order and differ in the last bits).
+        """
+        s = windows_m.reshape(len(windows_m), -1, 1)
         t = s
         for a, b in self._hidden:
-            t = np.tanh(t @ a.T + b)
+            t = np.tanh(a @ t + b[:, None])
         a, b = self._out
-        return (t @ a.T + b - s @ self._center.T).reshape(len(windows_m), self.window, 2)
+        return (a @ t + b[:, None] - self._center @ s).reshape(len(windows_m), self.window, 2)
 
     def denoise(self, window_m: np.ndarray) -> np.ndarray:
         """S_nf (W, 2) [m]: the denoised window of measured positions (W, 2)."""
@@ -126,16 +131,6 @@ class WindowDenoiser:
         if self._log_g is None:
             return np.asarray(log_mean_sq, float)
         return np.array([self._log_variance(float(q)) for q in np.ravel(log_mean_sq)]).reshape(np.shape(log_mean_sq))
-
-    def log_variance_batch(self, log_mean_sq: np.ndarray) -> np.ndarray:
-        """:meth:`_log_variance` of an array of log residuals (the same piecewise-linear curve, on arrays)."""
-        q = np.asarray(log_mean_sq, dtype=float)
-        if self._log_g is None:
-            return q.copy()
-        g, v = np.asarray(self._log_g), np.asarray(self._log_var)
-        i = np.clip(np.searchsorted(g, q, side="right"), 1, len(g) - 1)  # bisect_right, kept inside the curve
-        inner = v[i - 1] + (v[i] - v[i - 1]) * (q - g[i - 1]) / (g[i] - g[i - 1])
-        return np.where(q <= g[0], v[0] + q - g[0], np.where(q >= g[-1], v[-1] + q - g[-1], inner))
 
     def log_variance(self, mean_sq_m2: float) -> float:
         """Calibrated log sigma^2 [log m^2] for one mean squared residual (uncalibrated: its log)."""
@@ -211,14 +206,15 @@ class _BatchWindowedR(BatchNoiseEstimator):
         """Empty windows."""
         return {"_buffer": np.zeros((n_tracks, self.denoiser.window, 2)), "_count": np.zeros(n_tracks, dtype=np.int64)}
 
-    def _push(self, rows: np.ndarray, z: np.ndarray) -> np.ndarray:
-        """Append z (U, 2) to the windows of ``rows``; return which of them now hold W measurements (U,)."""
+    def _push(self, rows: np.ndarray, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Append z (U, 2) to the windows of ``rows``; return the windows (U, W, 2) and which are full (U,)."""
         buf = self._buffer[rows]
         buf[:, :-1] = buf[:, 1:]
         buf[:, -1] = z
         self._buffer[rows] = buf
-        self._count[rows] += 1
-        return self._count[rows] >= self.denoiser.window
+        count = self._count[rows] + 1
+        self._count[rows] = count
+        return buf, count >= self.denoiser.window
 
 
 class PaperSdaeR(_WindowedR):
@@ -260,12 +256,12 @@ class BatchPaperSdaeR(_BatchWindowedR):
 
     def estimate(self, rows: np.ndarray, ctx: BatchRContext) -> np.ndarray:
         """R from the squared residual of each track's newest measurement (nominal while its window fills)."""
-        full = self._push(rows, ctx.z)
+        windows, full = self._push(rows, ctx.z)
         var = ctx.nominal_sigma_m**2
         out = np.zeros((len(rows), 2, 2))
         out[:, 0, 0] = out[:, 1, 1] = var
         if full.any():
-            d = self.denoiser.residual_batch(self._buffer[rows[full]])[:, -1]
+            d = self.denoiser.residual_batch(windows if full.all() else windows[full])[:, -1]
             dd = np.maximum(d * d, self.floor_m2)
             out[full, 0, 0], out[full, 1, 1] = dd[:, 0], dd[:, 1]
         return out
@@ -383,23 +379,28 @@ class BatchSdaeR(_BatchWindowedR):
     def estimate(self, rows: np.ndarray, ctx: BatchRContext) -> np.ndarray:
         """:meth:`SdaeR.estimate` for each listed track."""
         nominal_var = ctx.nominal_sigma_m**2
-        full = self._push(rows, ctx.z)
+        windows, full = self._push(rows, ctx.z)
         out = np.zeros((len(rows), 2, 2))
         out[:, 0, 0] = out[:, 1, 1] = nominal_var
         if not full.any():
             return out
-        ready = rows[full]
-        d = self.denoiser.residual_batch(self._buffer[ready])
+        every = bool(full.all())
+        ready = rows if every else rows[full]
+        d = self.denoiser.residual_batch(windows if every else windows[full])
         q = np.einsum("uij,uij->uj", d, d) / self.denoiser.window
         if self.isotropic:
             q[:] = q.mean(axis=1, keepdims=True)
         total = self.forgetting * self._sum[ready] + q
         n = self.forgetting * self._weight[ready] + 1.0
         self._sum[ready], self._weight[ready] = total, n
-        w0 = self.prior_weight
-        log_prior = w0 * np.log(np.maximum(nominal_var[full], self.floor_m2))
-        log_var = self.denoiser.log_variance_batch(np.log(np.maximum(total / n[:, None], 1e-30)))
-        var = np.maximum(np.exp((log_prior[:, None] + n[:, None] * log_var) / (w0 + n[:, None])), self.floor_m2)
+        # the calibration and the log-space prior per number, with math.log / math.exp as SdaeR does: numpy's
+        # vectorised log and exp differ from the C library's in the last bit, and the two paths must agree
+        w0, floor, log_variance = self.prior_weight, self.floor_m2, self.denoiser.log_variance
+        var = []
+        for nominal, n_u, sums in zip(nominal_var[full].tolist(), n.tolist(), total.tolist(), strict=True):
+            log_prior = w0 * math.log(max(nominal, floor))
+            var.append([max(math.exp((log_prior + n_u * log_variance(s / n_u)) / (w0 + n_u)), floor) for s in sums])
+        var = np.array(var)
         out[full, 0, 0], out[full, 1, 1] = var[:, 0], var[:, 1]
         return out
 

@@ -1,8 +1,10 @@
-"""Offline filtering of many recorded trajectories at once: every track advanced in lockstep by sample index.
+"""Offline filtering of recorded trajectories: one target's series, or many series at once in lockstep.
 
-:func:`filter_trajectories` gives, for each of N measurement series, the same numbers as
-:func:`estimation.tracker.filter_trajectory` run on it alone (constant-velocity Kalman filter, Joseph-form update,
-the R of any estimator), but computes step k of all N series together:
+:func:`filter_trajectory` runs the tracker's filter (:class:`~estimation.kalman.KalmanTrackFilter`) or the
+particle filter (:mod:`estimation.pf`) over one target's measurement series. :func:`filter_trajectories` gives,
+for each of N measurement series, the same numbers as :func:`filter_trajectory` run on it alone
+(constant-velocity Kalman filter, Joseph-form update, the R of any estimator), but computes step k of all N
+series together:
 
 1. the series are ordered by length, longest first, so the tracks still running at step k are a prefix
    ``[0, n_k)`` of the stacked state arrays x (N, 4), P (N, 4, 4), its time stamps (N,) and last R (N, 2, 2);
@@ -25,9 +27,175 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from estimation import models
-from estimation.r_base import BatchNoiseEstimator, BatchRContext, MeasurementNoiseEstimator, batch_estimator
+from estimation.kalman import KalmanTrackFilter, TrackerSettings, _cv_f_q, _joseph_update, _safe_r, safe_r_batch
+from estimation.pf import ParticleFilter, PfSettings
+from estimation.r_base import BatchNoiseEstimator, BatchRContext, MeasurementNoiseEstimator, RContext, batch_estimator
 from estimation.r_estimators import DEFAULT_FLOOR_M2, make_r_estimator
-from estimation.tracker import FilterResult, TrackerSettings, _joseph_update, safe_r_batch
+
+# --------------------------------------------------------------------------------------------------------------
+# One target
+# --------------------------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class FilterResult:
+    """Per-step output of :func:`filter_trajectory` (NaN before the first measurement and where not applicable).
+
+    Attributes:
+        times_s: (T,) times [s].
+        x: (T, 4) posterior (or coasted) state [x, y, vx, vy] [m, m/s].
+        P: (T, 4, 4) its covariance.
+        R: (T, 2, 2) R used at the update of each step (NaN where no update) [m^2].
+        innovation: (T, 2) y = z - H x^- (NaN where no update) [m].
+        S: (T, 2, 2) innovation covariance H P^- H^T + R (NaN where no update) [m^2].
+        updated: (T,) whether a measurement update happened at the step.
+        model: motion model used.
+        method: ``"ekf"`` or ``"pf"``.
+    """
+
+    times_s: np.ndarray
+    x: np.ndarray
+    P: np.ndarray  # noqa: N815 - filterpy's name
+    R: np.ndarray  # noqa: N815 - filterpy's name
+    innovation: np.ndarray
+    S: np.ndarray  # noqa: N815 - filterpy's name
+    updated: np.ndarray
+    model: str
+    method: str
+
+
+def _per_step(value, n: int, name: str) -> np.ndarray | None:
+    """Broadcast a scalar or (T,) value to (T,) (``None`` stays ``None``)."""
+    if value is None:
+        return None
+    if np.ndim(value) > 1:
+        raise ValueError(f"{name} must be a scalar or a (T,) array")
+    return np.broadcast_to(np.asarray(value, dtype=float), (n,))
+
+
+def _sensor_ranges(sensor_xy_m, measurements: np.ndarray) -> np.ndarray | None:
+    """Range from the sensor to each measurement (T,), or ``None`` when no sensor position is given."""
+    if sensor_xy_m is None:
+        return None
+    sensor = np.broadcast_to(np.asarray(sensor_xy_m, dtype=float), measurements.shape)
+    return np.linalg.norm(measurements - sensor, axis=1)
+
+
+def _make_filter(method: str, z, t_s, var, settings, pf_settings, rng):
+    """The per-target filter of ``method`` started at ``z``."""
+    if method == "ekf":
+        return KalmanTrackFilter(z, t_s, var, settings)
+    if method == "pf":
+        return ParticleFilter(z, t_s, var, settings, pf_settings or PfSettings(), rng)
+    raise ValueError(f"unknown method {method!r}; expected 'ekf' or 'pf'")
+
+
+def filter_trajectory(
+    times_s,
+    measurements_m,
+    model: str | None = None,
+    r_estimator: MeasurementNoiseEstimator | None = None,
+    settings: TrackerSettings | None = None,
+    *,
+    nominal_sigma_m=0.1,
+    true_sigma_m=None,
+    sensor_xy_m=None,
+    method: str = "ekf",
+    pf_settings=None,
+    rng: np.random.Generator | None = None,
+) -> FilterResult:
+    """Filter one target's measurement series (NaN rows = missing) with the tracker's filter or the particle filter.
+
+    The filter starts at the first finite measurement (position variance = nominal sigma^2, velocity prior from
+    ``settings``) and thereafter predicts to every time, updating where the measurement is finite.
+
+    Args:
+        times_s: (T,) increasing times [s].
+        measurements_m: (T, 2) measured positions [m]; rows with any non-finite value are missing.
+        model: ``"cv"`` or ``"unicycle"``; ``None`` keeps ``settings.motion_model``.
+        r_estimator: the R estimator (reset here); default the fixed nominal R.
+        settings: filter settings (process noise, priors); default :class:`TrackerSettings`.
+        nominal_sigma_m: nominal sensor sigma [m], scalar or (T,).
+        true_sigma_m: true sigma [m] (scalar or (T,)) for the oracle, or ``None``.
+        sensor_xy_m: sensor position (2,) or (T, 2) for ``RContext.range_m``, or ``None``.
+        method: ``"ekf"`` (Kalman/extended Kalman filter) or ``"pf"`` (bootstrap particle filter).
+        pf_settings: :class:`estimation.pf.PfSettings` for ``method="pf"``.
+        rng: generator of the particle filter (default: seeded from ``pf_settings.seed``).
+    """
+    settings = settings or TrackerSettings()
+    if model is not None:
+        settings = replace(settings, motion_model=model)
+    times = np.asarray(times_s, dtype=float).ravel()
+    z_all = np.asarray(measurements_m, dtype=float).reshape(-1, 2)
+    n = len(times)
+    if len(z_all) != n:
+        raise ValueError(f"times ({n}) and measurements ({len(z_all)}) differ in length")
+    if np.any(np.diff(times) < 0):
+        raise ValueError("times must be non-decreasing")
+    nominal = _per_step(nominal_sigma_m, n, "nominal_sigma_m")
+    true_sigma = _per_step(true_sigma_m, n, "true_sigma_m")
+    ranges = _sensor_ranges(sensor_xy_m, z_all)
+    est = r_estimator or make_r_estimator("fixed")
+    est.reset()
+    out = {k: np.full(shape, np.nan) for k, shape in _result_shapes(n).items()}
+    out["updated"] = np.zeros(n, dtype=bool)
+    flt = None
+    for k in range(n):
+        z = z_all[k]
+        finite = bool(np.all(np.isfinite(z)))
+        if flt is None:
+            if not finite:
+                continue
+            var = max(float(nominal[k]) ** 2, DEFAULT_FLOOR_M2)
+            flt = _make_filter(method, z, times[k], var, settings, pf_settings, rng)
+            last_r = var * np.eye(2)
+        else:
+            flt.predict(times[k])
+            if finite:
+                ctx = _trajectory_context(k, times, z, flt, nominal, true_sigma, ranges)
+                last_r = _filter_step(flt, est, ctx, last_r, out, k)
+        out["x"][k][:2], out["x"][k][2:], out["P"][k] = flt.position_velocity()
+    return FilterResult(
+        times, out["x"], out["P"], out["R"], out["innovation"], out["S"], out["updated"], settings.motion_model, method
+    )
+
+
+def _result_shapes(n: int) -> dict[str, tuple[int, ...]]:
+    """Shapes of the per-step arrays of a :class:`FilterResult`."""
+    return {"x": (n, 4), "P": (n, 4, 4), "R": (n, 2, 2), "innovation": (n, 2), "S": (n, 2, 2)}
+
+
+def _trajectory_context(k, times, z, flt, nominal, true_sigma, ranges) -> RContext:
+    """The R context of step ``k`` of :func:`filter_trajectory`."""
+    z_pred, hph = flt.predicted_measurement()
+    return RContext(
+        float(times[k]),
+        z.copy(),
+        z_pred,
+        hph,
+        float(nominal[k]),
+        None if true_sigma is None else float(true_sigma[k]),
+        None if ranges is None else float(ranges[k]),
+    )
+
+
+def _filter_step(flt, est: MeasurementNoiseEstimator, ctx: RContext, last_r: np.ndarray, out: dict, k: int):
+    """Update ``flt`` at step ``k`` with R from ``est``; record R, y, S; return the R now in force."""
+    r = _safe_r(est.estimate(ctx), last_r)
+    result = flt.update(ctx.z, r)
+    if result is None:
+        return last_r
+    hx_post, hph_post = flt.predicted_measurement()
+    est.feedback(ctx, ctx.z - hx_post, hph_post)
+    out["R"][k], (out["innovation"][k], out["S"][k]) = r, result
+    out["updated"][k] = True
+    return r
+
+
+# --------------------------------------------------------------------------------------------------------------
+# Many targets in lockstep
+# --------------------------------------------------------------------------------------------------------------
+
 
 _H_CV = models.measurement_matrix("cv")
 _I4 = np.eye(4)
@@ -37,7 +205,7 @@ _I4 = np.eye(4)
 class BatchFilterResult:
     """Per-sample output of :func:`filter_trajectories`, flat over all series (series n: rows offsets[n]:[n+1]).
 
-    Attributes are those of :class:`~estimation.tracker.FilterResult`, stacked; :meth:`track` gives one series'
+    Attributes are those of :class:`FilterResult`, stacked; :meth:`track` gives one series'
     :class:`FilterResult` (views, no copy).
     """
 
@@ -65,14 +233,17 @@ class BatchFilterResult:
 
 
 def _cv_predict(x: np.ndarray, p: np.ndarray, dt_s: np.ndarray, q_psd: float) -> tuple[np.ndarray, np.ndarray]:
-    """Predict a batch (U, 4), (U, 4, 4): x = F x, P = F P F^T + Q with each row's own dt (U,) (as models.cv_*)."""
-    f = np.broadcast_to(_I4, (len(dt_s), 4, 4)).copy()
-    f[:, 0, 2] = f[:, 1, 3] = dt_s
-    a, b, c = dt_s**3 / 3.0, dt_s**2 / 2.0, dt_s
-    q = np.zeros((len(dt_s), 4, 4))
-    q[:, 0, 0] = q[:, 1, 1] = q_psd * a
-    q[:, 0, 2] = q[:, 1, 3] = q[:, 2, 0] = q[:, 3, 1] = q_psd * b
-    q[:, 2, 2] = q[:, 3, 3] = q_psd * c
+    """Predict a batch (U, 4), (U, 4, 4): x = F x, P = F P F^T + Q with each row's own dt (U,).
+
+    F and Q come from the tracker's cache (:func:`estimation.kalman._cv_f_q`, one pair per distinct dt), so
+    every number is the per-track filter's.
+    """
+    dts, inverse = np.unique(dt_s, return_inverse=True)
+    pairs = [_cv_f_q(float(dt), q_psd) for dt in dts.tolist()]
+    if len(pairs) == 1:
+        f, q = pairs[0]
+    else:
+        f, q = np.array([fq[0] for fq in pairs])[inverse], np.array([fq[1] for fq in pairs])[inverse]
     return (f @ x[:, :, None])[:, :, 0], f @ p @ f.swapaxes(-1, -2) + q
 
 
@@ -129,7 +300,7 @@ class _Lockstep:
         self.out_r[rows], self.out_y[rows], self.out_s[rows] = r[ok], y[ok, :, 0], s[ok]
         self.updated[rows] = True
         if ok.any():
-            sub = _take(ctx, ok)
+            sub = ctx.take(ok)
             est.feedback(good, sub, sub.z - x_post[ok, :2, 0], p_post[ok, :2, :2])
 
     def record(self, idx: np.ndarray, rows: np.ndarray) -> None:
@@ -137,13 +308,6 @@ class _Lockstep:
         self.out_x[rows] = self.x[idx]
         p = self.P[idx]
         self.out_p[rows] = 0.5 * (p + p.swapaxes(-1, -2))
-
-
-def _take(ctx: BatchRContext, keep: np.ndarray) -> BatchRContext:
-    """The rows ``keep`` (mask or indices) of a batch context."""
-    return BatchRContext(ctx.t_s[keep], ctx.z[keep], ctx.z_pred[keep], ctx.hph[keep], ctx.nominal_sigma_m[keep],
-                         None if ctx.true_sigma_m is None else ctx.true_sigma_m[keep],
-                         None if ctx.range_m is None else ctx.range_m[keep])  # fmt: skip
 
 
 def _flat_inputs(series: Sequence[tuple[np.ndarray, np.ndarray]]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -174,13 +338,14 @@ def filter_trajectories(
 ) -> BatchFilterResult:
     """Filter N measurement series (times (T_n,), positions (T_n, 2); NaN rows missing) in lockstep, CV model.
 
-    Series n's result equals ``filter_trajectory(t_n, z_n, "cv", <fresh estimator>, settings, ...)`` to rounding.
+    Series n's result equals ``filter_trajectory(t_n, z_n, "cv", <fresh estimator>, settings, ...)`` (the same
+    arithmetic, written on stacked arrays; ``tests/test_batched_filtering.py`` checks it).
 
     Args:
         series: the N (times, measurements) pairs; each series' times non-decreasing.
         r_estimator: a per-track estimator (its batched twin is used; without one, one instance per series from
             ``r_factory``) or a :class:`~estimation.r_base.BatchNoiseEstimator`; default the fixed nominal R.
-        settings: filter settings (process noise, priors); default :class:`~estimation.tracker.TrackerSettings`.
+        settings: filter settings (process noise, priors); default :class:`~estimation.kalman.TrackerSettings`.
         model: ``"cv"`` or ``None`` (the settings' model, which must be ``"cv"``).
         nominal_sigma_m: nominal sensor sigma [m].
         true_sigma_m: true sigma [m] for the oracle, or ``None``.

@@ -42,11 +42,17 @@ def test_same_seed_same_numbers(cv_target):
 
 
 def test_injected_generator_is_used(cv_target):
+    """The injected generator drives the filter: one seed reproduces, another seed (same settings) does not."""
     t, _, z = cv_target
-    kw = dict(nominal_sigma_m=SIGMA, method="pf", pf_settings=PfSettings(n_particles=200))
+    kw = dict(nominal_sigma_m=SIGMA, method="pf", pf_settings=PfSettings(n_particles=200, seed=0))
     a = filter_trajectory(t, z, "cv", rng=np.random.default_rng(9), **kw)
     b = filter_trajectory(t, z, "cv", rng=np.random.default_rng(9), **kw)
+    c = filter_trajectory(t, z, "cv", rng=np.random.default_rng(10), **kw)
+    own = filter_trajectory(t, z, "cv", **kw)  # no generator: the settings' seed
     np.testing.assert_array_equal(a.x, b.x)
+    finite = np.isfinite(a.x).all(axis=1)
+    assert np.abs(a.x[finite] - c.x[finite]).max() > 1e-6  # a filter ignoring its generator gives c == a
+    assert np.abs(a.x[finite] - own.x[finite]).max() > 1e-6
 
 
 @pytest.mark.parametrize("resampling", ["systematic", "residual"])

@@ -100,7 +100,7 @@ def test_covariances_stay_symmetric_psd_under_random_nan_and_missing_measurement
             assert_symmetric_psd(est.measurement_cov)
             assert np.all(np.isfinite(est.position_m)) and np.all(np.isfinite(est.velocity_mps))
         for tr in tracker.tracks:
-            assert_symmetric_psd(tr.filter.P)
+            assert_symmetric_psd(tr.P)
     # the single-target filter over the first coordinate of each tick
     z = np.array([rows[0] if rows else (np.nan, np.nan) for rows in detections], dtype=float)
     times = np.cumsum(dts[: len(z)])

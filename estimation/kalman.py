@@ -1,0 +1,395 @@
+"""Kalman maths of the tracker: the per-target filter (filterpy's names and equations) and stacked batches of it.
+
+:class:`KalmanTrackFilter` is one target's (extended) Kalman filter in a ``filterpy.kalman.KalmanFilter``
+container (x, P, F, Q, R, H); :func:`predict_filters` / :func:`update_filters` run many of them as stacked arrays
+(the Joseph-form update :func:`_joseph_update`), :func:`predict_filter_paths` propagates them over a horizon.
+:func:`_safe_r` / :func:`safe_r_batch` make an estimator's R symmetric positive definite before an update.
+:class:`TrackerSettings` are the settings of the filter and of the tracker built on it (:mod:`estimation.tracker`).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import functools
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from filterpy.kalman import KalmanFilter
+
+from estimation import models
+from estimation.r_estimators import DEFAULT_FLOOR_M2, clip_to_floor, clip_to_floor_batch
+
+
+@dataclass(frozen=True)
+class TrackerSettings:
+    """Settings of the EKF tracker and of :func:`filter_trajectory`.
+
+    Attributes:
+        motion_model: ``"cv"`` (constant velocity) or ``"unicycle"`` (coordinated turn, eq. 7-8).
+        accel_psd_m2ps3: PSD q of the white (longitudinal) acceleration noise [m^2/s^3].
+        yaw_accel_psd_rad2ps3: PSD of the white angular acceleration noise, unicycle only [rad^2/s^3].
+        gate_probability: probability mass of the chi-square validation gate (2 dof).
+        handover_probability: a newly confirmed track inside this chi-square gate (2 dof) of a confirmed track that
+            missed its detection this tick is handed to that track instead of getting a new id (0: never).
+        confirm_hits: hits needed to confirm a tentative track.
+        confirm_window: ticks since birth within which those hits must come, else the tentative track is dropped.
+        delete_after_s: a track is deleted when this long without an update [s].
+        init_speed_sigma_mps: prior sigma of each velocity component of a new track [m/s].
+        init_yaw_rate_sigma_radps: prior sigma of omega when a unicycle track is started [rad/s].
+        unicycle_init_updates: updates a unicycle track spends as a CV filter before conversion.
+        radius_m: obstacle radius reported in every :class:`TrackEstimate` [m].
+        truth_match_m: a confirmed track takes the id of the nearest true obstacle within this distance [m].
+    """
+
+    motion_model: str = "cv"
+    accel_psd_m2ps3: float = 0.5
+    yaw_accel_psd_rad2ps3: float = 0.5
+    gate_probability: float = 0.99
+    handover_probability: float = 0.9999
+    confirm_hits: int = 3
+    confirm_window: int = 5
+    delete_after_s: float = 1.0
+    init_speed_sigma_mps: float = 1.5
+    init_yaw_rate_sigma_radps: float = 0.5
+    unicycle_init_updates: int = 3
+    radius_m: float = 0.3
+    truth_match_m: float = 1.0
+
+    def __post_init__(self):
+        models.check_model(self.motion_model)
+        if not 0.0 < self.gate_probability < 1.0:
+            raise ValueError(f"gate_probability must be in (0, 1), got {self.gate_probability}")
+        if not 0.0 <= self.handover_probability < 1.0:
+            raise ValueError(f"handover_probability must be in [0, 1), got {self.handover_probability}")
+        if not 1 <= self.confirm_hits <= self.confirm_window:
+            raise ValueError(f"need 1 <= confirm_hits <= confirm_window, got {self.confirm_hits}/{self.confirm_window}")
+        if self.delete_after_s <= 0.0 or self.accel_psd_m2ps3 < 0.0 or self.yaw_accel_psd_rad2ps3 < 0.0:
+            raise ValueError("delete_after_s must be > 0 and the noise PSDs >= 0")
+
+
+def _safe_r(r: np.ndarray, fallback: np.ndarray) -> np.ndarray:
+    """The estimator's R made symmetric PD; a malformed or non-finite R falls back to ``fallback``.
+
+    Same result as ``clip_to_floor(r, DEFAULT_FLOOR_M2)``, whose eigen-decomposition is skipped when the closed-form
+    smallest eigenvalue of the symmetrised 2x2 R is clearly above the floor (the R is then returned symmetrised).
+    """
+    r = np.asarray(r, dtype=float)
+    if r.shape != (2, 2):
+        return fallback.copy()
+    (r00, r01), (r10, r11) = r.tolist()
+    if not (math.isfinite(r00) and math.isfinite(r01) and math.isfinite(r10) and math.isfinite(r11)):
+        return fallback.copy()
+    off = 0.5 * (r01 + r10)
+    mid, half = 0.5 * (r00 + r11), 0.5 * (r00 - r11)
+    lam_min = mid - math.sqrt(half * half + off * off)
+    margin = 1e-9 * (abs(r00) + abs(r11) + abs(off)) + 1e-6 * DEFAULT_FLOOR_M2  # >> closed-form rounding error
+    if lam_min > DEFAULT_FLOOR_M2 + margin:
+        return np.array([[0.5 * (r00 + r00), off], [off, 0.5 * (r11 + r11)]])  # clip_to_floor's 0.5 (R + R^T)
+    return clip_to_floor(r, DEFAULT_FLOOR_M2)
+
+
+def safe_r_batch(r: np.ndarray, fallback: np.ndarray) -> np.ndarray:
+    """:func:`_safe_r` of a stack (U, 2, 2): symmetric PD R; a non-finite R takes ``fallback``.
+
+    Where the closed-form smallest eigenvalue is clearly above the floor, R is only symmetrised (0.5 (R + R^T),
+    the same numbers as the per-track function); elsewhere it is projected on the floor
+    (:func:`~estimation.r_estimators.clip_to_floor_batch`), as the per-track function does.
+    """
+    r = np.asarray(r, dtype=float)
+    r00, r01, r10, r11 = r.reshape(-1, 4).T
+    finite = np.isfinite(r00) & np.isfinite(r01) & np.isfinite(r10) & np.isfinite(r11)
+    every_finite = bool(finite.all())
+    with contextlib.nullcontext() if every_finite else np.errstate(invalid="ignore"):
+        off = 0.5 * (r01 + r10)
+        mid, half = 0.5 * (r00 + r11), 0.5 * (r00 - r11)
+        lam_min = mid - np.sqrt(half * half + off * off)
+        margin = 1e-9 * (np.abs(r00) + np.abs(r11) + np.abs(off)) + 1e-6 * DEFAULT_FLOOR_M2
+        clear = lam_min > DEFAULT_FLOOR_M2 + margin  # False where not finite
+    sym = 0.5 * (r + r.swapaxes(-1, -2))
+    if every_finite and clear.all():
+        return sym
+    out = np.array(fallback, dtype=float, copy=True)
+    out[clear] = sym[clear]
+    clip = finite & ~clear
+    if clip.any():
+        out[clip] = clip_to_floor_batch(r[clip], DEFAULT_FLOOR_M2)
+    return out
+
+
+@functools.lru_cache(maxsize=32)
+def _cv_f_q(dt_s: float, accel_psd_m2ps3: float) -> tuple[np.ndarray, np.ndarray]:
+    """Read-only F and Q of the constant-velocity model over ``dt_s`` (cached: every track of a tick shares dt)."""
+    f, q = models.cv_transition(dt_s), models.cv_process_noise(dt_s, accel_psd_m2ps3)
+    f.setflags(write=False)
+    q.setflags(write=False)
+    return f, q
+
+
+_ADJ_SIGN = np.array([[1.0, -1.0], [-1.0, 1.0]])
+
+
+def _inv_2x2(s: np.ndarray) -> np.ndarray:
+    """Closed-form inverse of a stack (..., 2, 2) of 2x2 matrices (``np.linalg.inv`` costs several times more)."""
+    det = s[..., 0, 0] * s[..., 1, 1] - s[..., 0, 1] * s[..., 1, 0]
+    return s[..., ::-1, ::-1].swapaxes(-1, -2) * _ADJ_SIGN / det[..., None, None]  # adjugate / det
+
+
+class KalmanTrackFilter:
+    """The (extended) Kalman filter of one target, held in a ``filterpy.kalman.KalmanFilter`` (x, P, F, Q, R, H).
+
+    Prediction: x = f(x, dt), P = F P F^T + Q with F the (CV: exact, unicycle: Jacobian) transition. Update: the
+    standard Kalman update in the Joseph form P = (I - KH) P (I - KH)^T + K R K^T, so P stays symmetric PSD even
+    with an adaptive, suboptimal R (H is linear for both models).
+
+    Both are written out (:func:`predict_filters`, :func:`update_filters`) on the filterpy container rather than
+    calling ``KalmanFilter.predict`` / ``update``: with 4x4 and 2x2 matrices filterpy's generic machinery (reshaping
+    z, ``np.linalg.inv`` of S, prior and posterior copies, ``deepcopy(z)``) costs several times the arithmetic, and a
+    tracker step runs it for every track; written out, the tracker also runs all its tracks in one stacked batch.
+    The equations and the attributes they leave behind (x, P, F, Q, R, y, S, SI, K) are filterpy's.
+    """
+
+    def __init__(self, z: np.ndarray, t_s: float, pos_var_m2: float, settings: TrackerSettings):
+        self.settings = settings
+        self.model = "cv"
+        self.t_s = float(t_s)
+        self.n_updates = 0
+        v_var = settings.init_speed_sigma_mps**2
+        self.kf = self._new_kf(
+            "cv", np.array([z[0], z[1], 0.0, 0.0]), np.diag([pos_var_m2, pos_var_m2, v_var, v_var]), pos_var_m2
+        )
+
+    @staticmethod
+    def _new_kf(model: str, x: np.ndarray, p: np.ndarray, r_var: float) -> KalmanFilter:
+        """A filterpy KalmanFilter for ``model`` holding state ``x`` and covariance ``p``."""
+        n = models.STATE_DIM[model]
+        kf = KalmanFilter(dim_x=n, dim_z=2)
+        kf.x = np.asarray(x, dtype=float).reshape(n, 1)
+        kf.P = np.asarray(p, dtype=float).copy()
+        kf.H = models.measurement_matrix(model)
+        kf.R = r_var * np.eye(2)
+        return kf
+
+    @property
+    def x(self) -> np.ndarray:
+        """Current state (n,) in the filter's own model."""
+        return self.kf.x.ravel()
+
+    @property
+    def P(self) -> np.ndarray:  # noqa: N802 - filterpy's name
+        """Current state covariance (n, n)."""
+        return self.kf.P
+
+    def predict(self, t_s: float) -> None:
+        """Predict to ``t_s`` (no-op when ``t_s`` is not after the filter's time)."""
+        predict_filters([self], t_s)
+
+    def predicted_measurement(self) -> tuple[np.ndarray, np.ndarray]:
+        """z_pred = H x (2,) and H P H^T (2, 2) at the current (prior) state (H picks the position)."""
+        return self.kf.x[:2, 0].copy(), self.kf.P[:2, :2].copy()
+
+    def update(self, z: np.ndarray, r: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+        """Kalman update with measurement ``z`` and covariance ``r``; returns (y, S), or ``None`` if rejected.
+
+        A non-finite result (which a finite z and PD R cannot produce, but a pathological P could) leaves the
+        filter at its prior, so a bad update never corrupts the track.
+        """
+        return update_filters([self], [z], [r])[0]
+
+    def _after_update(self, r: np.ndarray) -> None:
+        """Bookkeeping of an accepted update: wrap the heading, keep R, count; start the unicycle filter when due."""
+        if self.model == "unicycle":
+            self.kf.x[2, 0] = (self.kf.x[2, 0] + math.pi) % (2.0 * math.pi) - math.pi  # models.wrap_angle
+        self.kf.R = r
+        self.n_updates += 1
+        if self.settings.motion_model == "unicycle" and self.model == "cv":
+            if self.n_updates >= self.settings.unicycle_init_updates:
+                x5, p5 = models.cv_to_unicycle(self.x, self.P, self.settings.init_yaw_rate_sigma_radps)
+                self.kf = self._new_kf("unicycle", x5, p5, float(np.mean(np.diag(r))))
+                self.model = "unicycle"
+
+    def position_velocity(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Position (2,), velocity (2,) and the (4, 4) covariance of [x, y, vx, vy]."""
+        return filter_states([self])[0]
+
+    def predict_path(self, horizon_steps: int, dt_s: float, t_s: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Times (K,), means (K, 2) and position covariances (K, 2, 2) at t_s + k dt_s, k = 1..K (with Q)."""
+        times, means, covs = predict_filter_paths([self], horizon_steps, dt_s, t_s)
+        return times, means[0], covs[0]
+
+
+def _groups(filters: list[KalmanTrackFilter]) -> list[list[int]]:
+    """Indices of ``filters`` grouped by motion model and settings (each group runs as one stacked batch)."""
+    groups: dict[tuple[str, int], list[int]] = {}
+    for i, flt in enumerate(filters):
+        groups.setdefault((flt.model, id(flt.settings)), []).append(i)
+    return list(groups.values())
+
+
+def predict_filters(filters: list[KalmanTrackFilter], t_s: float) -> None:
+    """Predict every filter to ``t_s`` (those not before ``t_s`` stay): x = f(x, dt), P = F P F^T + Q, stacked.
+
+    Constant velocity: filterpy's linear predict (alpha = 1) with F and Q cached per dt. Unicycle: the EKF
+    prediction, the mean through f itself and P through its Jacobian F (filterpy would propagate the mean with F x).
+    """
+    t = float(t_s)
+    todo = [flt for flt in filters if t - flt.t_s > 0.0]
+    for idx in _groups(todo):
+        group = [todo[i] for i in idx]
+        s = group[0].settings
+        dts = [t - flt.t_s for flt in group]
+        x = np.array([flt.kf.x for flt in group])  # (N, n, 1)
+        if group[0].model == "cv":
+            fq = [_cv_f_q(dt, s.accel_psd_m2ps3) for dt in dict.fromkeys(dts)]
+            if len(fq) == 1:  # the usual case: every track was last predicted at the previous tick
+                F, Q = fq[0]  # filterpy's names; read-only, shared by the group
+                Fs, Qs = [F] * len(group), [Q] * len(group)
+            else:
+                Fs, Qs = zip(*(_cv_f_q(dt, s.accel_psd_m2ps3) for dt in dts), strict=True)
+                F, Q = np.array(Fs), np.array(Qs)
+            x = F @ x
+        else:
+            x, F, Q = models.unicycle_predict_batch(x[:, :, 0], dts, s.accel_psd_m2ps3, s.yaw_accel_psd_rad2ps3)
+            x, Fs, Qs = x[:, :, None], list(F), list(Q)
+        P = F @ np.array([flt.kf.P for flt in group]) @ F.swapaxes(-1, -2) + Q
+        for flt, f, q, xi, pi in zip(group, Fs, Qs, x, P, strict=True):
+            flt.kf.F, flt.kf.Q, flt.kf.x, flt.kf.P = f, q, xi, pi
+            flt.t_s = t
+
+
+def update_filters(filters: list[KalmanTrackFilter], zs, rs) -> list[tuple[np.ndarray, np.ndarray] | None]:
+    """Kalman-update each filter with its measurement z (2,) and covariance R (2, 2), stacked per model.
+
+    Per filter, (y, S) of the update, or ``None`` where the result was non-finite (that filter keeps its prior).
+    """
+    results: list[tuple[np.ndarray, np.ndarray] | None] = [None] * len(filters)
+    z_all = np.asarray(zs, dtype=float).reshape(-1, 2, 1)
+    r_all = np.asarray(rs, dtype=float).reshape(-1, 2, 2)
+    for idx in _groups(filters):
+        group = [filters[i] for i in idx]
+        kf0 = group[0].kf
+        R = r_all[idx]
+        x = np.array([flt.kf.x for flt in group])
+        P = np.array([flt.kf.P for flt in group])
+        y, S, SI, K, x_post, P_post = _joseph_update(x, P, z_all[idx], R, kf0.H, kf0._I)
+        ok = (np.isfinite(x_post).all(axis=(1, 2)) & np.isfinite(P_post).all(axis=(1, 2))).tolist()
+        P_post = 0.5 * (P_post + P_post.swapaxes(-1, -2))
+        for n, (i, flt) in enumerate(zip(idx, group, strict=True)):
+            if ok[n]:
+                kf = flt.kf
+                kf.y, kf.S, kf.SI, kf.K, kf.x, kf.P = y[n], S[n], SI[n], K[n], x_post[n], P_post[n]
+                results[i] = y[n, :, 0], S[n]
+                flt._after_update(R[n])
+    return results
+
+
+def _joseph_update(x, P, z, R, H, I):  # noqa: E741 - textbook names
+    """Stacked Kalman update (filterpy's equations): y, S, S^-1, K, x_post, P_post (Joseph form, not symmetrised).
+
+    y = z - H x, S = H P H^T + R, K = P H^T S^-1, x_post = x + K y, P_post = (I - KH) P (I - KH)^T + K R K^T,
+    with H x = x[:2] and P H^T = P[:, :2] (H picks the position) and the closed-form 2x2 inverse of S.
+    """
+    y = z - x[:, :2]
+    PHT = P[:, :, :2]
+    S = PHT[:, :2] + R
+    SI = _inv_2x2(S)
+    K = PHT @ SI
+    I_KH = I - K @ H
+    P_post = I_KH @ P @ I_KH.swapaxes(-1, -2) + K @ R @ K.swapaxes(-1, -2)
+    return y, S, SI, K, x + K @ y, P_post
+
+
+def filter_states(filters: list[KalmanTrackFilter]) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """Per filter: position (2,), velocity (2,) and the (4, 4) covariance of [x, y, vx, vy]."""
+    x4, p4 = _stacked_states(filters)
+    return list(zip(x4[:, :2], x4[:, 2:], p4, strict=True))
+
+
+def _stacked_states(filters: list[KalmanTrackFilter]) -> tuple[np.ndarray, np.ndarray]:
+    """States [x, y, vx, vy] (N, 4) and their covariances (N, 4, 4) of N filters, computed per model in one batch.
+
+    For the unicycle the covariance is first-order, J P J^T (as :func:`estimation.models.to_position_velocity`).
+    """
+    x4, p4 = np.empty((len(filters), 4)), np.empty((len(filters), 4, 4))
+    for idx in _groups(filters):
+        group = [filters[i] for i in idx]
+        x = np.array([flt.kf.x[:, 0] for flt in group])
+        p = np.array([flt.kf.P for flt in group])
+        if group[0].model == "unicycle":
+            x, p = _unicycle_states_to_cv(x, p)
+        x4[idx], p4[idx] = x, p
+    return x4, 0.5 * (p4 + p4.swapaxes(-1, -2))
+
+
+def _unicycle_states_to_cv(x: np.ndarray, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`estimation.models.unicycle_to_cv` and J P J^T of a batch of unicycle states (N, 5), (N, 5, 5)."""
+    theta, v = x[:, 2], x[:, 3]
+    cos_t, sin_t = np.cos(theta), np.sin(theta)
+    j = np.zeros((len(x), 4, 5))
+    j[:, 0, 0] = j[:, 1, 1] = 1.0
+    j[:, 2, 2], j[:, 2, 3], j[:, 3, 2], j[:, 3, 3] = -v * sin_t, cos_t, v * cos_t, sin_t
+    x4 = np.empty((len(x), 4))
+    x4[:, :2], x4[:, 2], x4[:, 3] = x[:, :2], v * cos_t, v * sin_t
+    return x4, j @ p @ j.swapaxes(-1, -2)
+
+
+def predict_filter_paths(
+    filters: list[KalmanTrackFilter], horizon_steps: int, dt_s: float, t_s: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Times (K,), means (N, K, 2) and position covariances (N, K, 2, 2) of N filters at t_s + k dt_s, k = 1..K.
+
+    Every filter is first predicted from its own time to t_s + dt_s (no step when it is already there or later),
+    then by dt_s per point, adding Q at every step. The filters are processed in one batch per motion model.
+    """
+    if horizon_steps < 1:
+        raise ValueError(f"horizon_steps must be >= 1, got {horizon_steps}")
+    times = t_s + dt_s * np.arange(1, horizon_steps + 1)
+    means = np.empty((len(filters), horizon_steps, 2))
+    covs = np.empty((len(filters), horizon_steps, 2, 2))
+    for idx in _groups(filters):
+        group = [filters[i] for i in idx]
+        x = np.array([flt.kf.x[:, 0] for flt in group])
+        p = np.array([flt.kf.P for flt in group])
+        first = np.maximum(float(times[0]) - np.array([flt.t_s for flt in group]), 0.0)  # may sit before t_s
+        predict = _cv_paths if group[0].model == "cv" else _unicycle_paths
+        means[idx], covs[idx] = predict(x, p, first, horizon_steps, dt_s, group[0].settings)
+    covs = 0.5 * (covs + covs.swapaxes(-1, -2))
+    return times, means, covs
+
+
+def _cv_paths(x, p, first, horizon_steps, dt_s, settings):
+    """Constant-velocity paths of a batch, in closed form over the horizon.
+
+    With T the time from the filter to a point, k one-step predictions compose exactly (white acceleration):
+    x(T) = F(T) x, P(T) = F(T) P F(T)^T + Q(T), whose position block is
+    Pxx + T (Pxv + Pvx) + T^2 Pvv + q T^3/3 I.
+    """
+    tau = first[:, None] + dt_s * np.arange(horizon_steps)[None, :]  # (N, K)
+    means = x[:, None, :2] + tau[..., None] * x[:, None, 2:]
+    cross = p[:, :2, 2:] + p[:, 2:, :2]
+    covs = (
+        p[:, None, :2, :2]
+        + tau[..., None, None] * cross[:, None]
+        + (tau**2)[..., None, None] * p[:, None, 2:, 2:]
+        + (settings.accel_psd_m2ps3 * tau**3 / 3.0)[..., None, None] * np.eye(2)
+    )
+    return means, covs
+
+
+def _unicycle_paths(x, p, first, horizon_steps, dt_s, settings):
+    """Unicycle paths of a batch: EKF propagation step by step (F and Q at each step's prior state)."""
+    means = np.empty((len(x), horizon_steps, 2))
+    covs = np.empty((len(x), horizon_steps, 2, 2))
+    qa, qy = settings.accel_psd_m2ps3, settings.yaw_accel_psd_rad2ps3
+    for k in range(horizon_steps):
+        x, f, q = models.unicycle_predict_batch(x, first if k == 0 else dt_s, qa, qy)
+        p = f @ p @ f.swapaxes(-1, -2) + q
+        means[:, k], covs[:, k] = x[:, :2], p[:, :2, :2]
+    return means, covs
+
+
+#: H and I of the Kalman update per motion model (read-only)
+_H_I = {m: (models.measurement_matrix(m), np.eye(models.STATE_DIM[m])) for m in models.STATE_DIM}
+for _h, _i in _H_I.values():
+    _h.setflags(write=False)
+    _i.setflags(write=False)
