@@ -120,14 +120,13 @@ def _seen_between(rays: np.ndarray, ranges: np.ndarray, returned: np.ndarray, ma
 
     ``rays`` are the kept rays' indices (ascending), ``ranges`` and ``returned`` cover every ray of the scan.
     """
+    if len(rays) == 0:
+        return np.zeros(0, dtype=bool)
     far = np.where(returned, ranges, -np.inf)
-    out = np.zeros(len(rays), dtype=bool)
-    for i, a in enumerate(rays):
-        b = rays[(i + 1) % len(rays)]
-        # the rays after a and before b, round the ring (every other ray when a is the only kept one)
-        between = far[a + 1 : b] if b > a else np.concatenate([far[a + 1 :], far[:b]])
-        out[i] = between.size > 0 and between.max() > max(ranges[a], ranges[b]) + margin_m
-    return out
+    far[rays] = -np.inf  # the kept rays themselves are not between
+    # rotated so that the first kept ray is ray 0: segment i runs from kept ray i up to the next (the last wraps)
+    farthest = np.maximum.reduceat(np.roll(far, -rays[0]), rays - rays[0])
+    return farthest > np.maximum(ranges[rays], ranges[np.roll(rays, -1)]) + margin_m
 
 
 def _pushed_mean(points: np.ndarray, origin: np.ndarray, radius_m: float) -> np.ndarray:
@@ -146,28 +145,47 @@ def _plausible(center: np.ndarray, radius_m: float, points: np.ndarray, origin: 
     return bool(to_center > np.linalg.norm(points.mean(axis=0) - origin) and to_center > radius_m)
 
 
-def _fit_known_radius(points: np.ndarray, origin: np.ndarray, radius_m: float, max_r: float) -> np.ndarray:
-    """Least squares of |p_i - c| = r from the pushed mean; the start point if the solution is implausible."""
-    start = _pushed_mean(points, origin, radius_m)
-    if len(points) == 1:
-        return start  # c = p + r u: the ray direction is the direction away from the sensor
+def _fit_known_radius(clusters: list[np.ndarray], origin: np.ndarray, radius_m: float, max_r: float) -> np.ndarray:
+    """Centres (C, 2): least squares of |p_i - c| = r per cluster, from its pushed mean (kept if implausible).
 
-    # Gauss-Newton written out by hand: scipy.optimize.least_squares solves the same problem but costs ~0.3 ms
-    # per call in set-up, which dominated the control tick; a 2-unknown problem converges in a few steps.
+    Gauss-Newton written out by hand and run on every cluster of the scan at once (padded to the largest, each
+    cluster stopping on its own): scipy.optimize.least_squares solves the same problem but costs ~0.3 ms per call
+    in set-up, and one Python loop per cluster cost most of the detection's time; a 2-unknown problem converges
+    in a few steps. A single hit gives c = p + r u (u the ray direction: away from the sensor).
+    """
+    k_max = max(len(p) for p in clusters)
+    pts = np.zeros((len(clusters), k_max, 2))
+    mask = np.zeros((len(clusters), k_max), dtype=bool)
+    for i, p in enumerate(clusters):
+        pts[i, : len(p)], mask[i, : len(p)] = p, True
+    counts = mask.sum(axis=1)
+    mean = pts.sum(axis=1) / counts[:, None]
+    away = mean - origin
+    norm = np.hypot(away[:, 0], away[:, 1])
+    start = np.where(norm[:, None] > 0.0, mean + radius_m * away / np.where(norm > 0.0, norm, 1.0)[:, None], mean)
     c = start.copy()
+    active = counts > 1
     for _ in range(GN_MAX_ITERS):
-        diff = points - c
-        dist = np.maximum(np.hypot(diff[:, 0], diff[:, 1]), 1e-12)
-        res = dist - radius_m
-        jac = -diff / dist[:, None]
-        jtj = jac.T @ jac
-        if abs(np.linalg.det(jtj)) < 1e-12:
+        idx = np.flatnonzero(active)
+        if len(idx) == 0:
             break
-        step = np.linalg.solve(jtj, -jac.T @ res)
-        c = c + step
-        if step @ step < GN_STEP_TOL_M2:
-            break
-    return c if _plausible(c, radius_m, points, origin, max_r) else start
+        m = mask[idx]
+        diff = pts[idx] - c[idx, None, :]
+        dist = np.maximum(np.hypot(diff[..., 0], diff[..., 1]), 1e-12)
+        res = np.where(m, dist - radius_m, 0.0)
+        jac = np.where(m[..., None], -diff / dist[..., None], 0.0)
+        jtj = np.einsum("cki,ckj->cij", jac, jac)
+        rhs = -np.einsum("cki,ck->ci", jac, res)
+        det = jtj[:, 0, 0] * jtj[:, 1, 1] - jtj[:, 0, 1] * jtj[:, 1, 0]
+        solvable = np.abs(det) >= 1e-12
+        safe = np.where(solvable, det, 1.0)
+        step = np.stack([jtj[:, 1, 1] * rhs[:, 0] - jtj[:, 0, 1] * rhs[:, 1],
+                         jtj[:, 0, 0] * rhs[:, 1] - jtj[:, 1, 0] * rhs[:, 0]], axis=1) / safe[:, None]  # fmt: skip
+        c[idx[solvable]] += step[solvable]
+        active[idx[~solvable | (np.sum(step * step, axis=1) < GN_STEP_TOL_M2)]] = False
+    to_center = np.hypot(*(c - origin).T)
+    plausible = np.all(np.isfinite(c), axis=1) & (to_center > norm) & (to_center > radius_m) & (radius_m <= max_r)
+    return np.where(plausible[:, None] | (counts[:, None] == 1), c, start)
 
 
 def _fit_free_radius(points: np.ndarray, origin: np.ndarray, max_r: float) -> tuple[np.ndarray, float]:
@@ -207,21 +225,20 @@ def detect_obstacles(
     rays, ends = rays[keep], ends[keep]
     apart = _seen_between(rays, ranges, hits, settings.see_through_m) if np.isfinite(settings.see_through_m) else None
 
-    centers, radii, counts, indices = [], [], [], []
-    groups = _clusters(ends, settings.cluster_gap_m, apart)
-    for group in (part for g in groups for part in _split_wide(ends, g, settings.cluster_gap_m)):
-        if len(group) < settings.min_hits:
-            continue
-        points = ends[group]
-        if settings.assumed_radius_m is not None:
-            radius = float(settings.assumed_radius_m)
-            center = _fit_known_radius(points, origin, radius, settings.max_radius_m)
-        else:
-            center, radius = _fit_free_radius(points, origin, settings.max_radius_m)
-        centers.append(center)
-        radii.append(radius)
-        counts.append(len(group))
-        indices.append(rays[group])
-    if not centers:
+    groups = [
+        part
+        for g in _clusters(ends, settings.cluster_gap_m, apart)
+        for part in _split_wide(ends, g, settings.cluster_gap_m)
+        if len(part) >= settings.min_hits
+    ]
+    if not groups:
         return Detections()
-    return Detections(np.array(centers), np.array(radii), np.array(counts, dtype=int), indices)
+    if settings.assumed_radius_m is not None:
+        radius = float(settings.assumed_radius_m)
+        centers = _fit_known_radius([ends[g] for g in groups], origin, radius, settings.max_radius_m)
+        radii = np.full(len(groups), radius)
+    else:
+        fits = [_fit_free_radius(ends[g], origin, settings.max_radius_m) for g in groups]
+        centers, radii = np.array([f[0] for f in fits]), np.array([f[1] for f in fits])
+    counts = np.array([len(g) for g in groups], dtype=int)
+    return Detections(np.asarray(centers), radii, counts, [rays[g] for g in groups])
