@@ -33,7 +33,7 @@ class PlanningProblem:
         arena_m: (x_min, x_max, y_min, y_max) [m].
         static_circles: static cylinders.
         static_boxes: static boxes.
-        robot_radius_m: radius of the robot footprint [m].
+        robot_radius_m: radius of the robot footprint [m] (the default is the shipped robot's bumper, models/robot.xml).
         max_speed_mps: forward speed limit [m/s].
         max_turn_rate_radps: turn-rate limit [rad/s].
         control_period_s: time between two planner calls [s].
@@ -51,7 +51,7 @@ class PlanningProblem:
     arena_m: tuple[float, float, float, float]
     static_circles: tuple[StaticCircle, ...] = ()
     static_boxes: tuple[StaticBox, ...] = ()
-    robot_radius_m: float = 0.23
+    robot_radius_m: float = 0.265
     max_speed_mps: float = 1.0
     max_turn_rate_radps: float = 2.0
     control_period_s: float = 0.1

@@ -423,6 +423,8 @@ class MpcPlanner(_ProblemHolder, Planner):
         self.horizon_steps = self.settings.horizon_steps
         self._ocp: _Ocp | None = None
         self._ocp_key: tuple | None = None
+        self._stats: dict[str, Any] = {}  # counters of the episode, set at reset
+        self.solve_ms: list[float] = []
 
     # ----- episode set-up ----------------------------------------------------------------------------------
     def reset(self, problem: PlanningProblem) -> None:

@@ -33,7 +33,7 @@ GAP_BOXES = (  # the narrow_passage scenario's boxes: a 1.1 m gap between two wa
 def _gap_problem(start_y_m: float) -> PlanningProblem:
     return PlanningProblem(
         start_m=(0.0, start_y_m), goal_m=(12.0, 0.0), goal_tolerance_m=0.3, arena_m=(-1.0, 13.0, -4.0, 4.0),
-        static_boxes=GAP_BOXES,
+        static_boxes=GAP_BOXES, robot_radius_m=0.23,  # the measurement below was made with a 0.46 m robot
     )  # fmt: skip
 
 

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from conftest import SCENARIO_DIR
 
-from planning.registry import planner_names
+from planning.registry import PLANNER_CLASSES
 from sim import bench_planning as bp
 from sim.cli import main
 from sim.generate import expand_generator, obstacle_path, start_goal_connected
@@ -219,10 +219,12 @@ def test_paired_comparison_uses_the_same_seeds(quick_report):
     assert all(a == b for a, b in pairs)  # go-to-goal ignores the predictions: identical outcomes
 
 
-def test_every_registered_planner_runs_a_short_benchmark_episode():
-    planners, _, missing = bp.available_components(bp.PlanningBenchSettings(predictors=("sdae",)))
+def test_every_shipped_planner_runs_a_short_benchmark_episode():
+    # the shipped ones, not whatever other test files registered in this process (a scripted or raising planner)
+    shipped = tuple(PLANNER_CLASSES)
+    planners, _, missing = bp.available_components(bp.PlanningBenchSettings(planners=shipped, predictors=("sdae",)))
     assert "go-to-goal" in planners
-    assert set(planners) | {k.removeprefix("planner ") for k in missing} >= set(planner_names())
+    assert set(planners) | {k.removeprefix("planner ") for k in missing} == set(shipped)
     for planner in planners:
         result = bp.run_trial(bp.Trial("paper", str(SCENARIO_DIR / "paper_scenario3.toml"), 0, planner, "sdae", 3.0))
         assert result.ok, f"{planner}: {result.row['error']}"

@@ -176,3 +176,7 @@ def test_a_failed_solve_rescued_by_the_second_start_is_no_fallback():
     assert result.commands[9].status == "ok" and "the warm start's solve failed" in result.commands[9].events[0]
     stats = mpc.statistics()
     assert stats["solver_failures"] == 1 and stats["escapes"] == 1 and stats["fallbacks"] == 0
+
+
+def test_statistics_before_the_first_reset_are_empty():
+    assert MpcPlanner().statistics() == {}
