@@ -410,12 +410,10 @@ def _capped_duration(path: str, cap_s: float | None) -> float | None:
 
 def trial_scenario(trial: Trial):
     """The scenario a trial runs: the file, its duration override, its generator expanded with the seed."""
-    from sim.generate import expand_generator
+    from sim.config import resolve_scenario
 
-    scenario = _load(trial.scenario)
-    if trial.duration_s is not None:
-        scenario = scenario.with_overrides(duration_s=trial.duration_s)
-    return expand_generator(scenario, trial.seed)
+    overrides = {} if trial.duration_s is None else {"duration_s": trial.duration_s}
+    return resolve_scenario(trial.scenario, trial.seed, overrides=overrides)[0]
 
 
 def _first_contact_tick(ticks) -> int | None:

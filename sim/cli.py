@@ -15,7 +15,6 @@ import signal
 import sys
 import threading
 from collections.abc import Sequence
-from dataclasses import replace
 from pathlib import Path
 
 SCENARIO_DIR = Path(__file__).resolve().parents[1] / "scenarios"
@@ -101,13 +100,13 @@ def output_file(path: Path, flag: str = "--out") -> Path:
 
 def resolve_scenario_path(text: str) -> Path:
     """A scenario given as a path, or as the name of a file in the project's ``scenarios/`` folder."""
-    p = Path(text)
-    if p.is_file():
-        return p
-    named = SCENARIO_DIR / f"{text}.toml"
-    if named.is_file():
-        return named
-    raise CliError(f"{text}: no such scenario file (and no scenario of that name in {SCENARIO_DIR})")
+    from sim.config import find_scenario
+    from sim.scenario import ScenarioError
+
+    try:
+        return find_scenario(text)
+    except ScenarioError as exc:
+        raise CliError(str(exc)) from None
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -415,24 +414,23 @@ def _checked(build):
 
 def _run_scenario(args: argparse.Namespace):
     """The scenario of ``sdaenav run`` with ``--noise`` and ``--duration`` applied and generated, and its seed."""
-    from sim.generate import expand_generator
+    from sim.config import resolve_scenario
     from sim.scenario import MAX_DURATION_S, ScenarioError, load_scenario
 
-    scenario = load_scenario(resolve_scenario_path(args.scenario))
-    seed = scenario.seed if args.seed is None else check_seed(args.seed)
-    changes = {}
-    if args.noise is not None:
-        kind, sigma = parse_noise_flag(args.noise)
-        changes["noise"] = replace(scenario.noise, kind=kind, sigma_m=sigma)
+    path = resolve_scenario_path(args.scenario)
+    seed = None if args.seed is None else check_seed(args.seed)
+    noise = None if args.noise is None else parse_noise_flag(args.noise)
+    overrides = {}
     if args.duration is not None:
-        changes["duration_s"] = check_positive(args.duration, "--duration", "s", maximum=MAX_DURATION_S)
-    if changes:
-        try:
-            scenario = scenario.with_overrides(**changes)
-        except ScenarioError as exc:  # e.g. too many physics steps: the flag made it so
-            flags = " / ".join(f"--{'duration' if k == 'duration_s' else k}" for k in changes)
-            raise CliError(f"{flags}: {exc}") from None
-    return expand_generator(scenario, seed), seed
+        overrides["duration_s"] = check_positive(args.duration, "--duration", "s", maximum=MAX_DURATION_S)
+    try:
+        return resolve_scenario(path, seed, noise=noise, overrides=overrides)
+    except ScenarioError as exc:  # e.g. too many physics steps: the flag made it so, unless the file is invalid
+        if noise is None and not overrides:
+            raise
+        load_scenario(path)
+        flags = " / ".join(f for f, v in (("--noise", noise), ("--duration", args.duration)) if v is not None)
+        raise CliError(f"{flags}: {exc}") from None
 
 
 def _check_component(make, name: str, settings: dict, where: str) -> None:

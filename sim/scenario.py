@@ -458,19 +458,26 @@ def _validate_components(s: Scenario, where: str) -> None:
     validate_component_settings(s.planner, planner_names(), where, "planner")
 
 
-def load_scenario(path: str | Path) -> Scenario:
-    """Read and validate a scenario file; every problem raises :class:`ScenarioError` naming file and field."""
+def read_scenario_data(path: str | Path) -> dict[str, Any]:
+    """The parsed TOML document of a scenario file; a missing or unreadable file raises :class:`ScenarioError`."""
     p = Path(path)
     where = str(p)
     if not p.is_file():
         raise ScenarioError(f"{where}: no such scenario file")
     try:
-        data = tomllib.loads(p.read_text(encoding="utf-8"))
+        return tomllib.loads(p.read_text(encoding="utf-8"))
     except tomllib.TOMLDecodeError as exc:
         raise ScenarioError(f"{where}: not valid TOML: {exc}") from None
     except UnicodeDecodeError:
         raise ScenarioError(f"{where}: not a UTF-8 text file") from None
-    return scenario_from_dict(data, where)
+
+
+def load_scenario(path: str | Path) -> Scenario:
+    """Read and validate a scenario file; every problem raises :class:`ScenarioError` naming file and field.
+
+    With overrides, a generator expanded and a shipped scenario found by name: :func:`sim.config.resolve_scenario`.
+    """
+    return scenario_from_dict(read_scenario_data(path), str(Path(path)))
 
 
 # ---------------------------------------------------------------------------------------------------------

@@ -44,7 +44,6 @@ from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
-SCENARIO_DIR = Path(__file__).resolve().parents[1] / "scenarios"
 ERROR_TEXT_CHARS = 500  # error text kept in a failed row [characters]
 BUDGET_REPEAT_S = 1.0  # after the budget, the alarm fires again this often until the unit gives up [s]
 #: episode settings that are not scenario fields
@@ -86,51 +85,26 @@ class TimeBudgetExceeded(BaseException):  # noqa: N818 - reads as the event it i
 
 def scenario_file(name: str, spec_dir: Path | None = None) -> Path:
     """A scenario given as a path (absolute, relative to the spec's folder, or to the cwd) or as a shipped name."""
-    p = Path(name)
-    for candidate in (p, (spec_dir / p) if spec_dir is not None else None, SCENARIO_DIR / f"{name}.toml"):
-        if candidate is not None and candidate.is_file():
-            return candidate.resolve()
-    raise UnitError(f"scenario {name!r}: no such file (and no scenario of that name in {SCENARIO_DIR})")
+    from sim.config import find_scenario
+    from sim.scenario import ScenarioError
 
-
-def _set_dotted(data: dict[str, Any], key: str, value: Any) -> None:
-    """Set ``data["a"]["b"] = value`` for the key ``"a.b"`` (tables created where missing)."""
-    *tables, leaf = key.split(".")
-    node = data
-    for name in tables:
-        child = node.setdefault(name, {})
-        if not isinstance(child, dict):
-            raise UnitError(f"{key}: {name!r} is not a table of the scenario")
-        node = child
-    node[leaf] = value
-
-
-def _component_table(data: dict[str, Any], which: str, name: str | None) -> None:
-    """Choose the ``[estimator]`` / ``[planner]`` by name; another name than the file's drops the file's settings."""
-    if name is None:
-        return
-    table = data.get(which) or {}
-    data[which] = dict(table) if table.get("name") == name else {"name": name}
+    try:
+        return find_scenario(name, spec_dir)
+    except ScenarioError as exc:
+        raise UnitError(str(exc)) from None
 
 
 def episode_scenario(settings: dict[str, Any]):
     """The scenario an episode unit runs: file, component names, noise and field overrides, generator expanded."""
-    from estimation.noise import parse_noise_arg
-    from sim.generate import expand_generator
-    from sim.scenario import scenario_from_dict
+    from sim.config import resolve_scenario
 
-    path = Path(settings["scenario"])
-    data = tomllib.loads(path.read_text(encoding="utf-8"))
-    _component_table(data, "estimator", settings.get("estimator"))
-    _component_table(data, "planner", settings.get("planner"))
-    if settings.get("noise") is not None:
-        kind, sigma = parse_noise_arg(str(settings["noise"]))
-        data.setdefault("noise", {}).update(kind=kind, sigma_m=sigma)
-    for key, value in settings.items():
-        if key not in EPISODE_KEYS:
-            _set_dotted(data, key, value)
-    scenario = scenario_from_dict(data, str(path))
-    return expand_generator(scenario, int(settings["seed"]))
+    overrides = {k: v for k, v in settings.items() if k not in EPISODE_KEYS}
+    scenario, _ = resolve_scenario(
+        settings["scenario"], int(settings["seed"]), estimator=settings.get("estimator"),
+        planner=settings.get("planner"), noise=None if settings.get("noise") is None else str(settings["noise"]),
+        overrides=overrides,
+    )  # fmt: skip
+    return scenario
 
 
 def check_episode_settings(settings: dict[str, Any]) -> None:
