@@ -55,6 +55,7 @@ from __future__ import annotations
 import copy
 import dataclasses
 import functools
+import math
 import time
 from dataclasses import dataclass, field
 from typing import Any
@@ -97,7 +98,8 @@ class MpcSettings:
 
     Attributes:
         horizon_steps: N, number of steps of the horizon.
-        step_s: dt, duration of one step [s]; ``None``: the control period.
+        step_s: dt, duration of one step [s]; ``None``: the control period. Another step makes the planner ask
+            for predictions covering N dt and resample them at its stages.
         max_accel_mps2: limit on the change of v per second [m/s^2].
         max_turn_accel_radps2: limit on the change of omega per second [rad/s^2].
         reverse_speed_mps: the robot may back up at up to this speed [m/s] (0: forward only).
@@ -432,6 +434,9 @@ class MpcPlanner(_ProblemHolder, Planner):
         s = self.settings
         self._problem = problem
         self._dt = s.step_s or problem.control_period_s
+        # predictions come every control period: enough of them to cover the horizon, resampled at the stages
+        self._resample = abs(self._dt - problem.control_period_s) > 1e-9
+        self.horizon_steps = math.ceil(s.horizon_steps * self._dt / problem.control_period_s - 1e-9)
         limits = {
             "v_max": problem.max_speed_mps,
             "w_max": problem.max_turn_rate_radps,
@@ -505,6 +510,8 @@ class MpcPlanner(_ProblemHolder, Planner):
             self._u_last = np.zeros(2)
             return stop_command("reached", global_path_m=self._path)
         u_now = self._u_last.copy()
+        if self._resample:
+            predictions = [at_stages(p, t_s, self._dt, self.settings.horizon_steps) for p in predictions]
         return self._shielded(self._plan(t_s, robot, xy, predictions), robot, u_now, predictions)
 
     def _shielded(
@@ -825,6 +832,22 @@ def make_mpc_planner(**settings: Any) -> MpcPlanner:
     if unknown := sorted(set(settings) - known):
         raise ValueError(f"unknown MPC settings {unknown}; expected some of {sorted(known)}")
     return MpcPlanner(MpcSettings(**settings))
+
+
+def at_stages(pred: PredictedPath, t_s: float, dt_s: float, n: int) -> PredictedPath:
+    """The prediction at the MPC's stages t_s + k dt_s, k = 1..n (for a step other than the control period).
+
+    Means and covariances are interpolated linearly in time between its points, its first and last held outside.
+    """
+    times = np.asarray(pred.times_s, dtype=float).ravel()
+    mu = np.asarray(pred.means_m, dtype=float).reshape(-1, 2)
+    cov = np.asarray(pred.covariances, dtype=float).reshape(-1, 2, 2)
+    if len(times) == 0 or len(times) != len(mu) or len(cov) != len(mu):
+        return pred  # nothing to interpolate: the planner's own checks reject it
+    at = t_s + dt_s * np.arange(1, n + 1)
+    means = np.column_stack([np.interp(at, times, mu[:, i]) for i in range(2)])
+    covs = np.stack([np.interp(at, times, cov[:, i, j]) for i in range(2) for j in range(2)], axis=1)
+    return dataclasses.replace(pred, times_s=at, means_m=means, covariances=covs.reshape(n, 2, 2))
 
 
 def _stage_values(pred: PredictedPath, n: int) -> tuple[np.ndarray, np.ndarray] | None:

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from estimation.interfaces import PredictedPath
+from estimation.interfaces import PredictedPath, TrackEstimate, constant_velocity_prediction
 from planning.geometry import StaticBox, StaticCircle
 from planning.interfaces import PlanningProblem, RobotState
 from planning.kinematic import constant_velocity_disc, run_kinematic
@@ -180,3 +180,17 @@ def test_a_failed_solve_rescued_by_the_second_start_is_no_fallback():
 
 def test_statistics_before_the_first_reset_are_empty():
     assert MpcPlanner().statistics() == {}
+
+
+def test_a_step_longer_than_the_control_period_sees_the_obstacle_where_it_will_be():
+    # a 0.2 s step: 20 stages cover 4 s, so the planner asks for 40 predictions of 0.1 s and reads every second one
+    mpc = MpcPlanner(MpcSettings(step_s=0.2))
+    mpc.reset(EMPTY)
+    assert mpc.horizon_steps == 40
+    start, vel = np.array([3.0, 2.0]), np.array([0.0, -0.5])
+    track = TrackEstimate(1, start, vel, np.zeros((4, 4)), np.zeros((2, 2)), 0.3)
+    pred = constant_velocity_prediction(track, mpc.horizon_steps, EMPTY.control_period_s, 0.0)
+    cmd = mpc.step(0.0, RobotState(0.0, 0.0, 0.0, 0.0, 0.0), [pred])
+    discs = cmd.obstacle_discs_m.reshape(-1, 20, 3)[0]
+    expected = start + vel * 0.2 * np.arange(1, 21)[:, None]
+    np.testing.assert_allclose(discs[:, :2], expected, atol=1e-9)
