@@ -1,7 +1,7 @@
 """Large-input speed of ``sdaenav track``: wall time and peak memory on a seeded 10^6-row trajectory log.
 
 Run: ``.venv/bin/python benchmarks/bench_track_large.py [--tracks 1000] [--samples 1000]
-[--estimators sdae,fixed] [--mode trajectory|measurements] [--keep DIR]``.
+[--estimators sdae,fixed] [--model cv|unicycle] [--mode trajectory|measurements] [--keep DIR]``.
 
 The log is a trajectory CSV (``t,id,x,y``) of ``--tracks`` targets, each ``--samples`` rows at 0.1 s, every
 target a constant-velocity walk with small random accelerations (seed 0), written to a temporary folder. Each
@@ -53,12 +53,13 @@ def write_log(path: Path, n_tracks: int, n_samples: int, seed: int = 0) -> int:
     return n_tracks * n_samples
 
 
-def run_track(log: Path, estimator: str, mode: str, out: Path) -> tuple[float, float, int, str]:
+def run_track(log: Path, estimator: str, mode: str, out: Path, model: str = "cv") -> tuple[float, float, int, str]:
     """Run ``sdaenav track`` once; (wall seconds, peak RSS MB, exit status, last stdout line)."""
     source = ["--measurements", str(log)]
     if mode == "trajectory":
         source = ["--trajectory", str(log), "--noise", "white:0.1"]
-    cmd = [sys.executable, "-m", "sim.cli", "track", *source, "--estimator", estimator, "--out", str(out)]
+    cmd = [sys.executable, "-m", "sim.cli", "track", *source, "--estimator", estimator, "--model", model]
+    cmd += ["--out", str(out)]
     cmd += PROGRESS_FLAG
     timer = shutil.which("time") or ("/usr/bin/time" if Path("/usr/bin/time").exists() else None)
     env = {**os.environ, "MUJOCO_GL": "disable"}
@@ -84,6 +85,7 @@ def main() -> None:
     parser.add_argument("--samples", type=int, default=1000, help="rows per target")
     parser.add_argument("--estimators", default="sdae,fixed", help="comma-separated estimator names")
     parser.add_argument("--mode", choices=("trajectory", "measurements"), default="trajectory")
+    parser.add_argument("--model", choices=("cv", "unicycle"), default="cv", help="the filter's motion model")
     parser.add_argument("--keep", type=Path, default=None, help="keep the log and outputs in this folder")
     args = parser.parse_args()
     tmp = Path(tempfile.mkdtemp(prefix="bench_track_large_"))
@@ -94,9 +96,9 @@ def main() -> None:
         t0 = time.perf_counter()
         rows = write_log(log, args.tracks, args.samples)
         print(f"log: {rows} rows ({args.tracks} tracks x {args.samples} samples), written in "
-              f"{time.perf_counter() - t0:.1f} s; mode {args.mode}")  # fmt: skip
+              f"{time.perf_counter() - t0:.1f} s; mode {args.mode}, model {args.model}")  # fmt: skip
         for name in args.estimators.split(","):
-            seconds, mb, code, line = run_track(log, name, args.mode, work / f"out_{name}")
+            seconds, mb, code, line = run_track(log, name, args.mode, work / f"out_{name}", args.model)
             ok = code == 0 and seconds < BAR_S and mb < BAR_MB
             print(f"{'PASS' if ok else 'FAIL'}: {name}: {seconds:.1f} s, {mb:.0f} MB peak RSS (bar {BAR_S:.0f} s, "
                   f"{BAR_MB:.0f} MB), exit {code}: {line}")  # fmt: skip

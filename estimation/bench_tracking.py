@@ -51,7 +51,7 @@ import numpy as np
 from scipy import stats
 
 from estimation import models
-from estimation.metrics import chi2_average_bounds, tracking_metrics
+from estimation.metrics import chi2_average_bounds, pcrb_position_rmse, tracking_metrics
 from estimation.noise import colored_noise
 from estimation.r_base import MeasurementNoiseEstimator
 from estimation.r_estimators import R_ESTIMATORS
@@ -961,13 +961,29 @@ def drift_table(table: ResultTable, rows, settings: BenchmarkSettings) -> str:
     return markdown_table(header, body)
 
 
+def consistency_pcrb_rmse(settings: BenchmarkSettings, sigma_m: float) -> float:
+    """The posterior Cramer-Rao bound on the position RMSE over a run of the consistency experiment [m].
+
+    The model is known there: white acceleration of PSD ``matched_accel_psd_m2ps3``, R = sigma^2 I, and after the
+    first measurement a position variance sigma^2 and a velocity variance ``matched_speed_sigma_mps``^2 (the
+    filters' start). The bound per step is :func:`estimation.metrics.pcrb_position_rmse`; over the run,
+    sqrt(mean of its squares), like the RMSE.
+    """
+    times = settings.dt_s * np.arange(settings.n_steps)
+    v_var = settings.matched_speed_sigma_mps**2
+    initial = np.diag([sigma_m**2, sigma_m**2, v_var, v_var])
+    bound = pcrb_position_rmse(times, settings.matched_accel_psd_m2ps3, sigma_m**2 * np.eye(2), initial)
+    return float(np.sqrt(np.mean(np.square(bound))))
+
+
 def consistency_table(table: ResultTable, rows, settings: BenchmarkSettings) -> str:
-    """Rows x sigma: position ANEES of the model-matched experiment with its 95 % chi-square bounds."""
+    """Rows x sigma: position ANEES (with its 95 % chi-square bounds), RMSE and RMSE / PCRB of the matched model."""
     header, body = ["Algorithm"], []
     n_eff = max(1, settings.n_steps // NEES_DECORRELATION_STEPS) * settings.seeds
     lo, hi = chi2_average_bounds(2, n_eff)
+    pcrb = {sigma: consistency_pcrb_rmse(settings, sigma) for sigma in settings.sigmas_m}
     for sigma in settings.sigmas_m:
-        header += [f"ANEES σ={sigma:g}", f"RMSE σ={sigma:g}"]
+        header += [f"ANEES σ={sigma:g}", f"RMSE σ={sigma:g}", f"RMSE / PCRB σ={sigma:g}"]
     for row in rows:
         cells = []
         for sigma in settings.sigmas_m:
@@ -977,12 +993,15 @@ def consistency_table(table: ResultTable, rows, settings: BenchmarkSettings) -> 
             cells += [
                 f"{mean:.3g} ({flag})" if math.isfinite(mean) else "n/a",
                 fmt_value(*table.summary(key, row.key, "rmse")[:2]),
+                fmt_ratio(table.mean(key, row.key, "rmse") / pcrb[sigma]),
             ]
         body.append([row.label, *cells])
     note = (
         f"Target 2 (position, 2 dof); 95 % bounds [{lo:.3f}, {hi:.3f}] from chi2 with {n_eff} samples "
         f"(seeds x T / {NEES_DECORRELATION_STEPS}: NEES decorrelates over ~{NEES_DECORRELATION_STEPS} ticks). "
-        "'low' = conservative (P too large), 'HIGH' = overconfident."
+        "'low' = conservative (P too large), 'HIGH' = overconfident. PCRB: the posterior Cramer-Rao bound on the "
+        "position RMSE of this model (" + ", ".join(f"{v:.4f} m at σ={k:g}" for k, v in pcrb.items()) + "); the "
+        "hindsight row can go below it, being tuned on each run's own truth."
     )
     return markdown_table(header, body) + "\n\n" + note
 
@@ -1064,7 +1083,7 @@ def prediction_table(table: ResultTable, rows, key: CellKey) -> str:
     metrics = ("rmse", *PREDICTION_METRICS)
     labels = ["RMSE"] + [f"{m[:3].upper()} {m.split('_')[1]}" for m in PREDICTION_METRICS]
     body = [[row.label] + [fmt_value(*table.summary(key, row.key, m)[:2]) for m in metrics] for row in rows]
-    return f"**{cell_label(key)}**\n\n" + markdown_table(["Algorithm", *labels], body)
+    return f"**{key[0]}: {cell_label(key)}**\n\n" + markdown_table(["Algorithm", *labels], body)
 
 
 def experiment_group(key: CellKey) -> str:

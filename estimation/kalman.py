@@ -97,7 +97,13 @@ def safe_r_batch(r: np.ndarray, fallback: np.ndarray) -> np.ndarray:
     (:func:`~estimation.r_estimators.clip_to_floor_batch`), as the per-track function does.
     """
     r = np.asarray(r, dtype=float)
-    r00, r01, r10, r11 = r.reshape(-1, 4).T
+    r4 = r.reshape(-1, 4)
+    diagonal = r4[:, ::3]
+    if (r4[:, 1:3] == 0.0).all() and ((diagonal >= 2.0 * DEFAULT_FLOOR_M2) & (diagonal <= 1.0)).all():
+        # the usual R (diagonal, variances in [2 floor, 1 m^2]): the closed-form test below surely passes
+        # (lam_min = min variance, margin <= 2e-9 m^2), so the result is 0.5 (R + R^T), found with 4 operations
+        return 0.5 * (r + r.swapaxes(-1, -2))
+    r00, r01, r10, r11 = r4.T
     finite = np.isfinite(r00) & np.isfinite(r01) & np.isfinite(r10) & np.isfinite(r11)
     every_finite = bool(finite.all())
     with contextlib.nullcontext() if every_finite else np.errstate(invalid="ignore"):
@@ -127,6 +133,8 @@ def _cv_f_q(dt_s: float, accel_psd_m2ps3: float) -> tuple[np.ndarray, np.ndarray
 
 
 _ADJ_SIGN = np.array([[1.0, -1.0], [-1.0, 1.0]])
+_EYE2 = np.eye(2)
+_EYE2.setflags(write=False)
 
 
 def _inv_2x2(s: np.ndarray) -> np.ndarray:
@@ -199,7 +207,7 @@ class KalmanTrackFilter:
     def _after_update(self, r: np.ndarray) -> None:
         """Bookkeeping of an accepted update: wrap the heading, keep R, count; start the unicycle filter when due."""
         if self.model == "unicycle":
-            self.kf.x[2, 0] = (self.kf.x[2, 0] + math.pi) % (2.0 * math.pi) - math.pi  # models.wrap_angle
+            self.kf.x[2, 0] = models.wrap_angle(self.kf.x[2, 0])
         self.kf.R = r
         self.n_updates += 1
         if self.settings.motion_model == "unicycle" and self.model == "cv":
@@ -371,7 +379,7 @@ def _cv_paths(x, p, first, horizon_steps, dt_s, settings):
         p[:, None, :2, :2]
         + tau[..., None, None] * cross[:, None]
         + (tau**2)[..., None, None] * p[:, None, 2:, 2:]
-        + (settings.accel_psd_m2ps3 * tau**3 / 3.0)[..., None, None] * np.eye(2)
+        + (settings.accel_psd_m2ps3 * tau**3 / 3.0)[..., None, None] * _EYE2
     )
     return means, covs
 

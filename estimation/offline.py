@@ -5,7 +5,7 @@ across), with any estimator chosen by name: an R estimator name (``fixed``, ``or
 ``innovation``, ``vb``, ``sdae``, ``sdae-paper``, ``dae``, ...) runs the EKF with that R; ``pf`` runs the particle
 filter with the fixed nominal R. Where the truth is known, metrics follow (:func:`estimation.metrics.tracking_metrics`).
 
-Large logs: the EKF estimators (constant-velocity model) filter all ids of a batch in lockstep
+Large logs: the EKF estimators filter all ids of a batch in lockstep
 (:mod:`estimation.trajectory_filter`), batches of about :data:`BATCH_ROWS` samples follow each other, and
 ``estimates.csv`` is written batch by batch, so time and memory stay linear in rows with small constants.
 """
@@ -131,9 +131,9 @@ def track_all(
 ) -> TrackOutput:
     """Filter every id of ``measurements`` with ``estimator``; add metrics for ids present in ``truth``.
 
-    EKF estimators with the constant-velocity model filter the ids in lockstep batches
-    (:func:`estimation.trajectory_filter.filter_trajectories`, the same numbers as one id at a time); ``pf`` and
-    the unicycle model run one id at a time (:func:`estimation.trajectory_filter.filter_trajectory`).
+    EKF estimators filter the ids in lockstep batches (:func:`estimation.trajectory_filter.filter_trajectories`,
+    the same numbers as one id at a time); ``pf`` runs one id at a time
+    (:func:`estimation.trajectory_filter.filter_trajectory`).
 
     Args:
         measurements: {id: (times (T,), positions (T, 2))}.
@@ -158,7 +158,7 @@ def track_all(
     children = dict(zip(sorted(measurements), np.random.SeedSequence(seed).spawn(len(measurements)), strict=True))
     ids = [i for i in sorted(measurements) if len(measurements[i][0]) >= min_samples]
     out.num_filtered = len(ids)
-    runner = _batch_runner if (estimator != "pf" and model == "cv") else _single_runner
+    runner = _single_runner if estimator == "pf" else _batch_runner
     sink = open(estimates_path, "w", encoding="utf-8", newline="") if estimates_path is not None else None  # noqa: SIM115
     try:
         if sink is not None:
@@ -183,7 +183,7 @@ def track_all(
 
 
 def _batch_runner(run, measurements, estimator, nominal, true_sigma, model, r_settings, children, advance):
-    """FilterResults of the ids ``run``, filtered together in lockstep (constant velocity, EKF)."""
+    """FilterResults of the ids ``run``, filtered together in lockstep (EKF)."""
     from estimation.trajectory_filter import filter_trajectories
 
     batch = filter_trajectories(
@@ -194,7 +194,7 @@ def _batch_runner(run, measurements, estimator, nominal, true_sigma, model, r_se
 
 
 def _single_runner(run, measurements, estimator, nominal, true_sigma, model, r_settings, children, advance):
-    """FilterResults of the ids ``run``, one id at a time (the particle filter, the unicycle model)."""
+    """FilterResults of the ids ``run``, one id at a time (the particle filter)."""
     from estimation.pf import PfSettings
     from estimation.trajectory_filter import filter_trajectory
 

@@ -69,7 +69,9 @@ def _diag_batch(diagonal: np.ndarray) -> np.ndarray:
 def _isotropic_batch(sigma_m: np.ndarray, floor_m2: float) -> np.ndarray:
     """:func:`_isotropic` of (U,) sigmas: (U, 2, 2)."""
     var = np.maximum(np.asarray(sigma_m, dtype=float) ** 2, floor_m2)
-    return _diag_batch(np.column_stack([var, var]))
+    out = np.zeros((len(var), 2, 2))
+    out[:, 0, 0] = out[:, 1, 1] = var
+    return out
 
 
 def _isotropic(sigma_m: float, floor_m2: float) -> np.ndarray:

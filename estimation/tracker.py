@@ -27,7 +27,6 @@ are re-exported here, where other code imports them from.
 
 from __future__ import annotations
 
-import math
 from collections.abc import Callable
 from dataclasses import dataclass, fields
 
@@ -233,7 +232,8 @@ class EkfTracker(ObstacleEstimator):
             return
         s = self.settings
         uni = self._unicycle[slots]
-        cv = slots[~uni]
+        any_uni = bool(uni.any())
+        cv = slots[~uni] if any_uni else slots
         if cv.size:
             dts = (t - self._t[cv]).tolist()
             fq = [_cv_f_q(dt, s.accel_psd_m2ps3) for dt in dict.fromkeys(dts)]
@@ -244,8 +244,8 @@ class EkfTracker(ObstacleEstimator):
                 F, Q = np.array(Fs), np.array(Qs)
             self.x[cv, :4] = F @ self.x[cv, :4]
             self.P[cv, :4, :4] = F @ self.P[cv, :4, :4] @ F.swapaxes(-1, -2) + Q
-        un = slots[uni]
-        if un.size:
+        if any_uni:
+            un = slots[uni]
             dts = (t - self._t[un]).tolist()
             x, F, Q = models.unicycle_predict_batch(self.x[un, :, 0], dts, s.accel_psd_m2ps3, s.yaw_accel_psd_rad2ps3)
             self.x[un] = x[:, :, None]
@@ -303,7 +303,7 @@ class EkfTracker(ObstacleEstimator):
         _, _, _, _, x_post, P_post = _joseph_update(x, P, z.reshape(-1, 2, 1), r, H, I)  # noqa: N806
         P_post = 0.5 * (P_post + P_post.swapaxes(-1, -2))  # noqa: N806
         if model == "unicycle":
-            x_post[:, 2, 0] = (x_post[:, 2, 0] + math.pi) % (2.0 * math.pi) - math.pi  # models.wrap_angle
+            x_post[:, 2, 0] = models.wrap_angle(x_post[:, 2, 0])
         if np.isfinite(x_post).all() and np.isfinite(P_post).all():  # the usual case: every update accepted
             self.x[slots, :n], self.P[slots, :n, :n] = x_post, P_post
             return np.ones(len(slots), dtype=bool)
@@ -481,11 +481,12 @@ class EkfTracker(ObstacleEstimator):
             means = np.empty((len(slots), horizon_steps, 2))
             covs = np.empty((len(slots), horizon_steps, 2, 2))
             first = np.maximum(float(times[0]) - self._t[slots], 0.0)  # a filter may sit before t_s
-            for uni in (False, True):
-                part = np.flatnonzero(self._unicycle[slots] == uni)
-                if part.size:
-                    n, predict = (5, _unicycle_paths) if uni else (4, _cv_paths)
-                    sl = slots[part]
+            uni = self._unicycle[slots]
+            parts = [(False, slice(None))] if not uni.any() else [(False, ~uni), (True, uni)]
+            for is_uni, part in parts:
+                n, predict = (5, _unicycle_paths) if is_uni else (4, _cv_paths)
+                sl = slots[part]
+                if sl.size:
                     means[part], covs[part] = predict(self.x[sl, :n, 0], self.P[sl, :n, :n], first[part],
                                                       horizon_steps, dt_s, self.settings)  # fmt: skip
             covs = 0.5 * (covs + covs.swapaxes(-1, -2))

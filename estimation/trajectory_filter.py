@@ -2,19 +2,20 @@
 
 :func:`filter_trajectory` runs the tracker's filter (:class:`~estimation.kalman.KalmanTrackFilter`) or the
 particle filter (:mod:`estimation.pf`) over one target's measurement series. :func:`filter_trajectories` gives,
-for each of N measurement series, the same numbers as :func:`filter_trajectory` run on it alone
-(constant-velocity Kalman filter, Joseph-form update, the R of any estimator), but computes step k of all N
-series together:
+for each of N measurement series, the same numbers as :func:`filter_trajectory` run on it alone (Kalman filter
+with the constant-velocity or the unicycle model, Joseph-form update, the R of any estimator), but computes step k
+of all N series together:
 
 1. the series are ordered by length, longest first, so the tracks still running at step k are a prefix
-   ``[0, n_k)`` of the stacked state arrays x (N, 4), P (N, 4, 4), its time stamps (N,) and last R (N, 2, 2);
+   ``[0, n_k)`` of the stacked state arrays x (N, 5), P (N, 5, 5), its time stamps (N,) and last R (N, 2, 2);
 2. the sample k of each running track is read from the flat input (its own time stamp: gaps and different sample
    periods stay per track); a track starts at its first finite sample (x = [z, 0, 0], P = diag(sigma^2, sigma^2,
-   v0^2, v0^2)), then every step it is predicted to its sample time, x = F x, P = F P F^T + Q (F and Q of its own dt),
-   and updated where the sample is finite;
+   v0^2, v0^2)), then every step it is predicted to its sample time, x = f(x, dt), P = F P F^T + Q (its own dt),
+   one batch per motion model, and updated where the sample is finite;
 3. the R of every update of the step comes from ONE call of a :class:`~estimation.r_base.BatchNoiseEstimator`
    (the SDAE's forward pass over a (U, 2W) batch of windows, or the classical estimators on arrays), is made
-   symmetric positive definite as in the tracker, and the updates run as one stacked Joseph-form update.
+   symmetric positive definite as in the tracker, and the updates run as one stacked Joseph-form update per
+   motion model (a unicycle track is a CV filter for its first ``unicycle_init_updates`` updates).
 
 Outputs go to flat per-sample arrays (the input's row order), so nothing per step is a Python object.
 """
@@ -27,7 +28,16 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from estimation import models
-from estimation.kalman import KalmanTrackFilter, TrackerSettings, _cv_f_q, _joseph_update, _safe_r, safe_r_batch
+from estimation.kalman import (
+    _H_I,
+    KalmanTrackFilter,
+    TrackerSettings,
+    _cv_f_q,
+    _joseph_update,
+    _safe_r,
+    _unicycle_states_to_cv,
+    safe_r_batch,
+)
 from estimation.pf import ParticleFilter, PfSettings
 from estimation.r_base import BatchNoiseEstimator, BatchRContext, MeasurementNoiseEstimator, RContext, batch_estimator
 from estimation.r_estimators import DEFAULT_FLOOR_M2, make_r_estimator
@@ -197,10 +207,6 @@ def _filter_step(flt, est: MeasurementNoiseEstimator, ctx: RContext, last_r: np.
 # --------------------------------------------------------------------------------------------------------------
 
 
-_H_CV = models.measurement_matrix("cv")
-_I4 = np.eye(4)
-
-
 @dataclass(frozen=True)
 class BatchFilterResult:
     """Per-sample output of :func:`filter_trajectories`, flat over all series (series n: rows offsets[n]:[n+1]).
@@ -248,13 +254,19 @@ def _cv_predict(x: np.ndarray, p: np.ndarray, dt_s: np.ndarray, q_psd: float) ->
 
 
 class _Lockstep:
-    """The stacked filter state of N series (ordered longest first) and the flat per-sample outputs."""
+    """The stacked filter state of N series (ordered longest first) and the flat per-sample outputs.
+
+    States are held 5 wide (x (N, 5), P (N, 5, 5)): a CV filter uses the leading 4 x 4 block, a unicycle one
+    (after ``unicycle_init_updates`` updates as a CV filter, as :class:`~estimation.kalman.KalmanTrackFilter`) all.
+    """
 
     def __init__(self, starts: np.ndarray, n_rows: int, settings: TrackerSettings):
         n = len(starts)
         self.starts = starts
         self.settings = settings
-        self.x, self.P = np.zeros((n, 4)), np.zeros((n, 4, 4))
+        self.x, self.P = np.zeros((n, 5)), np.zeros((n, 5, 5))
+        self.unicycle = np.zeros(n, dtype=bool)
+        self.n_updates = np.zeros(n, dtype=np.int64)
         self.t_s = np.zeros(n)
         self.last_r = np.zeros((n, 2, 2))
         self.started = np.zeros(n, dtype=bool)
@@ -283,31 +295,69 @@ class _Lockstep:
         dt = t - self.t_s[idx]
         move = dt > 0.0
         idx, dt = idx[move], dt[move]
-        if idx.size:
-            self.x[idx], self.P[idx] = _cv_predict(self.x[idx], self.P[idx], dt, self.settings.accel_psd_m2ps3)
-            self.t_s[idx] = t[move]
+        if not idx.size:
+            return
+        s = self.settings
+        uni = self.unicycle[idx]
+        cv, dt_cv = (idx, dt) if not uni.any() else (idx[~uni], dt[~uni])
+        if cv.size:
+            self.x[cv, :4], self.P[cv, :4, :4] = _cv_predict(self.x[cv, :4], self.P[cv, :4, :4], dt_cv,
+                                                             s.accel_psd_m2ps3)  # fmt: skip
+        if uni.any():
+            un = idx[uni]
+            x, f, q = models.unicycle_predict_batch(self.x[un], dt[uni], s.accel_psd_m2ps3, s.yaw_accel_psd_rad2ps3)
+            self.x[un], self.P[un] = x, f @ self.P[un] @ f.swapaxes(-1, -2) + q
+        self.t_s[idx] = t[move]
 
     def update(self, idx: np.ndarray, rows: np.ndarray, ctx: BatchRContext, est: BatchNoiseEstimator) -> None:
-        """R for every update from one call of ``est``, one Joseph-form update, then the estimator's feedback."""
+        """R for every update from one call of ``est``, one Joseph-form update per model, the estimator's feedback."""
         r = safe_r_batch(est.estimate(idx, ctx), self.last_r[idx])
-        y, s, _, _, x_post, p_post = _joseph_update(
-            self.x[idx][:, :, None], self.P[idx], ctx.z[:, :, None], r, _H_CV, _I4
-        )
-        ok = np.isfinite(x_post).all(axis=(1, 2)) & np.isfinite(p_post).all(axis=(1, 2))
-        p_post = 0.5 * (p_post + p_post.swapaxes(-1, -2))
-        good, rows = idx[ok], rows[ok]
-        self.x[good], self.P[good], self.last_r[good] = x_post[ok, :, 0], p_post[ok], r[ok]
-        self.out_r[rows], self.out_y[rows], self.out_s[rows] = r[ok], y[ok, :, 0], s[ok]
-        self.updated[rows] = True
+        uni = self.unicycle[idx]
+        ok = np.zeros(len(idx), dtype=bool)
+        for model, part in (("cv", ~uni), ("unicycle", uni)):
+            if part.any():
+                ok[part] = self._joseph(idx[part], rows[part], ctx.z[part], r[part], model)
+        good = idx[ok]
+        self.last_r[good] = r[ok]
+        self.n_updates[good] += 1
+        if self.settings.motion_model == "unicycle":
+            self._start_unicycles(good)
         if ok.any():
             sub = ctx.take(ok)
-            est.feedback(good, sub, sub.z - x_post[ok, :2, 0], p_post[ok, :2, :2])
+            est.feedback(good, sub, sub.z - self.x[good, :2], self.P[good, :2, :2])  # z - H x_post, H P_post H^T
+
+    def _joseph(self, idx, rows, z, r, model: str) -> np.ndarray:
+        """Joseph-form update of filters ``idx`` of one model; records y, S, R at ``rows``; returns ok (U,)."""
+        n = models.STATE_DIM[model]
+        h, eye = _H_I[model]
+        y, s, _, _, x_post, p_post = _joseph_update(self.x[idx, :n, None], self.P[idx, :n, :n], z[:, :, None], r, h,
+                                                    eye)  # fmt: skip
+        ok = np.isfinite(x_post).all(axis=(1, 2)) & np.isfinite(p_post).all(axis=(1, 2))
+        p_post = 0.5 * (p_post + p_post.swapaxes(-1, -2))
+        if model == "unicycle":
+            x_post[:, 2, 0] = models.wrap_angle(x_post[:, 2, 0])
+        good, rows = idx[ok], rows[ok]
+        self.x[good, :n], self.P[good, :n, :n] = x_post[ok, :, 0], p_post[ok]
+        self.out_r[rows], self.out_y[rows], self.out_s[rows] = r[ok], y[ok, :, 0], s[ok]
+        self.updated[rows] = True
+        return ok
+
+    def _start_unicycles(self, idx: np.ndarray) -> None:
+        """Convert CV filters to unicycle ones after ``unicycle_init_updates`` updates (``models.cv_to_unicycle``)."""
+        s = self.settings
+        due = ~self.unicycle[idx] & (self.n_updates[idx] >= s.unicycle_init_updates)
+        for n in idx[due].tolist():
+            self.x[n], self.P[n] = models.cv_to_unicycle(self.x[n, :4], self.P[n, :4, :4], s.init_yaw_rate_sigma_radps)
+            self.unicycle[n] = True
 
     def record(self, idx: np.ndarray, rows: np.ndarray) -> None:
-        """Write the states of filters ``idx`` to output ``rows`` (P symmetrised, as ``filter_states``)."""
-        self.out_x[rows] = self.x[idx]
-        p = self.P[idx]
-        self.out_p[rows] = 0.5 * (p + p.swapaxes(-1, -2))
+        """Write [x, y, vx, vy] and its covariance of filters ``idx`` to output ``rows`` (as ``filter_states``)."""
+        x4, p4 = self.x[idx, :4], self.P[idx, :4, :4]
+        uni = self.unicycle[idx]
+        if uni.any():
+            x4[uni], p4[uni] = _unicycle_states_to_cv(self.x[idx[uni]], self.P[idx[uni]])
+        self.out_x[rows] = x4
+        self.out_p[rows] = 0.5 * (p4 + p4.swapaxes(-1, -2))
 
 
 def _flat_inputs(series: Sequence[tuple[np.ndarray, np.ndarray]]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -336,9 +386,9 @@ def filter_trajectories(
     r_factory: Callable[[], MeasurementNoiseEstimator] | None = None,
     on_step: Callable[[int], None] | None = None,
 ) -> BatchFilterResult:
-    """Filter N measurement series (times (T_n,), positions (T_n, 2); NaN rows missing) in lockstep, CV model.
+    """Filter N measurement series (times (T_n,), positions (T_n, 2); NaN rows missing) in lockstep.
 
-    Series n's result equals ``filter_trajectory(t_n, z_n, "cv", <fresh estimator>, settings, ...)`` (the same
+    Series n's result equals ``filter_trajectory(t_n, z_n, model, <fresh estimator>, settings, ...)`` (the same
     arithmetic, written on stacked arrays; ``tests/test_batched_filtering.py`` checks it).
 
     Args:
@@ -346,7 +396,7 @@ def filter_trajectories(
         r_estimator: a per-track estimator (its batched twin is used; without one, one instance per series from
             ``r_factory``) or a :class:`~estimation.r_base.BatchNoiseEstimator`; default the fixed nominal R.
         settings: filter settings (process noise, priors); default :class:`~estimation.kalman.TrackerSettings`.
-        model: ``"cv"`` or ``None`` (the settings' model, which must be ``"cv"``).
+        model: ``"cv"``, ``"unicycle"`` or ``None`` (the settings' model).
         nominal_sigma_m: nominal sensor sigma [m].
         true_sigma_m: true sigma [m] for the oracle, or ``None``.
         r_factory: zero-argument factory of fresh per-track estimators, for estimators without a batched twin.
@@ -355,8 +405,6 @@ def filter_trajectories(
     settings = settings or TrackerSettings()
     if model is not None:
         settings = replace(settings, motion_model=model)
-    if settings.motion_model != "cv":
-        raise ValueError(f"filter_trajectories runs the constant-velocity model, got {settings.motion_model!r}")
     est = _batch_of(r_estimator, r_factory)
     offsets, times, z_all = _flat_inputs(series)
     lengths = np.diff(offsets)
@@ -375,7 +423,7 @@ def filter_trajectories(
         if on_step is not None:
             on_step(n_k)
     return BatchFilterResult(offsets, times, state.out_x, state.out_p, state.out_r, state.out_y, state.out_s,
-                             state.updated, "cv", "ekf")  # fmt: skip
+                             state.updated, settings.motion_model, "ekf")  # fmt: skip
 
 
 def _step(state: _Lockstep, est, idx, rows, t, z, finite, was, nominal_sigma_m, true_sigma_m) -> None:

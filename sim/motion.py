@@ -443,17 +443,21 @@ def _read_text(path: Path) -> str:
 MAX_EXACT_ID = 2**53  # ids beyond this do not survive a float64 (the fast path leaves them to the exact one)
 
 
-def _fast_tracks(body: str, delimiter: str | None, to_time: Callable[[np.ndarray], np.ndarray]) -> Tracks | None:
+def _fast_tracks(
+    text: str, delimiter: str | None, to_time: Callable[[np.ndarray], np.ndarray], skip_rows: int = 0
+) -> Tracks | None:
     """Parse rows ``a, id, x, y`` with numpy's C reader and group them by id; ``None`` on anything irregular.
 
     A million rows take about a second (the line-by-line reader takes 20 s and 400 MB). Any row the fast path
     cannot take as it is (a malformed or non-finite cell, a fractional or huge id, two rows of one id at one
-    time, no rows) makes it give up, and the exact reader then names the line that is wrong.
+    time, no rows) makes it give up, and the exact reader then names the line that is wrong. The text goes to
+    numpy as UTF-8 bytes: a ``StringIO`` of it would hold 4 bytes per character (120 MB for 10^6 rows).
     """
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")  # "input contained no data": an empty body is handled below
-            data = np.loadtxt(io.StringIO(body), delimiter=delimiter, comments=None, dtype=float, ndmin=2)
+            data = np.loadtxt(io.BytesIO(text.encode("utf-8")), delimiter=delimiter, comments=None, dtype=float,
+                              ndmin=2, skiprows=skip_rows)  # fmt: skip
     except ValueError:
         return None
     if data.shape[0] == 0 or data.shape[1] != 4 or not np.all(np.isfinite(data)):
@@ -480,10 +484,10 @@ def read_trajectory_csv(path: str | Path) -> Tracks:
     """
     p = Path(path)
     text = _read_text(p)
-    header, _, body = text.partition("\n")
+    header = text[: text.find("\n")] if "\n" in text else text
     if [c.strip() for c in header.split(",")] != ["t", "id", "x", "y"]:
         raise ValueError(f"{p}:1: expected the header 't,id,x,y', got {header.rstrip(chr(13))!r}")
-    fast = _fast_tracks(body, ",", lambda t: t)
+    fast = _fast_tracks(text, ",", lambda t: t, skip_rows=1)
     if fast is not None:
         return fast
     lines = text.splitlines()

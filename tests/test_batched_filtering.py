@@ -44,14 +44,15 @@ def assert_same(batched, single, rtol=1e-9):
         np.testing.assert_allclose(a, b, rtol=rtol, atol=1e-15, err_msg=name)
 
 
+@pytest.mark.parametrize("model", ["cv", "unicycle"])
 @pytest.mark.parametrize("name", ESTIMATORS)
-def test_batched_equals_per_track(name):
+def test_batched_equals_per_track(name, model):
     series = make_series()
-    s = TrackerSettings(accel_psd_m2ps3=0.3)
+    s = TrackerSettings(accel_psd_m2ps3=0.3, motion_model=model)
     batched = filter_trajectories(series, make_r_estimator(name), s, nominal_sigma_m=0.08, true_sigma_m=0.05)
-    assert len(batched) == len(series)
+    assert len(batched) == len(series) and batched.model == model
     for n, (t, z) in enumerate(series):
-        single = filter_trajectory(t, z, "cv", make_r_estimator(name), s, nominal_sigma_m=0.08, true_sigma_m=0.05)
+        single = filter_trajectory(t, z, None, make_r_estimator(name), s, nominal_sigma_m=0.08, true_sigma_m=0.05)
         assert_same(batched.track(n), single)
     assert batched.updated.sum() > 300
 
@@ -79,6 +80,13 @@ def test_safe_r_batch_matches_the_tracker():
     for r, g, f in zip(rs, got, fallback, strict=True):
         np.testing.assert_allclose(g, _safe_r(r, f), rtol=1e-12, atol=1e-20)
     assert np.all(np.linalg.eigvalsh(got) > 0)
+    # diagonal R (what every estimator returns), from below the floor to 10 m^2: the fast path agrees too
+    diag = np.zeros((300, 2, 2))
+    diag[:, 0, 0], diag[:, 1, 1] = 10.0 ** rng.uniform(-9.0, 1.0, (2, 300))
+    for batch in (diag, diag[diag[:, 0, 0] > 1e-7]):  # with and without entries near the floor
+        got = safe_r_batch(batch, batch)
+        for r, g in zip(batch, got, strict=True):
+            np.testing.assert_allclose(g, _safe_r(r, r), rtol=1e-12, atol=1e-20)
 
 
 def test_batch_context_row_is_the_single_track_context():
@@ -89,11 +97,13 @@ def test_batch_context_row_is_the_single_track_context():
     assert row.t_s == 2.0 and row.nominal_sigma_m == 0.2 and row.true_sigma_m is None and row.range_m == 4.0
 
 
-def test_unsorted_times_and_other_models_are_refused():
+def test_unsorted_times_mismatched_lengths_and_no_series():
     t = np.array([0.0, 0.2, 0.1])
     with pytest.raises(ValueError, match="non-decreasing"):
         filter_trajectories([(t, np.zeros((3, 2)))])
-    with pytest.raises(ValueError, match="constant-velocity"):
-        filter_trajectories([(np.arange(3.0), np.zeros((3, 2)))], model="unicycle")
+    with pytest.raises(ValueError, match="differ in length"):
+        filter_trajectories([(np.arange(3.0), np.zeros((4, 2)))])
+    with pytest.raises(ValueError, match="motion model"):
+        filter_trajectories([(np.arange(3.0), np.zeros((3, 2)))], model="bicycle")
     empty = filter_trajectories([])
     assert len(empty) == 0 and empty.x.shape == (0, 4)

@@ -73,13 +73,19 @@ def test_streamed_and_kept_outputs_agree_and_batch_size_does_not_matter(tmp_path
     assert kept.metrics["pooled_rmse"] < 0.9 * np.sqrt(2.0) * TRUE_M  # below the raw 2-D measurement error
 
 
-def test_pf_and_unicycle_keep_the_per_id_path(tmp_path, log):
+def test_pf_keeps_the_per_id_path_and_unicycle_is_batched(tmp_path, log):
     truth, meas = log
     small = {i: meas[i] for i in (3, 13)}
     pf = track_all(small, "pf", NOMINAL_M, truth=truth, seed=4)
     again = track_all(small, "pf", NOMINAL_M, truth=truth, seed=4)
     np.testing.assert_array_equal(pf.estimates[3].x, again.estimates[3].x)
-    uni = track_all(small, "fixed", NOMINAL_M, truth=truth, model="unicycle")
+    assert pf.estimates[3].method == "pf"
+    uni = track_all(meas, "sdae", NOMINAL_M, truth=truth, model="unicycle", batch_rows=100)
+    for i, (t, z) in meas.items():
+        if len(t) >= 2:
+            single = filter_trajectory(t, z, "unicycle", make_r_estimator("sdae"), nominal_sigma_m=NOMINAL_M)
+            np.testing.assert_allclose(uni.estimates[i].x, single.x, rtol=1e-9, atol=1e-12)
+            np.testing.assert_allclose(uni.estimates[i].P, single.P, rtol=1e-9, atol=1e-12)
     assert uni.estimates[13].model == "unicycle" and np.isfinite(uni.metrics["pooled_rmse"])
 
 
