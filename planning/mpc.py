@@ -193,13 +193,21 @@ class MpcSettings:
         if bad:
             raise ValueError(f"invalid MPC settings: {', '.join(f'{b}={getattr(self, b)!r}' for b in bad)}")
         if isinstance(self.roadmap, dict):  # from a scenario file's [planner.roadmap] table
-            object.__setattr__(self, "roadmap", RoadmapSettings(**self.roadmap))
+            object.__setattr__(self, "roadmap", _sub_settings(RoadmapSettings, self.roadmap, "roadmap"))
         if isinstance(self.shield, dict):  # from a [planner.shield] table
-            object.__setattr__(self, "shield", ShieldSettings(**self.shield))
+            object.__setattr__(self, "shield", _sub_settings(ShieldSettings, self.shield, "shield"))
         elif self.shield is True:
             object.__setattr__(self, "shield", ShieldSettings())
         elif self.shield is not False and not isinstance(self.shield, ShieldSettings):
             raise ValueError(f"invalid MPC settings: shield={self.shield!r} (true, false or a table)")
+
+
+def _sub_settings(cls: type, table: dict[str, Any], name: str) -> Any:
+    """A settings dataclass from a sub-table of the MPC's settings; an unknown key is named with the known ones."""
+    known = {f.name for f in dataclasses.fields(cls)}
+    if unknown := sorted(set(table) - known):
+        raise ValueError(f"invalid MPC settings: {name}.{unknown[0]} is unknown; expected some of {sorted(known)}")
+    return cls(**table)
 
 
 # ==============================================================================================================

@@ -651,4 +651,8 @@ def _main(argv: Sequence[str] | None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    # ``python -m sim.cli`` runs this file as ``__main__``; the commands import ``sim.cli`` (CliError and the
+    # error path), a second copy of this module: run that one's main so that both are the same
+    from sim.cli import main as _main
+
+    sys.exit(_main())

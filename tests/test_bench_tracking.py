@@ -56,6 +56,8 @@ def test_oracle_anees_inside_bounds():
     n_eff = len(SEEDS) * SETTINGS.n_steps // bt.NEES_DECORRELATION_STEPS
     lo, hi = chi2_average_bounds(2, n_eff)
     assert lo <= anees <= hi, f"oracle ANEES {anees:.3f} outside [{lo:.3f}, {hi:.3f}]"
+    ratio = table.mean(key, "oracle", "rmse") / bt.consistency_pcrb_rmse(SETTINGS, 0.1)
+    assert 0.93 < ratio < 1.07, f"oracle RMSE / PCRB {ratio:.3f}: the KF is efficient on its own model (measured 1.01)"
 
 
 def test_same_seed_same_numbers():

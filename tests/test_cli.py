@@ -135,3 +135,25 @@ def test_run_with_two_estimators_writes_one_episode_each_for_side_by_side_viewin
         ids.add(recording_summary(out / name / "recording.rrd")["recording_id"])
     assert len(ids) == 2  # two recordings, not one merged one
     assert main(["run", "paper_scenario3", "--estimator", "sdae,sdae", "--out", str(tmp_path / "x")]) == 2
+
+
+def test_python_dash_m_takes_the_same_error_path(tmp_path):
+    """``python -m sim.cli`` loads this module twice (as __main__ and as sim.cli): errors raised by commands that
+    import sim.cli (the sweep) must still end in one line and exit 2, not a traceback."""
+    import os
+    import subprocess
+    import sys
+
+    env = {**os.environ, "MUJOCO_GL": "disable"}
+    done = subprocess.run([sys.executable, "-m", "sim.cli", "sweep", str(tmp_path / "nope.toml")],
+                          capture_output=True, text=True, env=env, timeout=120)  # fmt: skip
+    assert done.returncode == 2
+    assert done.stderr.strip().splitlines() == [f"sdaenav: error: {tmp_path / 'nope.toml'}: no such sweep spec"]
+
+
+def test_an_unknown_key_in_a_planner_sub_table_is_named(tmp_path, capsys):
+    text = (SCENARIO_DIR / "paper_scenario3.toml").read_text() + '\n[planner.shield]\nlook_ahead_s = 1.0\n'
+    path = tmp_path / "s.toml"
+    path.write_text(text)
+    assert main(["run", str(path), "--out", str(tmp_path / "o"), "--no-record"]) == 2
+    assert "shield.look_ahead_s is unknown" in capsys.readouterr().err
