@@ -12,7 +12,9 @@ from __future__ import annotations
 import contextlib
 import functools
 import math
+import sys
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 from filterpy.kalman import KalmanFilter
@@ -20,13 +22,18 @@ from filterpy.kalman import KalmanFilter
 from estimation import models
 from estimation.r_estimators import DEFAULT_FLOOR_M2, clip_to_floor, clip_to_floor_batch
 
+if TYPE_CHECKING:
+    from estimation.imm import ImmSettings
+
 
 @dataclass(frozen=True)
 class TrackerSettings:
     """Settings of the EKF tracker and of :func:`filter_trajectory`.
 
     Attributes:
-        motion_model: ``"cv"`` (constant velocity) or ``"unicycle"`` (coordinated turn, eq. 7-8).
+        motion_model: ``"cv"`` (constant velocity), ``"unicycle"`` (coordinated turn, eq. 7-8) or ``"imm"`` (the
+            interacting multiple model of :mod:`estimation.imm`: constant velocity, coordinated turn and
+            near-stationary; its own process noises, ``accel_psd_m2ps3`` then only serves foreign tracks).
         accel_psd_m2ps3: PSD q of the white (longitudinal) acceleration noise [m^2/s^3].
         yaw_accel_psd_rad2ps3: PSD of the white angular acceleration noise, unicycle only [rad^2/s^3].
         gate_probability: probability mass of the chi-square validation gate (2 dof).
@@ -40,6 +47,8 @@ class TrackerSettings:
         unicycle_init_updates: updates a unicycle track spends as a CV filter before conversion.
         radius_m: obstacle radius reported in every :class:`TrackEstimate` [m].
         truth_match_m: a confirmed track takes the id of the nearest true obstacle within this distance [m].
+        imm_settings: settings of the IMM (``motion_model="imm"``): an ``estimation.imm.ImmSettings``, a table of
+            its fields (as a scenario's ``[estimator]`` table gives it) or ``None`` for its defaults.
     """
 
     motion_model: str = "cv"
@@ -55,9 +64,17 @@ class TrackerSettings:
     unicycle_init_updates: int = 3
     radius_m: float = 0.3
     truth_match_m: float = 1.0
+    imm_settings: ImmSettings | dict | None = None
 
     def __post_init__(self):
-        models.check_model(self.motion_model)
+        models.check_model(self.motion_model, models.TRACKER_MODELS)
+        if isinstance(self.imm_settings, dict):
+            from estimation.imm import ImmSettings  # here, not at the top: estimation.imm imports the tracker
+
+            imm_settings = dict(self.imm_settings)
+            if "initial_mode_probabilities" in imm_settings:  # a TOML array arrives as a list
+                imm_settings["initial_mode_probabilities"] = tuple(imm_settings["initial_mode_probabilities"])
+            object.__setattr__(self, "imm_settings", ImmSettings(**imm_settings))  # frozen: set once, here
         if not 0.0 < self.gate_probability < 1.0:
             raise ValueError(f"gate_probability must be in (0, 1), got {self.gate_probability}")
         if not 0.0 <= self.handover_probability < 1.0:
@@ -401,3 +418,51 @@ _H_I = {m: (models.measurement_matrix(m), np.eye(models.STATE_DIM[m])) for m in 
 for _h, _i in _H_I.values():
     _h.setflags(write=False)
     _i.setflags(write=False)
+
+
+# --------------------------------------------------------------------------------------------------------------
+# Stacked IMM: filterpy's IMMEstimator equations for N targets of m modes at once (estimation.imm holds the models)
+# --------------------------------------------------------------------------------------------------------------
+
+
+def imm_mixing_probabilities(mu: np.ndarray, M: np.ndarray) -> tuple[np.ndarray, np.ndarray]:  # noqa: N803
+    """Predicted mode probabilities cbar (N, m) and mixing weights omega (N, m, m) of mu (N, m), M (N, m, m).
+
+    filterpy's ``IMMEstimator._compute_mixing_probabilities``: cbar_j = sum_i mu_i M_ij,
+    omega_ij = M_ij mu_i / cbar_j (the weight of mode i in the initial condition of mode j).
+    """
+    cbar = np.einsum("ni,nij->nj", mu, M)
+    return cbar, M * mu[:, :, None] / cbar[:, None, :]
+
+
+def imm_mix(omega: np.ndarray, xm: np.ndarray, Pm: np.ndarray) -> tuple[np.ndarray, np.ndarray]:  # noqa: N803
+    """Mixed initial conditions (N, m, n), (N, m, n, n) of per-mode states xm (N, m, n) and covariances Pm.
+
+    filterpy's ``IMMEstimator.predict`` before the mode predictions: x0_j = sum_i omega_ij x_i,
+    P0_j = sum_i omega_ij ((x_i - x0_j)(x_i - x0_j)^T + P_i).
+    """
+    x0 = np.einsum("nij,nik->njk", omega, xm)
+    d = xm[:, None, :, :] - x0[:, :, None, :]  # (N, j, i, n): x_i - x0_j
+    spread = d[..., :, None] * d[..., None, :] + Pm[:, None]
+    return x0, np.einsum("nij,njikl->njkl", omega, spread)
+
+
+def imm_combine(mu: np.ndarray, xm: np.ndarray, Pm: np.ndarray) -> tuple[np.ndarray, np.ndarray]:  # noqa: N803
+    """Combined estimate x (N, n) and P (N, n, n) of the modes: x = sum_j mu_j x_j, P = sum_j mu_j (P_j + d d^T).
+
+    filterpy's ``IMMEstimator._compute_state_estimate`` with d = x_j - x.
+    """
+    x = np.einsum("nj,njk->nk", mu, xm)
+    d = xm - x[:, None, :]
+    return x, np.einsum("nj,njkl->nkl", mu, d[..., :, None] * d[..., None, :] + Pm)
+
+
+def gaussian_likelihood_2d(y: np.ndarray, S: np.ndarray) -> np.ndarray:  # noqa: N803
+    """N(y; 0, S) of 2-D innovations y (..., 2) with covariances S (..., 2, 2), floored at the smallest float.
+
+    The closed form of ``estimation.imm.ModeFilter.likelihood`` (the floor keeps the mode probabilities defined).
+    """
+    det = S[..., 0, 0] * S[..., 1, 1] - S[..., 0, 1] * S[..., 1, 0]
+    y0, y1 = y[..., 0], y[..., 1]
+    d2 = (S[..., 1, 1] * y0 * y0 - (S[..., 0, 1] + S[..., 1, 0]) * y0 * y1 + S[..., 0, 0] * y1 * y1) / det
+    return np.maximum(np.exp(-0.5 * d2) / (2.0 * math.pi * np.sqrt(det)), sys.float_info.min)

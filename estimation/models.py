@@ -20,6 +20,8 @@ import math
 import numpy as np
 
 MODELS = ("cv", "unicycle")  # names accepted wherever a motion model is chosen
+#: motion models of the multi-target tracker: these two and the IMM of :mod:`estimation.imm` (cv, turn, stationary)
+TRACKER_MODELS = (*MODELS, "imm")
 STATE_DIM = {"cv": 4, "unicycle": 5}  # state dimension of each model
 SMALL_TURN_RAD = 1e-3  # |omega dt| [rad] below which the turn terms use their Taylor series (no 0/0)
 MAX_HEADING_VAR_RAD2 = np.pi**2  # cap on the heading variance when converting a slow CV state [rad^2]
@@ -30,10 +32,10 @@ H_CV = np.array([[1.0, 0.0, 0.0, 0.0], [0.0, 1.0, 0.0, 0.0]])
 H_UNICYCLE = np.array([[1.0, 0.0, 0.0, 0.0, 0.0], [0.0, 1.0, 0.0, 0.0, 0.0]])
 
 
-def check_model(model: str) -> str:
-    """Return ``model`` if it is a known motion model, else raise ``ValueError`` listing the known ones."""
-    if model not in STATE_DIM:
-        raise ValueError(f"unknown motion model {model!r}; expected one of: {', '.join(MODELS)}")
+def check_model(model: str, known: tuple[str, ...] = MODELS) -> str:
+    """Return ``model`` if it is one of ``known`` (default the models of this module), else raise ``ValueError``."""
+    if model not in known:
+        raise ValueError(f"unknown motion model {model!r}; expected one of: {', '.join(known)}")
     return model
 
 

@@ -5,7 +5,9 @@
 future paths, the limit) and ``raw-cv`` (raw detections extrapolated at their finite-difference velocity, no
 filter). Every other name is the EKF tracker of :mod:`estimation.tracker` with that R estimator for its tracks
 (``fixed`` is the paper's conventional KF, ``sdae`` the project's SDAE-tuned EKF, ``sdae-paper`` the paper's
-literal eq. 15, ...). Factories import their modules on first use, so listing names does not load torch.
+literal eq. 15, ...). ``sdae-imm`` is the SDAE-tuned tracker whose tracks run the interacting multiple model of
+:mod:`estimation.imm` (``motion_model="imm"``; any tracker takes that setting too). Factories import their
+modules on first use, so listing names does not load torch.
 """
 
 from __future__ import annotations
@@ -22,6 +24,8 @@ NETWORK_R_NAMES = ("sdae", "sdae-paper", "sdae-sgd", "dae", "dae-paper")
 CLASSICAL_R_NAMES = ("fixed", "oracle", "sage-husa", "innovation", "vb")
 #: predictors of module ``estimation.predictors``: name -> class
 PREDICTOR_CLASSES = {"ground-truth-future": "GroundTruthFutureEstimator", "raw-cv": "RawCvEstimator"}
+#: trackers whose default motion model is the IMM: name -> R estimator name
+IMM_TRACKER_NAMES = {"sdae-imm": "sdae"}
 
 
 def _predictor_factory(cls_name: str) -> Callable[..., ObstacleEstimator]:
@@ -34,14 +38,14 @@ def _predictor_factory(cls_name: str) -> Callable[..., ObstacleEstimator]:
     return factory
 
 
-def _tracker_factory(r_name: str) -> Callable[..., ObstacleEstimator]:
+def _tracker_factory(r_name: str, **defaults: Any) -> Callable[..., ObstacleEstimator]:
     def factory(r_settings: dict[str, Any] | None = None, **settings: Any) -> ObstacleEstimator:
-        """The EKF tracker with ``r_name`` R estimation; ``settings`` are TrackerSettings fields."""
+        """The EKF tracker with ``r_name`` R estimation; ``settings`` are TrackerSettings fields (over ``defaults``)."""
         if r_name in NETWORK_R_NAMES:
             import estimation.sdae_r  # noqa: F401  (registers the network R estimators)
         from estimation.tracker import make_tracker
 
-        return make_tracker(r_name, r_settings, **settings)
+        return make_tracker(r_name, r_settings, **{**defaults, **settings})
 
     return factory
 
@@ -52,6 +56,7 @@ ESTIMATORS: FactoryRegistry[ObstacleEstimator] = FactoryRegistry(
         "ground-truth": GroundTruthEstimator,
         **{n: _predictor_factory(c) for n, c in PREDICTOR_CLASSES.items()},
         **{n: _tracker_factory(n) for n in CLASSICAL_R_NAMES + NETWORK_R_NAMES},
+        **{n: _tracker_factory(r, motion_model="imm") for n, r in IMM_TRACKER_NAMES.items()},
     },
 )
 register_estimator = ESTIMATORS.register

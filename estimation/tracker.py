@@ -3,7 +3,7 @@
 One tick of :class:`EkfTracker` reads top to bottom:
 
 1. predict every track to the tick time with its motion model (``"cv"`` or ``"unicycle"``, see
-   :mod:`estimation.models`), one stacked batch per model;
+   :mod:`estimation.models`, or the IMM of :mod:`estimation.imm`), one stacked batch per model;
 2. gate each track-detection pair and assign them (:mod:`estimation.association`: chi-square gate on the
    Mahalanobis distance, global nearest neighbour on d^2 + ln det S), confirmed tracks first, then tentative
    ones on the leftover detections;
@@ -19,6 +19,13 @@ are returned. A unicycle track starts life as a constant-velocity filter: its he
 from a single position, so after ``unicycle_init_updates`` updates the CV state is converted
 (``models.cv_to_unicycle``).
 
+With ``motion_model="imm"`` every track is the interacting multiple model of :mod:`estimation.imm` (constant
+velocity, coordinated turn, near-stationary on [x, y, vx, vy, omega]), stacked like the others: per-mode states
+(C, 3, 5), covariances (C, 3, 5, 5) and mode probabilities (C, 3), one mixing, predict and update per tick
+(filterpy's ``IMMEstimator`` equations, :mod:`estimation.kalman`); the slot's x and P hold the combined estimate,
+which gating, association, hand-over, the R estimators and the outputs see. Its paths are the IMM mixture
+prediction (``estimation.imm.predict_path``).
+
 The module is one idea of four: the Kalman maths are in :mod:`estimation.kalman`, association in
 :mod:`estimation.association`, offline filtering of recorded trajectories (:func:`filter_trajectory`,
 :func:`~estimation.trajectory_filter.filter_trajectories`) in :mod:`estimation.trajectory_filter`; their names
@@ -27,6 +34,7 @@ are re-exported here, where other code imports them from.
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable
 from dataclasses import dataclass, fields
 
@@ -61,6 +69,10 @@ from estimation.kalman import (  # noqa: F401 - re-exported
     _unicycle_paths,
     _unicycle_states_to_cv,
     filter_states,
+    gaussian_likelihood_2d,
+    imm_combine,
+    imm_mix,
+    imm_mixing_probabilities,
     predict_filter_paths,
     predict_filters,
     safe_r_batch,
@@ -78,6 +90,26 @@ from estimation.trajectory_filter import (  # noqa: F401 - re-exported
 # --------------------------------------------------------------------------------------------------------------
 # Multi-obstacle tracker
 # --------------------------------------------------------------------------------------------------------------
+
+N_IMM_MODES = 3  # modes of the IMM (estimation.imm.MODES: cv, ct, stationary)
+IMM_BIRTH_DT_S = 0.1  # step of the mode transition matrix a new IMM track starts with [s] (as ImmTrackFilter)
+
+
+@functools.lru_cache(maxsize=32)
+def _imm_step_constants(dt_s: float, settings) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Read-only F (3, 5, 5), Q (3, 5, 5) and M (3, 3) of the IMM's modes over ``dt_s`` (cached: ticks share dt).
+
+    F of the coordinated turn is a placeholder (its Jacobian at the zero state): it depends on each track's mean.
+    """
+    import estimation.imm as imm  # here, not at the top: estimation.imm imports this module (FilterResult)
+
+    zero = np.zeros(imm.STATE_DIM)
+    f = np.array([imm.mode_motion(mode, zero, dt_s)[1] for mode in imm.MODES])
+    q = np.array([imm.process_noise(mode, dt_s, settings) for mode in imm.MODES])
+    m = imm.transition_matrix(dt_s, settings)
+    for arr in (f, q, m):
+        arr.setflags(write=False)
+    return f, q, m
 
 
 @dataclass(frozen=True)
@@ -132,6 +164,13 @@ class EkfTracker(ObstacleEstimator):
         r_factory: Callable[[], MeasurementNoiseEstimator] | None = None,
     ):
         self.settings = settings or TrackerSettings()
+        self._imm = None  # the module estimation.imm when every track is an IMM
+        if self.settings.motion_model == "imm":
+            import estimation.imm  # here, not at the top: estimation.imm imports this module (FilterResult)
+
+            self._imm = estimation.imm
+            self.imm_settings = self.settings.imm_settings or estimation.imm.ImmSettings()
+            self._imm_ct = estimation.imm.MODES.index("ct")
         self.r_factory = r_factory or (lambda: make_r_estimator("fixed"))
         self.gate_d2 = gate_threshold(self.settings.gate_probability)  # chi2.ppf(p, 2)
         self.handover_d2 = gate_threshold(self.settings.handover_probability)
@@ -155,6 +194,9 @@ class EkfTracker(ObstacleEstimator):
         self._n_hits = np.zeros(n, dtype=np.int64)  # ticks since birth (entries of the hits list)
         self._track_id = np.full(n, -1, dtype=np.int64)  # -1: tentative
         self._used = np.zeros(n, dtype=bool)
+        m = N_IMM_MODES  # IMM per slot: per-mode x and P, mode probabilities mu, cbar, and the last step's M
+        self._xm, self._Pm = np.zeros((n, m, 5)), np.zeros((n, m, 5, 5))
+        self._mu, self._cbar, self._M = np.zeros((n, m)), np.zeros((n, m)), np.zeros((n, m, m))
         self._order: list[int] = []
         self._next_id = 0
         self.r_batch.reset(n)
@@ -166,7 +208,7 @@ class EkfTracker(ObstacleEstimator):
             old = len(self._used)
             grow = max(old, 1)
             for name in ("x", "P", "_unicycle", "_t", "_n_updates", "last_r", "_last_update", "_born", "_hits",
-                         "_n_hits", "_track_id", "_used"):  # fmt: skip
+                         "_n_hits", "_track_id", "_used", "_xm", "_Pm", "_mu", "_cbar", "_M"):  # fmt: skip
                 arr = getattr(self, name)
                 pad = np.full((grow, *arr.shape[1:]), -1 if name == "_track_id" else 0, dtype=arr.dtype)
                 setattr(self, name, np.concatenate([arr, pad]))
@@ -182,10 +224,11 @@ class EkfTracker(ObstacleEstimator):
         """Snapshots of every live track (tentative ones too), in track order."""
         out = []
         for slot in self._order:
-            n = 5 if self._unicycle[slot] else 4
+            n = 5 if self._unicycle[slot] or self._imm is not None else 4
+            model = "imm" if self._imm is not None else "unicycle" if self._unicycle[slot] else "cv"
             tid = int(self._track_id[slot])
             out.append(ObstacleTrack(
-                None if tid < 0 else tid, "unicycle" if self._unicycle[slot] else "cv", self.x[slot, :n, 0].copy(),
+                None if tid < 0 else tid, model, self.x[slot, :n, 0].copy(),
                 self.P[slot, :n, :n].copy(), self.last_r[slot].copy(), float(self._last_update[slot]),
                 float(self._born[slot]), tuple(self._hits[slot, : self._n_hits[slot]].tolist()),
             ))  # fmt: skip
@@ -230,6 +273,10 @@ class EkfTracker(ObstacleEstimator):
         slots = order[t - self._t[order] > 0.0]
         if slots.size == 0:
             return
+        if self._imm is not None:
+            self._predict_imm(slots, t)
+            self._t[slots] = t
+            return
         s = self.settings
         uni = self._unicycle[slots]
         any_uni = bool(uni.any())
@@ -252,6 +299,52 @@ class EkfTracker(ObstacleEstimator):
             self.P[un] = F @ self.P[un] @ F.swapaxes(-1, -2) + Q
         self._t[slots] = t
 
+    def _predict_imm(self, slots: np.ndarray, t: float) -> None:
+        """IMM prediction of ``slots`` to ``t``: mix the modes, predict each with its model, combine (filterpy's).
+
+        As ``estimation.imm.ImmTrackFilter.predict``: M of this step's dt, cbar and omega from the posterior mode
+        probabilities, the mixed initial conditions, x = f(x), P = F P F^T + Q per mode (the coordinated turn an
+        EKF, F its Jacobian at the mixed mean), and the combined prior weighted by the (unchanged) mu.
+        """
+        imm, ct = self._imm, self._imm_ct
+        dts = (t - self._t[slots]).tolist()
+        consts = [_imm_step_constants(dt, self.imm_settings) for dt in dts]  # (F, Q, M) per slot, cached per dt
+        F = np.array([c[0] for c in consts])  # noqa: N806 - filterpy's names
+        Q = np.array([c[1] for c in consts])  # noqa: N806
+        M = np.array([c[2] for c in consts])  # noqa: N806
+        cbar, omega = imm_mixing_probabilities(self._mu[slots], M)
+        x0, P0 = imm_mix(omega, self._xm[slots], self._Pm[slots])  # noqa: N806
+        x = (F @ x0[..., None])[..., 0]
+        for n, dt in enumerate(dts):  # the coordinated turn is nonlinear: its own motion and Jacobian per track
+            x[n, ct], F[n, ct] = imm.ct_motion_and_jacobian(x0[n, ct], dt)
+        P = F @ P0 @ F.swapaxes(-1, -2) + Q  # noqa: N806
+        self._xm[slots], self._Pm[slots], self._cbar[slots], self._M[slots] = x, P, cbar, M
+        xc, pc = imm_combine(self._mu[slots], x, P)
+        self.x[slots, :, 0], self.P[slots] = xc, pc
+
+    def _update_imm(self, slots: np.ndarray, z: np.ndarray, r: np.ndarray) -> np.ndarray:
+        """IMM update of ``slots`` with z (U, 2) and R (U, 2, 2): every mode (Joseph form), then mu; returns ok (U,).
+
+        As filterpy's ``IMMEstimator.update``: each mode's Kalman update with the same z and R, mu = cbar L / sum,
+        cbar and omega again from the new mu (with the last step's M), and the combined posterior. A slot with any
+        non-finite result keeps its prior.
+        """
+        u, m = len(slots), N_IMM_MODES
+        H, I = _H_I["unicycle"]  # noqa: N806, E741 - filterpy's names (H picks x, y of a 5-state)
+        x, P = self._xm[slots].reshape(u * m, 5, 1), self._Pm[slots].reshape(u * m, 5, 5)  # noqa: N806
+        zz, rr = np.repeat(z, m, axis=0).reshape(-1, 2, 1), np.repeat(r, m, axis=0)
+        y, S, _, _, x_post, P_post = _joseph_update(x, P, zz, rr, H, I)  # noqa: N806
+        mu = self._cbar[slots] * gaussian_likelihood_2d(y[..., 0], S).reshape(u, m)
+        mu /= mu.sum(axis=1, keepdims=True)
+        x_post, P_post = x_post.reshape(u, m, 5), P_post.reshape(u, m, 5, 5)  # noqa: N806
+        ok = np.isfinite(x_post).all(axis=(1, 2)) & np.isfinite(P_post).all(axis=(1, 2, 3)) & np.isfinite(mu).all(1)
+        good = slots[ok]
+        self._xm[good], self._Pm[good], self._mu[good] = x_post[ok], P_post[ok], mu[ok]
+        self._cbar[good] = imm_mixing_probabilities(mu[ok], self._M[good])[0]
+        xc, pc = imm_combine(mu[ok], x_post[ok], P_post[ok])
+        self.x[good, :, 0], self.P[good] = xc, pc
+        return ok
+
     def _update(self, order, updates, detections, z_pred, hph, tick: EstimatorInput) -> None:
         """Update each (track index, detection index) with R from one call of the batch estimator for all.
 
@@ -267,7 +360,9 @@ class EkfTracker(ObstacleEstimator):
         ctx = self._context(z, z_pred[rows], hph[rows], tick)
         r = safe_r_batch(self.r_batch.estimate(slots, ctx), self.last_r[slots])
         uni = self._unicycle[slots]
-        if not uni.any() or uni.all():  # one motion model (always so for a CV tracker): one batch
+        if self._imm is not None:
+            ok = self._update_imm(slots, z, r)
+        elif not uni.any() or uni.all():  # one motion model (always so for a CV tracker): one batch
             ok = self._joseph(slots, z, r, "unicycle" if uni[0] else "cv")
         else:
             ok = np.zeros(len(slots), dtype=bool)
@@ -337,6 +432,19 @@ class EkfTracker(ObstacleEstimator):
         self._hits[slot, 0], self._n_hits[slot] = True, 1
         self._track_id[slot] = -1
         self._order.append(slot)
+        if self._imm is not None:
+            self._birth_imm(slot, var)
+
+    def _birth_imm(self, slot: int, pos_var_m2: float) -> None:
+        """Start the IMM of a new track at the slot's position, as ``estimation.imm.ImmTrackFilter`` does."""
+        s = self.imm_settings
+        self.P[slot] = np.diag([pos_var_m2, pos_var_m2, s.init_speed_sigma_mps**2, s.init_speed_sigma_mps**2,
+                                s.init_yaw_rate_sigma_radps**2])  # fmt: skip
+        self._xm[slot], self._Pm[slot] = self.x[slot, :, 0], self.P[slot]
+        mu = np.asarray(s.initial_mode_probabilities, dtype=float)
+        self._mu[slot] = mu / mu.sum()
+        self._M[slot] = self._imm.transition_matrix(IMM_BIRTH_DT_S, s)
+        self._cbar[slot] = self._mu[slot] @ self._M[slot]
 
     # ----- lifecycle ----------------------------------------------------------------------------------------
     def _confirm_and_delete(self, t_s: float) -> None:
@@ -459,6 +567,24 @@ class EkfTracker(ObstacleEstimator):
         ids = np.asarray(tick.truth.ids).tolist()
         return [int(ids[k]) if ok else None for k, ok in zip(dist.argmin(axis=1).tolist(), inside, strict=True)]
 
+    def _imm_paths(
+        self, slots: np.ndarray, first: np.ndarray, horizon_steps: int, dt_s: float
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """IMM mixture paths (N, K, 2), (N, K, 2, 2) of ``slots`` at ``first`` + k dt_s after each slot's time.
+
+        ``estimation.imm.predict_path`` of each track's per-mode posterior (each mode by its own model, combined
+        with the current mode probabilities).
+        """
+        imm = self._imm
+        steps = dt_s * np.arange(horizon_steps)
+        out = []
+        for n, slot in enumerate(slots.tolist()):
+            posterior = imm.ImmSnapshot(
+                float(self._t[slot]), self._xm[slot], self._Pm[slot], self._mu[slot], self.imm_settings
+            )
+            out.append(imm.predict_path(posterior, first[n] + steps))
+        return np.array([m for m, _ in out]), np.array([c for _, c in out])
+
     def predict_paths(
         self, tracks: list[TrackEstimate], horizon_steps: int, dt_s: float, t_s: float
     ) -> list[PredictedPath]:
@@ -466,7 +592,8 @@ class EkfTracker(ObstacleEstimator):
 
         Tracks this tracker does not hold (e.g. made elsewhere) fall back to the constant-velocity prediction
         with the same acceleration PSD. The held ones are predicted in one batch per motion model (closed form over
-        the horizon for CV, step by step for the unicycle; :func:`predict_filter_paths` does the same for filters).
+        the horizon for CV, step by step for the unicycle; :func:`predict_filter_paths` does the same for filters);
+        IMM tracks by the IMM's mixture prediction.
         """
         if horizon_steps < 1:
             raise ValueError(f"horizon_steps must be >= 1, got {horizon_steps}")
@@ -483,6 +610,9 @@ class EkfTracker(ObstacleEstimator):
             first = np.maximum(float(times[0]) - self._t[slots], 0.0)  # a filter may sit before t_s
             uni = self._unicycle[slots]
             parts = [(False, slice(None))] if not uni.any() else [(False, ~uni), (True, uni)]
+            if self._imm is not None:
+                parts = []
+                means[:], covs[:] = self._imm_paths(slots, first, horizon_steps, dt_s)
             for is_uni, part in parts:
                 n, predict = (5, _unicycle_paths) if is_uni else (4, _cv_paths)
                 sl = slots[part]
