@@ -34,7 +34,7 @@ from filterpy.kalman import IMMEstimator, KalmanFilter
 from estimation import models
 from estimation.r_base import MeasurementNoiseEstimator, RContext
 from estimation.r_estimators import DEFAULT_FLOOR_M2, FixedR, clip_to_floor
-from estimation.tracker import FilterResult
+from estimation.trajectory_filter import FilterResult, checked_series
 
 MODES = ("cv", "ct", "stationary")  # the models, in the order of the mode probabilities
 STATE_DIM = 5  # [x, y, vx, vy, omega]
@@ -348,13 +348,8 @@ def filter_trajectory_imm(
         true_sigma_m: true sigma [m] (scalar or (T,)) for the oracle, or ``None``.
         snapshot_steps: steps whose per-model posterior is kept in ``snapshots`` (for :func:`predict_path`).
     """
-    times = np.asarray(times_s, dtype=float).ravel()
-    z_all = np.asarray(measurements_m, dtype=float).reshape(-1, 2)
+    times, z_all = checked_series(times_s, measurements_m)
     n = len(times)
-    if len(z_all) != n:
-        raise ValueError(f"times ({n}) and measurements ({len(z_all)}) differ in length")
-    if np.any(np.diff(times) < 0):
-        raise ValueError("times must be non-decreasing")
     nominal = np.broadcast_to(np.asarray(nominal_sigma_m, dtype=float), (n,))
     true_sigma = None if true_sigma_m is None else np.broadcast_to(np.asarray(true_sigma_m, dtype=float), (n,))
     est = r_estimator or FixedR()

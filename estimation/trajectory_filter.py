@@ -100,6 +100,17 @@ def _make_filter(method: str, z, t_s, var, settings, pf_settings, rng):
     raise ValueError(f"unknown method {method!r}; expected 'ekf' or 'pf'")
 
 
+def checked_series(times_s, measurements_m) -> tuple[np.ndarray, np.ndarray]:
+    """Times (T,) and measurements (T, 2) of one series as float arrays; unequal lengths or times going back raise."""
+    times = np.asarray(times_s, dtype=float).ravel()
+    z_all = np.asarray(measurements_m, dtype=float).reshape(-1, 2)
+    if len(z_all) != len(times):
+        raise ValueError(f"times ({len(times)}) and measurements ({len(z_all)}) differ in length")
+    if np.any(np.diff(times) < 0):
+        raise ValueError("times must be non-decreasing")
+    return times, z_all
+
+
 def filter_trajectory(
     times_s,
     measurements_m,
@@ -135,13 +146,8 @@ def filter_trajectory(
     settings = settings or TrackerSettings()
     if model is not None:
         settings = replace(settings, motion_model=model)
-    times = np.asarray(times_s, dtype=float).ravel()
-    z_all = np.asarray(measurements_m, dtype=float).reshape(-1, 2)
+    times, z_all = checked_series(times_s, measurements_m)
     n = len(times)
-    if len(z_all) != n:
-        raise ValueError(f"times ({n}) and measurements ({len(z_all)}) differ in length")
-    if np.any(np.diff(times) < 0):
-        raise ValueError("times must be non-decreasing")
     nominal = _per_step(nominal_sigma_m, n, "nominal_sigma_m")
     true_sigma = _per_step(true_sigma_m, n, "true_sigma_m")
     ranges = _sensor_ranges(sensor_xy_m, z_all)
