@@ -1,14 +1,15 @@
 """Tracker speed: one ``EkfTracker.step`` and one ``predict_paths`` call with 8 and with 32 confirmed tracks.
 
-Run: ``.venv/bin/python benchmarks/bench_tracker.py [--ticks 500] [--repeats 1] [--tracks 8,32] [--save out.npz]``.
+Run: ``.venv/bin/python benchmarks/bench_tracker.py [--ticks 500] [--repeats 1] [--tracks 8,32] [--models cv,unicycle]
+[--save out.npz]`` (``--models cv,unicycle,imm`` adds the interacting multiple model of ``estimation.imm``).
 
 Scenario: N obstacles in parallel lanes 3 m apart, each at its own constant velocity, detected every tick
 (0.1 s) with white noise of 0.05 m and in a shuffled order; the tracker (``fixed`` and ``sdae`` R, motion models
-``cv`` and ``unicycle``) warms up 20 ticks so all N tracks are confirmed, then ``step`` and
-``predict_paths(tracks, 10, 0.1, t)`` are timed per call over ``--ticks`` ticks (median and p90 in microseconds).
-Prints its figures and PASS/FAIL lines for the bars of issue 7 part 6, "one tracker tick with 8 tracks under
-0.4 ms and with 32 tracks under 1.2 ms" (median ``step`` of ``sdae``, each motion model; ``step + predict`` is
-printed beside it); asserts nothing.
+``cv`` and ``unicycle`` by default, ``--models`` picks them) warms up 20 ticks so all N tracks are confirmed, then
+``step`` and ``predict_paths(tracks, 10, 0.1, t)`` are timed per call over ``--ticks`` ticks (median and p90 in
+microseconds). Prints its figures and PASS/FAIL lines for the bars of issue 7 part 6, "one tracker tick with 8
+tracks under 0.4 ms and with 32 tracks under 1.2 ms" (median ``step`` of ``sdae``, each motion model;
+``step + predict`` is printed beside it); asserts nothing.
 
 ``--save`` writes every tracker output of the run (track ids, positions, velocities, covariances, R, predicted
 paths per tick) to an ``.npz``, so two versions of the tracker can be compared number for number (the 8-track
@@ -35,7 +36,7 @@ WARMUP_TICKS = 20
 HORIZON_STEPS = 10
 BAR_US = {8: 400.0, 32: 1200.0}  # issue 7 part 6: median tick per track count [us]
 R_NAMES = ("fixed", "sdae")
-MODELS = ("cv", "unicycle")
+MODELS = ("cv", "unicycle")  # the default of --models
 
 
 def scenario(n_ticks: int, seed: int = 0, n_obstacles: int = 8):
@@ -101,6 +102,7 @@ def main() -> None:
     parser.add_argument("--ticks", type=int, default=500, help="timed ticks per run (after the warm-up)")
     parser.add_argument("--repeats", type=int, default=1, help="runs per configuration (times are pooled)")
     parser.add_argument("--tracks", default="8,32", help="comma-separated obstacle counts")
+    parser.add_argument("--models", default=",".join(MODELS), help="comma-separated motion models (cv, unicycle, imm)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--save", default=None, help="write every output of the first run to this .npz")
     args = parser.parse_args()
@@ -113,7 +115,7 @@ def main() -> None:
         print(f"{'R':>6} {'model':>9} {'tracks':>6} | {'step med':>9} {'p90':>8} | {'predict med':>11} {'p90':>8} |"
               f" {'step+predict med':>16}  [us]")  # fmt: skip
         for r_name in R_NAMES:
-            for model in MODELS:
+            for model in args.models.split(","):
                 steps, preds = [], []
                 for rep in range(args.repeats):
                     rec = record if rep == 0 else None

@@ -40,7 +40,7 @@ from dataclasses import dataclass, fields
 
 import numpy as np
 
-from estimation import models
+from estimation import imm, models
 from estimation.association import (  # noqa: F401 - re-exported
     OUT_OF_GATE_COST,
     _finite_detections,
@@ -101,8 +101,6 @@ def _imm_step_constants(dt_s: float, settings) -> tuple[np.ndarray, np.ndarray, 
 
     F of the coordinated turn is a placeholder (its Jacobian at the zero state): it depends on each track's mean.
     """
-    import estimation.imm as imm  # here, not at the top: estimation.imm imports this module (FilterResult)
-
     zero = np.zeros(imm.STATE_DIM)
     f = np.array([imm.mode_motion(mode, zero, dt_s)[1] for mode in imm.MODES])
     q = np.array([imm.process_noise(mode, dt_s, settings) for mode in imm.MODES])
@@ -118,8 +116,8 @@ class ObstacleTrack:
 
     Attributes:
         track_id: stable id once confirmed, ``None`` while tentative.
-        model: the filter's current motion model (a unicycle track starts as ``"cv"``).
-        x: (n,) state in that model.
+        model: the filter's current motion model (a unicycle track starts as ``"cv"``; ``"imm"`` for an IMM).
+        x: (n,) state in that model (an IMM's combined estimate of [x, y, vx, vy, omega]).
         P: (n, n) its covariance.
         last_r: R used at the last update (also the R of the gate) [m^2].
         last_update_s: time of the last update (or birth) [s].
@@ -146,7 +144,8 @@ class EkfTracker(ObstacleEstimator):
     """Multi-obstacle EKF tracker: gating, GNN association, per-track R estimates, M-of-N birth, timed deletion.
 
     Every track is a row ("slot") of stacked arrays: state x (C, 5, 1) and covariance P (C, 5, 5) (a CV track uses
-    the leading 4 x 4 block), filter time, last R, bookkeeping; ``_order`` lists the live slots in track order (the
+    the leading 4 x 4 block; an IMM track holds its combined estimate there and its modes in ``_xm``, ``_Pm``,
+    ``_mu``), filter time, last R, bookkeeping; ``_order`` lists the live slots in track order (the
     order of birth, which association ties and outputs follow). The R estimates of all tracks come from one
     :class:`~estimation.r_base.BatchNoiseEstimator` (row = slot) per tick. Slots of deleted tracks are reused.
 
@@ -164,13 +163,11 @@ class EkfTracker(ObstacleEstimator):
         r_factory: Callable[[], MeasurementNoiseEstimator] | None = None,
     ):
         self.settings = settings or TrackerSettings()
-        self._imm = None  # the module estimation.imm when every track is an IMM
-        if self.settings.motion_model == "imm":
-            import estimation.imm  # here, not at the top: estimation.imm imports this module (FilterResult)
-
-            self._imm = estimation.imm
-            self.imm_settings = self.settings.imm_settings or estimation.imm.ImmSettings()
-            self._imm_ct = estimation.imm.MODES.index("ct")
+        self._is_imm = self.settings.motion_model == "imm"  # every track is an IMM
+        if self._is_imm:
+            self.imm_settings = self.settings.imm_settings or imm.ImmSettings()
+            self.imm_prediction_settings = self.settings.imm_prediction_settings or self.imm_settings
+            self._imm_ct = imm.MODES.index("ct")
         self.r_factory = r_factory or (lambda: make_r_estimator("fixed"))
         self.gate_d2 = gate_threshold(self.settings.gate_probability)  # chi2.ppf(p, 2)
         self.handover_d2 = gate_threshold(self.settings.handover_probability)
@@ -224,8 +221,8 @@ class EkfTracker(ObstacleEstimator):
         """Snapshots of every live track (tentative ones too), in track order."""
         out = []
         for slot in self._order:
-            n = 5 if self._unicycle[slot] or self._imm is not None else 4
-            model = "imm" if self._imm is not None else "unicycle" if self._unicycle[slot] else "cv"
+            n = 5 if self._unicycle[slot] or self._is_imm else 4
+            model = "imm" if self._is_imm else "unicycle" if self._unicycle[slot] else "cv"
             tid = int(self._track_id[slot])
             out.append(ObstacleTrack(
                 None if tid < 0 else tid, model, self.x[slot, :n, 0].copy(),
@@ -273,7 +270,7 @@ class EkfTracker(ObstacleEstimator):
         slots = order[t - self._t[order] > 0.0]
         if slots.size == 0:
             return
-        if self._imm is not None:
+        if self._is_imm:
             self._predict_imm(slots, t)
             self._t[slots] = t
             return
@@ -306,12 +303,15 @@ class EkfTracker(ObstacleEstimator):
         probabilities, the mixed initial conditions, x = f(x), P = F P F^T + Q per mode (the coordinated turn an
         EKF, F its Jacobian at the mixed mean), and the combined prior weighted by the (unchanged) mu.
         """
-        imm, ct = self._imm, self._imm_ct
+        ct = self._imm_ct
         dts = (t - self._t[slots]).tolist()
-        consts = [_imm_step_constants(dt, self.imm_settings) for dt in dts]  # (F, Q, M) per slot, cached per dt
-        F = np.array([c[0] for c in consts])  # noqa: N806 - filterpy's names
-        Q = np.array([c[1] for c in consts])  # noqa: N806
-        M = np.array([c[2] for c in consts])  # noqa: N806
+        if len(set(dts)) == 1:  # the usual case: every track was last predicted at the previous tick
+            consts = _imm_step_constants(dts[0], self.imm_settings)
+            F, Q, M = (np.broadcast_to(c, (len(dts), *c.shape)) for c in consts)  # noqa: N806 - filterpy's names
+            F = F.copy()  # noqa: N806 - the turn's block is filled per track below
+        else:
+            consts = [_imm_step_constants(dt, self.imm_settings) for dt in dts]  # (F, Q, M) per slot, cached per dt
+            F, Q, M = (np.array([c[i] for c in consts]) for i in range(3))  # noqa: N806
         cbar, omega = imm_mixing_probabilities(self._mu[slots], M)
         x0, P0 = imm_mix(omega, self._xm[slots], self._Pm[slots])  # noqa: N806
         x = (F @ x0[..., None])[..., 0]
@@ -360,7 +360,7 @@ class EkfTracker(ObstacleEstimator):
         ctx = self._context(z, z_pred[rows], hph[rows], tick)
         r = safe_r_batch(self.r_batch.estimate(slots, ctx), self.last_r[slots])
         uni = self._unicycle[slots]
-        if self._imm is not None:
+        if self._is_imm:
             ok = self._update_imm(slots, z, r)
         elif not uni.any() or uni.all():  # one motion model (always so for a CV tracker): one batch
             ok = self._joseph(slots, z, r, "unicycle" if uni[0] else "cv")
@@ -432,7 +432,7 @@ class EkfTracker(ObstacleEstimator):
         self._hits[slot, 0], self._n_hits[slot] = True, 1
         self._track_id[slot] = -1
         self._order.append(slot)
-        if self._imm is not None:
+        if self._is_imm:
             self._birth_imm(slot, var)
 
     def _birth_imm(self, slot: int, pos_var_m2: float) -> None:
@@ -443,7 +443,7 @@ class EkfTracker(ObstacleEstimator):
         self._xm[slot], self._Pm[slot] = self.x[slot, :, 0], self.P[slot]
         mu = np.asarray(s.initial_mode_probabilities, dtype=float)
         self._mu[slot] = mu / mu.sum()
-        self._M[slot] = self._imm.transition_matrix(IMM_BIRTH_DT_S, s)
+        self._M[slot] = imm.transition_matrix(IMM_BIRTH_DT_S, s)
         self._cbar[slot] = self._mu[slot] @ self._M[slot]
 
     # ----- lifecycle ----------------------------------------------------------------------------------------
@@ -573,14 +573,13 @@ class EkfTracker(ObstacleEstimator):
         """IMM mixture paths (N, K, 2), (N, K, 2, 2) of ``slots`` at ``first`` + k dt_s after each slot's time.
 
         ``estimation.imm.predict_path`` of each track's per-mode posterior (each mode by its own model, combined
-        with the current mode probabilities).
+        with the current mode probabilities), with the process noise of ``imm_prediction_settings``.
         """
-        imm = self._imm
         steps = dt_s * np.arange(horizon_steps)
         out = []
         for n, slot in enumerate(slots.tolist()):
             posterior = imm.ImmSnapshot(
-                float(self._t[slot]), self._xm[slot], self._Pm[slot], self._mu[slot], self.imm_settings
+                float(self._t[slot]), self._xm[slot], self._Pm[slot], self._mu[slot], self.imm_prediction_settings
             )
             out.append(imm.predict_path(posterior, first[n] + steps))
         return np.array([m for m, _ in out]), np.array([c for _, c in out])
@@ -610,7 +609,7 @@ class EkfTracker(ObstacleEstimator):
             first = np.maximum(float(times[0]) - self._t[slots], 0.0)  # a filter may sit before t_s
             uni = self._unicycle[slots]
             parts = [(False, slice(None))] if not uni.any() else [(False, ~uni), (True, uni)]
-            if self._imm is not None:
+            if self._is_imm:
                 parts = []
                 means[:], covs[:] = self._imm_paths(slots, first, horizon_steps, dt_s)
             for is_uni, part in parts:

@@ -15,6 +15,8 @@ from estimation.tracker import EkfTracker, make_tracker
 DT_S = 0.1
 SIGMA_M = 0.05
 WIDE_GATE = 1.0 - 1e-12  # the filter comparisons must not depend on a detection falling outside the gate
+#: IMM process noise about as large as the CV tracker's (measured for the planner, see the README)
+PLANNING_IMM = {"cv_accel_psd_m2ps3": 0.5, "ct_accel_psd_m2ps3": 1.0, "stationary_pos_psd_m2ps": 0.05}
 
 
 def _circle(n: int, centre=(0.0, 0.0), radius_m=3.0, rate_radps=0.6, seed=3) -> tuple[np.ndarray, np.ndarray]:
@@ -192,3 +194,44 @@ def test_the_imm_tracker_keeps_the_estimator_contract(name):
     assert np.hypot(*(paths[0].means_m[-1] - [0.5 * DT_S * 39, 0.0])) < 0.3
     tracker.reset()
     assert tracker.step(_tick(0.0, np.zeros((0, 2)))) == []
+
+
+def _turning_target_imm_tracks(handover_probability):
+    """A target at 1 m/s that turns 90 degrees at once: the IMM track's gate misses, a second track starts on it.
+
+    With process noise large enough that the coasting track's gate grows over the new track's three hits (with the
+    IMM's own small noise, 0.003 m^2/s^3 for its CV mode, it does not, and neither a hand-over nor a drop happens).
+    """
+    tracker = make_tracker("fixed", motion_model="imm", handover_probability=handover_probability,
+                           imm_settings=dict(PLANNING_IMM))  # fmt: skip
+    counts, ids = [], set()
+    for k in range(40):
+        t = DT_S * k
+        xy = [t, 0.0] if t <= 2.0 else [2.0, 1.0 * (t - 2.0)]
+        est = tracker.step(EstimatorInput(t, np.array([xy]), np.zeros(2), 0.02))
+        counts.append(len(est))
+        ids.update(e.track_id for e in est)
+    return counts, ids
+
+
+def test_an_imm_track_is_handed_over_like_the_others():
+    counts, _ = _turning_target_imm_tracks(0.0)
+    assert max(counts) == 2  # without hand-over: the stale track coasts beside the new one
+    counts, ids = _turning_target_imm_tracks(0.9999)
+    assert max(counts) == 1 and ids == {0}  # one track throughout, and it keeps its id
+
+
+def test_prediction_settings_widen_the_paths_but_not_the_filter():
+    t, z = _circle(40)
+    plain = make_tracker("fixed", motion_model="imm")
+    wide = make_tracker("fixed", motion_model="imm", imm_prediction_settings=dict(PLANNING_IMM))
+    for tracker in (plain, wide):
+        tracker.reset()
+        for k in range(len(t)):
+            estimates = tracker.step(_tick(t[k], z[k : k + 1]))
+    np.testing.assert_array_equal(plain.tracks[0].x, wide.tracks[0].x)  # the filter is the same
+    (p_plain,) = plain.predict_paths(plain.estimates(), 20, DT_S, t[-1])
+    (p_wide,) = wide.predict_paths(estimates, 20, DT_S, t[-1])
+    # the same modes and weights propagated with more process noise: the same mean path in a wider cone
+    np.testing.assert_allclose(p_wide.means_m, p_plain.means_m, rtol=0, atol=1e-12)
+    assert np.all(np.linalg.eigvalsh(p_wide.covariances[-1] - p_plain.covariances[-1]) > 0.1)
