@@ -100,6 +100,17 @@ def _make_filter(method: str, z, t_s, var, settings, pf_settings, rng):
     raise ValueError(f"unknown method {method!r}; expected 'ekf' or 'pf'")
 
 
+def _single_model_settings(settings: TrackerSettings | None, model: str | None) -> TrackerSettings:
+    """The settings with ``model``; the IMM is refused (offline it is ``estimation.imm.filter_trajectory_imm``)."""
+    settings = settings or TrackerSettings()
+    if model is not None:
+        settings = replace(settings, motion_model=model)
+    if settings.motion_model not in ("cv", "unicycle"):
+        raise ValueError(f"motion model {settings.motion_model!r}: offline filtering here runs 'cv' or 'unicycle'; "
+                         "for the IMM use estimation.imm.filter_trajectory_imm")  # fmt: skip
+    return settings
+
+
 def checked_series(times_s, measurements_m) -> tuple[np.ndarray, np.ndarray]:
     """Times (T,) and measurements (T, 2) of one series as float arrays; unequal lengths or times going back raise."""
     times = np.asarray(times_s, dtype=float).ravel()
@@ -143,9 +154,7 @@ def filter_trajectory(
         pf_settings: :class:`estimation.pf.PfSettings` for ``method="pf"``.
         rng: generator of the particle filter (default: seeded from ``pf_settings.seed``).
     """
-    settings = settings or TrackerSettings()
-    if model is not None:
-        settings = replace(settings, motion_model=model)
+    settings = _single_model_settings(settings, model)
     times, z_all = checked_series(times_s, measurements_m)
     n = len(times)
     nominal = _per_step(nominal_sigma_m, n, "nominal_sigma_m")
@@ -408,9 +417,7 @@ def filter_trajectories(
         r_factory: zero-argument factory of fresh per-track estimators, for estimators without a batched twin.
         on_step: called after each step with the number of samples it processed (progress display).
     """
-    settings = settings or TrackerSettings()
-    if model is not None:
-        settings = replace(settings, motion_model=model)
+    settings = _single_model_settings(settings, model)
     est = _batch_of(r_estimator, r_factory)
     offsets, times, z_all = _flat_inputs(series)
     lengths = np.diff(offsets)
