@@ -377,13 +377,8 @@ class _Lockstep:
 
 def _flat_inputs(series: Sequence[tuple[np.ndarray, np.ndarray]]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Offsets (N+1,), times (R,) and measurements (R, 2) of N series, concatenated; times checked per series."""
-    times = [np.asarray(t, dtype=float).ravel() for t, _ in series]
-    z = [np.asarray(m, dtype=float).reshape(-1, 2) for _, m in series]
-    for t_n, z_n in zip(times, z, strict=True):
-        if len(t_n) != len(z_n):
-            raise ValueError(f"times ({len(t_n)}) and measurements ({len(z_n)}) differ in length")
-        if np.any(np.diff(t_n) < 0):
-            raise ValueError("times must be non-decreasing")
+    checked = [checked_series(t, m) for t, m in series]
+    times, z = [t for t, _ in checked], [m for _, m in checked]
     offsets = np.concatenate([[0], np.cumsum([len(t_n) for t_n in times], dtype=np.int64)]).astype(np.int64)
     if not series:
         return offsets, np.zeros(0), np.zeros((0, 2))

@@ -38,7 +38,6 @@ import signal
 import sys
 import threading
 import time
-import tomllib
 import traceback
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -416,13 +415,13 @@ def run_units(tasks: list[dict[str, Any]]) -> list[dict[str, Any]]:
 def needs_network(task: dict[str, Any]) -> bool:
     """Whether a unit may use the SDAE/DAE networks (its estimator, or its scenario's, is one of them)."""
     from estimation.registry import NETWORK_R_NAMES
+    from sim.scenario import read_scenario_data
 
     settings = task["settings"]
     name = settings.get("estimator")
     if name is None and task["kind"] == "episode":
         with contextlib.suppress(Exception):  # an unreadable file fails the unit itself, with the reason
-            scenario = tomllib.loads(Path(settings["scenario"]).read_text(encoding="utf-8"))
-            name = scenario.get("estimator", {}).get("name")
+            name = read_scenario_data(settings["scenario"]).get("estimator", {}).get("name")
     return name is None or name in NETWORK_R_NAMES
 
 
