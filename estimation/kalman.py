@@ -17,13 +17,13 @@ from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 import numpy as np
-from filterpy.kalman import KalmanFilter
 
 from estimation import models
+from estimation.imm_models import ImmSettings
 from estimation.r_estimators import DEFAULT_FLOOR_M2, clip_to_floor, clip_to_floor_batch
 
 if TYPE_CHECKING:
-    from estimation.imm import ImmSettings
+    from filterpy.kalman import KalmanFilter
 
 
 @dataclass(frozen=True)
@@ -87,8 +87,6 @@ class TrackerSettings:
 
 def _imm_settings_from_table(table: dict) -> ImmSettings:
     """``estimation.imm.ImmSettings`` from a table of its fields (a TOML array arrives as a list)."""
-    from estimation.imm import ImmSettings  # here: estimation.imm imports this module (via trajectory_filter)
-
     fields = dict(table)
     if "initial_mode_probabilities" in fields:
         fields["initial_mode_probabilities"] = tuple(fields["initial_mode_probabilities"])
@@ -197,6 +195,8 @@ class KalmanTrackFilter:
     @staticmethod
     def _new_kf(model: str, x: np.ndarray, p: np.ndarray, r_var: float) -> KalmanFilter:
         """A filterpy KalmanFilter for ``model`` holding state ``x`` and covariance ``p``."""
+        from filterpy.kalman import KalmanFilter  # here: filterpy's package import pulls in scipy.stats (~0.3 s)
+
         n = models.STATE_DIM[model]
         kf = KalmanFilter(dim_x=n, dim_z=2)
         kf.x = np.asarray(x, dtype=float).reshape(n, 1)

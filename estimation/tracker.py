@@ -40,7 +40,7 @@ from dataclasses import dataclass, fields
 
 import numpy as np
 
-from estimation import imm, models
+from estimation import imm_models, models  # imm_models, not imm: an episode never imports filterpy
 from estimation.association import (  # noqa: F401 - re-exported
     OUT_OF_GATE_COST,
     _finite_detections,
@@ -101,10 +101,10 @@ def _imm_step_constants(dt_s: float, settings) -> tuple[np.ndarray, np.ndarray, 
 
     F of the coordinated turn is a placeholder (its Jacobian at the zero state): it depends on each track's mean.
     """
-    zero = np.zeros(imm.STATE_DIM)
-    f = np.array([imm.mode_motion(mode, zero, dt_s)[1] for mode in imm.MODES])
-    q = np.array([imm.process_noise(mode, dt_s, settings) for mode in imm.MODES])
-    m = imm.transition_matrix(dt_s, settings)
+    zero = np.zeros(imm_models.STATE_DIM)
+    f = np.array([imm_models.mode_motion(mode, zero, dt_s)[1] for mode in imm_models.MODES])
+    q = np.array([imm_models.process_noise(mode, dt_s, settings) for mode in imm_models.MODES])
+    m = imm_models.transition_matrix(dt_s, settings)
     for arr in (f, q, m):
         arr.setflags(write=False)
     return f, q, m
@@ -165,9 +165,9 @@ class EkfTracker(ObstacleEstimator):
         self.settings = settings or TrackerSettings()
         self._is_imm = self.settings.motion_model == "imm"  # every track is an IMM
         if self._is_imm:
-            self.imm_settings = self.settings.imm_settings or imm.ImmSettings()
+            self.imm_settings = self.settings.imm_settings or imm_models.ImmSettings()
             self.imm_prediction_settings = self.settings.imm_prediction_settings or self.imm_settings
-            self._imm_ct = imm.MODES.index("ct")
+            self._imm_ct = imm_models.MODES.index("ct")
         self.r_factory = r_factory or (lambda: make_r_estimator("fixed"))
         self.gate_d2 = gate_threshold(self.settings.gate_probability)  # chi2.ppf(p, 2)
         self.handover_d2 = gate_threshold(self.settings.handover_probability)
@@ -316,7 +316,7 @@ class EkfTracker(ObstacleEstimator):
         x0, P0 = imm_mix(omega, self._xm[slots], self._Pm[slots])  # noqa: N806
         x = (F @ x0[..., None])[..., 0]
         for n, dt in enumerate(dts):  # the coordinated turn is nonlinear: its own motion and Jacobian per track
-            x[n, ct], F[n, ct] = imm.ct_motion_and_jacobian(x0[n, ct], dt)
+            x[n, ct], F[n, ct] = imm_models.ct_motion_and_jacobian(x0[n, ct], dt)
         P = F @ P0 @ F.swapaxes(-1, -2) + Q  # noqa: N806
         self._xm[slots], self._Pm[slots], self._cbar[slots], self._M[slots] = x, P, cbar, M
         xc, pc = imm_combine(self._mu[slots], x, P)
@@ -443,7 +443,7 @@ class EkfTracker(ObstacleEstimator):
         self._xm[slot], self._Pm[slot] = self.x[slot, :, 0], self.P[slot]
         mu = np.asarray(s.initial_mode_probabilities, dtype=float)
         self._mu[slot] = mu / mu.sum()
-        self._M[slot] = imm.transition_matrix(IMM_BIRTH_DT_S, s)
+        self._M[slot] = imm_models.transition_matrix(IMM_BIRTH_DT_S, s)
         self._cbar[slot] = self._mu[slot] @ self._M[slot]
 
     # ----- lifecycle ----------------------------------------------------------------------------------------
@@ -578,10 +578,10 @@ class EkfTracker(ObstacleEstimator):
         steps = dt_s * np.arange(horizon_steps)
         out = []
         for n, slot in enumerate(slots.tolist()):
-            posterior = imm.ImmSnapshot(
+            posterior = imm_models.ImmSnapshot(
                 float(self._t[slot]), self._xm[slot], self._Pm[slot], self._mu[slot], self.imm_prediction_settings
             )
-            out.append(imm.predict_path(posterior, first[n] + steps))
+            out.append(imm_models.predict_path(posterior, first[n] + steps))
         return np.array([m for m, _ in out]), np.array([c for _, c in out])
 
     def predict_paths(

@@ -55,13 +55,16 @@ def plot_episode(
 
     ``robot_radius_m`` is the footprint drawn at the robot's last position [m] (the episode passes the model's).
     """
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    # A bare Figure with the Agg canvas: no pyplot (its import and backend selection cost ~0.15 s) and a fixed
+    # layout instead of tight_layout (~0.2 s); the run's whole process time is a bar (issue 6).
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
     from matplotlib.patches import Circle, Rectangle
 
-    fig, (ax, ax_t) = plt.subplots(1, 2, figsize=(12, 5.2), gridspec_kw={"width_ratios": [1.3, 1]})
+    fig = Figure(figsize=(12, 5.2))
+    FigureCanvasAgg(fig)
+    ax, ax_t = fig.subplots(1, 2, gridspec_kw={"width_ratios": [1.3, 1]})
+    fig.subplots_adjust(left=0.06, right=0.985, bottom=0.1, top=0.94, wspace=0.17)
     a = scenario.arena
     ax.add_patch(Rectangle((a.x_min, a.y_min), a.x_max - a.x_min, a.y_max - a.y_min, fill=False, lw=1.5))
     for o in scenario.static_obstacles:
@@ -110,11 +113,10 @@ def plot_episode(
     errs = [np.nanmean(e) if np.isfinite(e).any() else np.nan for e in (r.tracking_errors_m() for r in ticks)]
     ax_t.plot(t, errs, color="tab:green", label="mean tracking error [m]")
     ax_t.set_xlabel("t [s]")
-    ax_t.set_ylim(bottom=min(-0.2, float(np.nanmin(clear, initial=0.0))))
+    top = float(np.nanmax(np.concatenate([clear, np.asarray(errs, dtype=float)]), initial=1.0))
+    ax_t.set_ylim(bottom=min(-0.2, float(np.nanmin(clear, initial=0.0))), top=1.2 * top + 0.1)  # room for the legend
     ax_t.grid(alpha=0.3)
-    ax_t.legend(fontsize=8)
-    fig.tight_layout()
+    ax_t.legend(loc="upper center", ncol=2, fontsize=8)  # a fixed place: "best" searches over every plotted point
     path = Path(path)
     fig.savefig(path, dpi=110)
-    plt.close(fig)
     return path

@@ -144,3 +144,21 @@ def test_run_episode_expands_a_generator_like_the_cli():
     via = run_episode(expanded, EpisodeSettings(seed=3, estimator="ground-truth", planner="go-to-goal"))
     assert len(direct.ticks[-1].obstacle_xy_m) == s.generator.num_obstacles
     np.testing.assert_array_equal(direct.ticks[-1].obstacle_xy_m, via.ticks[-1].obstacle_xy_m)
+
+
+def test_an_episode_with_outputs_imports_neither_torch_filterpy_nor_pyplot(tmp_path):
+    """Start-up is part of a run's time (issue 6): the sdae episode runs its network in numpy, the tracker's models
+    need no filterpy (whose import pulls in scipy.stats) and the picture is drawn on a bare Agg figure."""
+    import subprocess
+    import sys
+
+    code = (
+        "import sys; from sim.episode import EpisodeSettings, run_episode; from sim.scenario import load_scenario;"
+        f"s = load_scenario({str(SCENARIO_DIR / 'paper_scenario1.toml')!r}).with_overrides(duration_s=1.0);"
+        f"run_episode(s, EpisodeSettings(seed=0, estimator='sdae', out_dir={str(tmp_path)!r}, plot=True));"
+        "print(sorted(m for m in ('torch', 'filterpy', 'matplotlib.pyplot') if m in sys.modules))"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
+                         env={**__import__("os").environ, "MUJOCO_GL": "disable"})  # fmt: skip
+    assert out.stdout.strip().splitlines()[-1] == "[]"
+    assert (tmp_path / "episode.png").stat().st_size > 10_000
