@@ -32,6 +32,14 @@ globally, DEAP uses the ``random`` module), which breaks this project's injected
 
 Everything random comes from ``config.seed`` through a ``numpy.random.Generator`` and a ``torch.Generator``;
 training on CPU is deterministic for a seed (at a fixed torch thread count).
+
+Sample periods. A network is trained on windows sampled every ``config.data.dt_s`` and serves tracks sampled at
+about that period (:mod:`estimation.sdae_r` picks one per track). The shipped networks, 0.1 s and 0.4 s for each
+kind (:func:`default_training_configs`), are rewritten, bit for bit, by::
+
+    python -c "import torch; torch.set_num_threads(1); from estimation import sdae; sdae.train_default_checkpoints()"
+
+(about 1.5 minutes on one core; ``periods_s=(0.4,)`` trains only the 0.4 s ones).
 """
 
 from __future__ import annotations
@@ -53,11 +61,14 @@ from estimation.sdae_checkpoint import (  # noqa: F401 - re-exported: the checkp
     CHECKPOINT_FORMAT_VERSION,
     DEFAULT_CHECKPOINT_FILES,
     ESTIMATOR_CHECKPOINT_KINDS,
+    PERIOD_CHECKPOINT_FILES,
+    REFERENCE_PERIOD_S,
     CheckpointError,
     InferenceCheckpoint,
     NoiseCalibration,
     checked_layers,
     default_checkpoint_path,
+    default_checkpoint_paths,
     kind_of,
     normalisation_and_calibration,
     read_inference_checkpoint,
@@ -680,20 +691,40 @@ def convert_legacy_checkpoint(old: str | Path, new: str | Path) -> Path:
     return written
 
 
-def default_training_configs() -> dict[str, TrainingConfig]:
-    """The configuration of every shipped checkpoint: paper SDAE (Adam), DAE baseline, SDAE with SGD."""
+def default_training_configs(period_s: float = REFERENCE_PERIOD_S) -> dict[str, TrainingConfig]:
+    """The configuration of every shipped checkpoint trained at ``period_s`` [s]: SDAE (Adam), DAE, SDAE (SGD).
+
+    At every period the motions are the same physical ones (speeds in m/s, turn rates and their correlation times
+    in seconds), sampled every ``period_s``; no ETH/UCY track goes into a shipped network, so every benchmark cell
+    on them is unseen data. At 0.1 s these are the paper's settings (Table 1). Away from it a window spans more
+    motion and Table 1's budget leaves a larger motion residual (3.9 cm at 0.4 s, against 1 cm at 0.1 s), so those
+    networks train on twice the windows for three times the epochs (2.2 cm; about 25 s per network), and SGD at a
+    third of the step (at 0.1 it stalls there, with a 14 cm residual). Chosen on the odd ETH/UCY tracks of the
+    ``eth-ucy-0.4`` benchmark cell (selection); the even ones are the report.
+    """
+    data = TrainingDataConfig(dt_s=period_s)
+    budget = {} if period_s == REFERENCE_PERIOD_S else {"epochs": 300, "n_samples": 10_000}
+    sgd_lr = {} if period_s == REFERENCE_PERIOD_S else {"sgd_lr": 0.03}
     return {
-        "sdae": TrainingConfig(),
-        "dae": TrainingConfig(hidden=(20,)),
-        "sdae-sgd": TrainingConfig(optimizer="sgd"),
+        "sdae": TrainingConfig(data=data, **budget),
+        "dae": TrainingConfig(hidden=(20,), data=data, **budget),
+        "sdae-sgd": TrainingConfig(optimizer="sgd", data=data, **budget, **sgd_lr),
     }
 
 
-def train_default_checkpoints(out_dir: str | Path = CHECKPOINT_DIR, progress: bool = True) -> dict[str, Path]:
-    """Train the shipped checkpoints (deterministic seeds) into ``out_dir``; returns kind -> written path."""
+def train_default_checkpoints(
+    out_dir: str | Path = CHECKPOINT_DIR, progress: bool = True, periods_s: tuple[float, ...] | None = None
+) -> dict[tuple[str, float], Path]:
+    """Train the shipped checkpoints (deterministic seeds) into ``out_dir``; returns (kind, period) -> written path.
+
+    ``periods_s`` picks the sample periods (default: every period of ``PERIOD_CHECKPOINT_FILES``). Each network
+    takes 5-15 s on one CPU thread; with ``torch.set_num_threads(1)`` the weights are the same on every run.
+    """
     out = Path(out_dir)
     written = {}
-    for kind, config in default_training_configs().items():
-        model, history = train_sdae(config, progress=progress)
-        written[kind] = save_checkpoint(out / DEFAULT_CHECKPOINT_FILES[kind], model, config, history=history)
+    for period in periods_s or sorted({p for files in PERIOD_CHECKPOINT_FILES.values() for p in files}):
+        for kind, config in default_training_configs(period).items():
+            model, history = train_sdae(config, progress=progress)
+            name = PERIOD_CHECKPOINT_FILES[kind][period]
+            written[kind, period] = save_checkpoint(out / name, model, config, history=history)
     return written

@@ -26,12 +26,20 @@ from estimation.training_data import Normalisation
 CHECKPOINT_FORMAT = "sdaenav-sdae-checkpoint"  # marker stored in every checkpoint
 CHECKPOINT_FORMAT_VERSION = 2  # bump when the stored layout changes (2: safetensors + JSON; 1: torch pickle)
 CHECKPOINT_DIR = Path(__file__).parent / "checkpoints"
-#: checkpoint kind -> file name of the checkpoints shipped in ``estimation/checkpoints``
+#: checkpoint kind -> file name of the checkpoints shipped in ``estimation/checkpoints`` (trained at 0.1 s)
 DEFAULT_CHECKPOINT_FILES: dict[str, str] = {
     "sdae": "sdae_default.safetensors",
     "dae": "dae_default.safetensors",
     "sdae-sgd": "sdae_sgd_default.safetensors",
 }
+REFERENCE_PERIOD_S = 0.1  # sample period of the DEFAULT_CHECKPOINT_FILES (the 10 Hz control tick) [s]
+#: checkpoint kind -> {sample period it was trained at [s]: file name}: every shipped network, one per period
+PERIOD_CHECKPOINT_FILES: dict[str, dict[float, str]] = {
+    "sdae": {REFERENCE_PERIOD_S: "sdae_default.safetensors", 0.4: "sdae_0.4s.safetensors"},
+    "dae": {REFERENCE_PERIOD_S: "dae_default.safetensors", 0.4: "dae_0.4s.safetensors"},
+    "sdae-sgd": {REFERENCE_PERIOD_S: "sdae_sgd_default.safetensors", 0.4: "sdae_sgd_0.4s.safetensors"},
+}
+MAX_PERIOD_RATIO = 2.0  # farthest a track's sample period may be from its network's, as a factor, unwarned [-]
 METADATA_KEY = "sdaenav"  # the safetensors metadata entry that holds the JSON payload
 REQUIRED = ("architecture", "state_dict", "normalisation", "config")
 #: estimator name -> the checkpoint kinds it runs under that name (a DAE is not run as ``sdae``, nor the reverse)
@@ -78,6 +86,8 @@ class InferenceCheckpoint:
         hidden: widths of the hidden layers.
         optimizer: the optimizer it was trained with ("adam" or "sgd").
         path: the file read.
+        sample_period_s: sample period of the windows it was trained on [s] (``config.data.dt_s``; files that
+            do not record it were trained at :data:`REFERENCE_PERIOD_S`).
     """
 
     layers: list[tuple[np.ndarray, np.ndarray]]
@@ -87,6 +97,7 @@ class InferenceCheckpoint:
     hidden: tuple[int, ...]
     optimizer: str
     path: Path
+    sample_period_s: float = REFERENCE_PERIOD_S
 
 
 # ----- files ---------------------------------------------------------------------------------------------------
@@ -253,7 +264,17 @@ def read_inference_checkpoint(path: str | Path, estimator: str | None = None) ->
         raise CheckpointError(f"checkpoint {path}: window {window!r} does not match the {n_inputs} network inputs")
     if estimator is not None:
         check_kind(path, hidden, str(optimizer), estimator)
-    return InferenceCheckpoint(layers, norm, calib, window, hidden, str(optimizer), path)
+    period = trained_period_s(path, config)
+    return InferenceCheckpoint(layers, norm, calib, window, hidden, str(optimizer), path, period)
+
+
+def trained_period_s(path: Path, config: Any) -> float:
+    """Sample period [s] a checkpoint's network was trained at: its ``config.data.dt_s`` (default 0.1 s)."""
+    data = config.get("data") if isinstance(config, dict) else None
+    period = data.get("dt_s", REFERENCE_PERIOD_S) if isinstance(data, dict) else REFERENCE_PERIOD_S
+    if isinstance(period, bool) or not isinstance(period, int | float) or not (np.isfinite(period) and period > 0):
+        raise CheckpointError(f"checkpoint {path}: invalid training sample period data.dt_s {period!r} (expected > 0)")
+    return float(period)
 
 
 def default_checkpoint_path(kind: str = "sdae") -> Path:
@@ -264,3 +285,23 @@ def default_checkpoint_path(kind: str = "sdae") -> Path:
         raise ValueError(
             f"unknown checkpoint kind {kind!r}; expected one of: {', '.join(DEFAULT_CHECKPOINT_FILES)}"
         ) from None
+
+
+def default_checkpoint_paths(kind: str = "sdae") -> dict[float, Path]:
+    """Sample period [s] -> path of every checkpoint shipped for ``kind``, one network per period."""
+    if kind not in PERIOD_CHECKPOINT_FILES:
+        default_checkpoint_path(kind)  # raises the unknown-kind error
+    return {period: CHECKPOINT_DIR / name for period, name in sorted(PERIOD_CHECKPOINT_FILES[kind].items())}
+
+
+def nearest_period(periods: tuple[float, ...], period_s: float) -> int:
+    """Index of the period of ``periods`` nearest to ``period_s`` on a log scale (the smaller one on a tie).
+
+    This is how a track picks its network: with networks at 0.1 and 0.4 s, tracks sampled faster than every
+    0.2 s (their geometric mean) get the 0.1 s one. ``periods`` are increasing. A period that is not a positive
+    number (times that do not advance) counts as :data:`REFERENCE_PERIOD_S`.
+    """
+    if not (np.isfinite(period_s) and period_s > 0):
+        period_s = REFERENCE_PERIOD_S
+    distance = [abs(np.log(period_s / p)) for p in periods]
+    return int(np.argmin(np.round(distance, 12)))

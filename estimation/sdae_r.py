@@ -6,6 +6,14 @@ window with the network (S_nf = net(S_n), Algorithm 2) and turns the residual d 
 - ``sdae-paper`` / ``dae-paper``: eq. 15 literally, R = diag(dx^2, dy^2) from the newest sample alone.
 - ``sdae`` / ``dae``: a calibrated, time-averaged estimate (see :class:`SdaeR`); ``sdae`` is the project default.
 
+Sample period. A network trained on windows sampled every 0.1 s reads the 4x larger motion between samples
+0.4 s apart as noise (its R comes out about 20x too large on ETH/UCY pedestrians). So every estimator holds one
+network per training period (:data:`estimation.sdae_checkpoint.PERIOD_CHECKPOINT_FILES`: 0.1 s and 0.4 s), and
+each track picks its own when its first window is full: the network whose period is nearest, on a log scale, to
+the median spacing of that window's measurement times (0.1 s below 0.2 s, 0.4 s above; a warning, once, for a
+period more than ``MAX_PERIOD_RATIO`` = 2x from every network). An explicit ``checkpoint`` is the one network of
+the estimator, used at every period (with the same warning). The 0.1 s path runs exactly as it did before.
+
 The network runs in numpy from weights copied out of the checkpoint once: a forward pass of a 20-wide MLP on a
 single window costs a few microseconds in numpy against tens in torch, whose per-call overhead dominates at
 this size. Loaded networks are cached per checkpoint file (path and modification time), so the eight
@@ -19,6 +27,7 @@ from __future__ import annotations
 import bisect
 import functools
 import math
+import warnings
 from collections.abc import Callable
 from pathlib import Path
 
@@ -26,7 +35,15 @@ import numpy as np
 
 from estimation.r_base import BatchNoiseEstimator, BatchRContext, MeasurementNoiseEstimator, RContext
 from estimation.r_estimators import register_r_estimator
-from estimation.sdae_checkpoint import default_checkpoint_path, read_inference_checkpoint  # no torch needed
+from estimation.sdae_checkpoint import (  # no torch needed
+    MAX_PERIOD_RATIO,
+    REFERENCE_PERIOD_S,
+    CheckpointError,
+    default_checkpoint_path,
+    default_checkpoint_paths,
+    nearest_period,
+    read_inference_checkpoint,
+)
 from estimation.training_data import Normalisation
 
 R_FLOOR_M2 = 1e-6  # smallest variance put on the diagonal of R, keeps it positive definite [m^2] (1 mm std)
@@ -47,6 +64,7 @@ class WindowDenoiser:
         calibration_sigma_m: (K,) noise sigmas of the residual calibration [m], or ``None``.
         calibration_mean_sq_m2: (K,) expected mean squared window residual at each sigma [m^2], or ``None``.
         path: checkpoint file the network came from.
+        sample_period_s: sample period of the windows the network was trained on [s].
     """
 
     def __init__(
@@ -57,11 +75,13 @@ class WindowDenoiser:
         calibration_sigma_m: np.ndarray | None = None,
         calibration_mean_sq_m2: np.ndarray | None = None,
         path: Path | None = None,
+        sample_period_s: float = REFERENCE_PERIOD_S,
     ):
         self.layers = layers
         self.normalisation = normalisation
         self.window = window
         self.path = path
+        self.sample_period_s = float(sample_period_s)
         self._fold(layers, normalisation, window)
         self._log_var: list[float] | None = None
         self._log_g: list[float] | None = None
@@ -160,61 +180,158 @@ def _cached_denoiser(path: str, mtime_ns: int) -> WindowDenoiser:
         None if calib is None else np.asarray(calib.sigma_m),
         None if calib is None else np.asarray(calib.mean_sq_residual_m2),
         Path(path),
+        ckpt.sample_period_s,
     )
 
 
-def load_denoiser(checkpoint: str | Path | None = None, kind: str = "sdae") -> WindowDenoiser:
-    """The denoiser of ``checkpoint`` (default: the shipped checkpoint of ``kind``), loaded once per file."""
-    path = Path(checkpoint) if checkpoint is not None else default_checkpoint_path(kind)
+def _file_key(path: Path) -> tuple[str, int]:
+    """(resolved path, modification time) of a checkpoint file: the key of the per-file cache."""
     try:
         mtime = path.stat().st_mtime_ns
     except OSError:
         mtime = -1  # let read_inference_checkpoint raise its CheckpointError
-    return _cached_denoiser(str(path.resolve()), mtime)
+    return str(path.resolve()), mtime
+
+
+def load_denoiser(checkpoint: str | Path | None = None, kind: str = "sdae") -> WindowDenoiser:
+    """The denoiser of ``checkpoint`` (default: the shipped 0.1 s checkpoint of ``kind``), loaded once per file."""
+    path = Path(checkpoint) if checkpoint is not None else default_checkpoint_path(kind)
+    return _cached_denoiser(*_file_key(path))
+
+
+def window_period_s(times_s: np.ndarray) -> float:
+    """Sample period [s] of a window of measurement times: the median spacing (a missed detection is one gap)."""
+    return float(np.median(np.diff(times_s)))
+
+
+class PeriodNetworks:
+    """The denoisers of one estimator, one per training sample period, and the rule giving each track its own.
+
+    Args:
+        denoisers: the networks (any order), all with the same window W and distinct periods.
+    """
+
+    def __init__(self, denoisers: list[WindowDenoiser]):
+        self.denoisers = tuple(sorted(denoisers, key=lambda d: d.sample_period_s))
+        self.periods_s = tuple(d.sample_period_s for d in self.denoisers)
+        files = ", ".join(str(d.path) for d in self.denoisers)
+        if len({d.window for d in self.denoisers}) != 1:
+            raise CheckpointError(f"checkpoints {files}: networks of one estimator must share one window length")
+        if len(set(self.periods_s)) != len(self.periods_s):
+            raise CheckpointError(f"checkpoints {files}: two networks trained at the same sample period")
+        self.window = self.denoisers[0].window
+        self.reference_index = nearest_period(self.periods_s, REFERENCE_PERIOD_S)
+        self.reference = self.denoisers[self.reference_index]
+        self._warned: set[int] = set()
+
+    def index_for(self, times_s: np.ndarray) -> int:
+        """Index of the network for a track whose first full window was measured at ``times_s`` (W,) [s]."""
+        period = window_period_s(times_s)
+        index = nearest_period(self.periods_s, period)
+        ratio = period / self.periods_s[index] if period > 0 else 1.0
+        if max(ratio, 1.0 / ratio) > MAX_PERIOD_RATIO * (1.0 + 1e-9) and index not in self._warned:
+            self._warned.add(index)
+            warnings.warn(
+                f"SDAE: tracks sampled every {period:.3g} s are more than {MAX_PERIOD_RATIO:g}x from every network "
+                f"(trained at {', '.join(f'{p:g}' for p in self.periods_s)} s); using the {self.periods_s[index]:g} "
+                "s one, whose R may be far off",
+                stacklevel=3,
+            )
+        return index
+
+
+@functools.lru_cache(maxsize=16)
+def _cached_networks(files: tuple[tuple[str, int], ...]) -> PeriodNetworks:
+    """The :class:`PeriodNetworks` of these checkpoint files (cached per file paths and modification times)."""
+    return PeriodNetworks([_cached_denoiser(path, mtime) for path, mtime in files])
+
+
+def load_networks(checkpoint: str | Path | None = None, kind: str = "sdae") -> PeriodNetworks:
+    """The network of ``checkpoint`` alone or, by default, the shipped networks of ``kind`` at every period."""
+    paths = [Path(checkpoint)] if checkpoint is not None else list(default_checkpoint_paths(kind).values())
+    return _cached_networks(tuple(_file_key(path) for path in paths))
 
 
 class _WindowedR(MeasurementNoiseEstimator):
-    """Keeps the last W measurements of the track (fed by :meth:`estimate`)."""
+    """Keeps the last W measurements of the track and their times (fed by :meth:`estimate`).
+
+    ``denoiser`` is the track's network: the reference (0.1 s) one until the first window is full, then the one
+    :meth:`PeriodNetworks.index_for` picks for that window's times.
+    """
 
     default_kind = "sdae"
 
     def __init__(self, checkpoint: str | Path | None = None):
-        self.denoiser = load_denoiser(checkpoint, self.default_kind)
-        self._buffer = np.zeros((self.denoiser.window, 2))
+        self.networks = load_networks(checkpoint, self.default_kind)
+        self.denoiser = self.networks.reference
+        self._buffer = np.zeros((self.networks.window, 2))
+        self._times = np.zeros(self.networks.window)
         self._count = 0
 
     def reset(self) -> None:
-        """Forget the measurement window (a new track)."""
+        """Forget the measurement window and the track's network (a new track)."""
         self._count = 0
+        self.denoiser = self.networks.reference
 
-    def _push(self, z: np.ndarray) -> np.ndarray | None:
-        """Append ``z``; return the full window (W, 2), oldest first, or ``None`` while fewer than W are known."""
+    def _push(self, ctx: RContext) -> np.ndarray | None:
+        """Append ``ctx.z``; return the full window (W, 2), oldest first, or ``None`` while fewer than W are known."""
         self._buffer[:-1] = self._buffer[1:]
-        self._buffer[-1] = z
+        self._buffer[-1] = ctx.z
+        self._times[:-1] = self._times[1:]
+        self._times[-1] = ctx.t_s
         self._count += 1
-        return self._buffer if self._count >= self.denoiser.window else None
+        window = self.networks.window
+        if self._count == window:  # the first full window fixes the track's network
+            self.denoiser = self.networks.denoisers[self.networks.index_for(self._times)]
+        return self._buffer if self._count >= window else None
 
 
 class _BatchWindowedR(BatchNoiseEstimator):
-    """Keeps the last W measurements of each of N tracks in a (N, W, 2) array (fed by :meth:`estimate`)."""
+    """Keeps the last W measurements of each of N tracks in a (N, W, 2) array, their times and each track's network.
 
-    def __init__(self, denoiser: WindowDenoiser):
-        self.denoiser = denoiser
+    ``_net`` (N,) is the index into ``networks.denoisers`` of each track's network, fixed when its window first fills
+    (as :class:`_WindowedR` does).
+    """
+
+    def __init__(self, networks: PeriodNetworks):
+        self.networks = networks
         self.reset(0)
 
     def _fresh_state(self, n_tracks: int) -> dict[str, np.ndarray]:
-        """Empty windows."""
-        return {"_buffer": np.zeros((n_tracks, self.denoiser.window, 2)), "_count": np.zeros(n_tracks, dtype=np.int64)}
+        """Empty windows, the reference network."""
+        window = self.networks.window
+        return {
+            "_buffer": np.zeros((n_tracks, window, 2)),
+            "_times": np.zeros((n_tracks, window)),
+            "_count": np.zeros(n_tracks, dtype=np.int64),
+            "_net": np.full(n_tracks, self.networks.reference_index, dtype=np.int64),
+        }
 
-    def _push(self, rows: np.ndarray, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Append z (U, 2) to the windows of ``rows``; return the windows (U, W, 2) and which are full (U,)."""
-        buf = self._buffer[rows]
-        buf[:, :-1] = buf[:, 1:]
-        buf[:, -1] = z
-        self._buffer[rows] = buf
+    def _push(self, rows: np.ndarray, ctx: BatchRContext) -> tuple[np.ndarray, np.ndarray]:
+        """Append ctx.z (U, 2) to the windows of ``rows``; return the windows (U, W, 2) and which are full (U,)."""
+        buf, times = self._buffer[rows], self._times[rows]
+        buf[:, :-1], times[:, :-1] = buf[:, 1:], times[:, 1:]
+        buf[:, -1], times[:, -1] = ctx.z, ctx.t_s
+        self._buffer[rows], self._times[rows] = buf, times
         count = self._count[rows] + 1
         self._count[rows] = count
-        return buf, count >= self.denoiser.window
+        window = self.networks.window
+        first = count == window
+        if first.any():  # the first full window fixes the track's network
+            self._net[rows[first]] = [self.networks.index_for(t) for t in times[first]]
+        return buf, count >= window
+
+    def _residuals(self, rows: np.ndarray, windows: np.ndarray) -> tuple[np.ndarray, list[WindowDenoiser]]:
+        """Residuals (U, W, 2) of full windows of tracks ``rows``, each through its own network; and the networks."""
+        nets = self._net[rows]
+        denoisers = [self.networks.denoisers[i] for i in nets.tolist()]
+        if np.all(nets == nets[0]):
+            return denoisers[0].residual_batch(windows), denoisers
+        out = np.empty_like(windows)
+        for i in np.unique(nets).tolist():
+            mine = nets == i
+            out[mine] = self.networks.denoisers[i].residual_batch(windows[mine])
+        return out, denoisers
 
 
 class PaperSdaeR(_WindowedR):
@@ -236,7 +353,7 @@ class PaperSdaeR(_WindowedR):
 
     def estimate(self, ctx: RContext) -> np.ndarray:
         """R from the squared residual of the newest measurement."""
-        window = self._push(ctx.z)
+        window = self._push(ctx)
         if window is None:
             return np.eye(2) * ctx.nominal_sigma_m**2
         d = self.denoiser.residual(window)[-1]
@@ -244,24 +361,25 @@ class PaperSdaeR(_WindowedR):
 
     def batched(self) -> BatchPaperSdaeR:
         """The batched twin (same network and settings)."""
-        return BatchPaperSdaeR(self.denoiser, self.floor_m2)
+        return BatchPaperSdaeR(self.networks, self.floor_m2)
 
 
 class BatchPaperSdaeR(_BatchWindowedR):
     """:class:`PaperSdaeR` for N tracks: one forward pass over the full windows of the tracks updating."""
 
-    def __init__(self, denoiser: WindowDenoiser, floor_m2: float = R_FLOOR_M2):
-        super().__init__(denoiser)
+    def __init__(self, networks: PeriodNetworks, floor_m2: float = R_FLOOR_M2):
+        super().__init__(networks)
         self.floor_m2 = floor_m2
 
     def estimate(self, rows: np.ndarray, ctx: BatchRContext) -> np.ndarray:
         """R from the squared residual of each track's newest measurement (nominal while its window fills)."""
-        windows, full = self._push(rows, ctx.z)
+        windows, full = self._push(rows, ctx)
         var = ctx.nominal_sigma_m**2
         out = np.zeros((len(rows), 2, 2))
         out[:, 0, 0] = out[:, 1, 1] = var
         if full.any():
-            d = self.denoiser.residual_batch(windows if full.all() else windows[full])[:, -1]
+            every = bool(full.all())
+            d = self._residuals(rows if every else rows[full], windows if every else windows[full])[0][:, -1]
             dd = np.maximum(d * d, self.floor_m2)
             out[full, 0, 0], out[full, 1, 1] = dd[:, 0], dd[:, 1]
         return out
@@ -333,7 +451,7 @@ class SdaeR(_WindowedR):
     def estimate(self, ctx: RContext) -> np.ndarray:
         """R from the calibrated, forgetting average of the window residuals, shrunk to the nominal sigma."""
         nominal_var = ctx.nominal_sigma_m**2
-        window = self._push(ctx.z)
+        window = self._push(ctx)
         if window is None:
             return np.eye(2) * nominal_var
         d = self.denoiser.residual(window)
@@ -352,7 +470,7 @@ class SdaeR(_WindowedR):
 
     def batched(self) -> BatchSdaeR:
         """The batched twin (same network and settings)."""
-        return BatchSdaeR(self.denoiser, self.forgetting, self.prior_weight, self.isotropic, self.floor_m2)
+        return BatchSdaeR(self.networks, self.forgetting, self.prior_weight, self.isotropic, self.floor_m2)
 
 
 class BatchSdaeR(_BatchWindowedR):
@@ -360,13 +478,13 @@ class BatchSdaeR(_BatchWindowedR):
 
     def __init__(
         self,
-        denoiser: WindowDenoiser,
+        networks: PeriodNetworks,
         forgetting: float = 0.9,
         prior_weight: float = 0.5,
         isotropic: bool = False,
         floor_m2: float = R_FLOOR_M2,
     ):
-        super().__init__(denoiser)
+        super().__init__(networks)
         self.forgetting = forgetting
         self.prior_weight = prior_weight
         self.isotropic = isotropic
@@ -379,15 +497,15 @@ class BatchSdaeR(_BatchWindowedR):
     def estimate(self, rows: np.ndarray, ctx: BatchRContext) -> np.ndarray:
         """:meth:`SdaeR.estimate` for each listed track."""
         nominal_var = ctx.nominal_sigma_m**2
-        windows, full = self._push(rows, ctx.z)
+        windows, full = self._push(rows, ctx)
         out = np.zeros((len(rows), 2, 2))
         out[:, 0, 0] = out[:, 1, 1] = nominal_var
         if not full.any():
             return out
         every = bool(full.all())
         ready = rows if every else rows[full]
-        d = self.denoiser.residual_batch(windows if every else windows[full])
-        q = np.einsum("uij,uij->uj", d, d) / self.denoiser.window
+        d, denoisers = self._residuals(ready, windows if every else windows[full])
+        q = np.einsum("uij,uij->uj", d, d) / self.networks.window
         if self.isotropic:
             q[:] = q.mean(axis=1, keepdims=True)
         total = self.forgetting * self._sum[ready] + q
@@ -395,10 +513,12 @@ class BatchSdaeR(_BatchWindowedR):
         self._sum[ready], self._weight[ready] = total, n
         # the calibration and the log-space prior per number, with math.log / math.exp as SdaeR does: numpy's
         # vectorised log and exp differ from the C library's in the last bit, and the two paths must agree
-        w0, floor, log_variance = self.prior_weight, self.floor_m2, self.denoiser.log_variance
+        w0, floor = self.prior_weight, self.floor_m2
         var = []
-        for nominal, n_u, sums in zip(nominal_var[full].tolist(), n.tolist(), total.tolist(), strict=True):
+        rows_data = zip(nominal_var[full].tolist(), n.tolist(), total.tolist(), denoisers, strict=True)
+        for nominal, n_u, sums, denoiser in rows_data:
             log_prior = w0 * math.log(max(nominal, floor))
+            log_variance = denoiser.log_variance
             var.append([max(math.exp((log_prior + n_u * log_variance(s / n_u)) / (w0 + n_u)), floor) for s in sums])
         var = np.array(var)
         out[full, 0, 0], out[full, 1, 1] = var[:, 0], var[:, 1]

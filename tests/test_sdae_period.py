@@ -1,0 +1,176 @@
+"""The period-aware SDAE: one network per sample period, picked per track from its measurement times."""
+
+from __future__ import annotations
+
+import warnings
+
+import numpy as np
+import pytest
+
+from estimation.r_base import BatchRContext, RContext
+from estimation.sdae_checkpoint import (
+    PERIOD_CHECKPOINT_FILES,
+    REFERENCE_PERIOD_S,
+    CheckpointError,
+    default_checkpoint_path,
+    default_checkpoint_paths,
+    nearest_period,
+    read_inference_checkpoint,
+    read_payload,
+)
+from estimation.sdae_r import (
+    SDAE_R_ESTIMATORS,
+    PeriodNetworks,
+    SdaeR,
+    WindowDenoiser,
+    load_denoiser,
+    load_networks,
+    window_period_s,
+)
+from estimation.training_data import Normalisation, clean_trajectories
+
+
+def _ctx(t_s: float, z: np.ndarray, nominal: float = 0.1) -> RContext:
+    return RContext(t_s=t_s, z=np.asarray(z, float), z_pred=np.asarray(z, float), hph=np.eye(2) * 0.01,
+                    nominal_sigma_m=nominal)  # fmt: skip
+
+
+def _measured(dt_s: float, sigma_m: float, n: int, seed: int) -> np.ndarray:
+    """A walker (unicycle motion at 0.2-1.5 m/s) sampled every dt_s with white noise of sigma_m."""
+    rng = np.random.default_rng(seed)
+    truth = clean_trajectories("unicycle", 1, n, rng, dt_s=dt_s)[0]
+    return truth + sigma_m * rng.standard_normal(truth.shape)
+
+
+# --- shipped networks ----------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("kind", sorted(PERIOD_CHECKPOINT_FILES))
+def test_every_kind_ships_a_network_per_period_trained_at_that_period(kind):
+    from estimation.sdae import config_from_dict, default_training_configs
+
+    paths = default_checkpoint_paths(kind)
+    assert set(paths) == {0.1, 0.4}
+    assert paths[REFERENCE_PERIOD_S] == default_checkpoint_path(kind)
+    for period, path in paths.items():
+        ckpt = read_inference_checkpoint(path, kind)
+        assert ckpt.sample_period_s == period and ckpt.window == 10 and ckpt.calibration is not None
+        # the file is what the documented training command writes (same seed -> same weights, checked by hand)
+        assert config_from_dict(read_payload(path)["config"]) == default_training_configs(period)[kind]
+
+
+def test_the_nearest_period_rule():
+    periods = (0.1, 0.4)
+    assert [nearest_period(periods, p) for p in (0.02, 0.1, 0.19, 0.2, 0.21, 0.4, 0.667, 3.0)] == [
+        0,
+        0,
+        0,
+        0,
+        1,
+        1,
+        1,
+        1,
+    ]
+    assert nearest_period(periods, 0.0) == nearest_period(periods, np.nan) == 0  # times that do not advance: 0.1 s
+    assert window_period_s(np.array([0.0, 0.4, 0.8, 1.6, 2.0, 2.4])) == pytest.approx(0.4)  # one missed detection
+
+
+def test_a_track_picks_its_network_from_its_sample_period():
+    networks = load_networks()
+    assert networks.periods_s == (0.1, 0.4) and networks.reference is load_denoiser()
+    for dt_s, expected in ((0.1, 0.1), (0.4, 0.4), (0.667, 0.4)):
+        est = SdaeR()
+        for k, z in enumerate(_measured(dt_s, 0.1, 12, 0)):
+            est.estimate(_ctx(k * dt_s, z))
+        assert est.denoiser.sample_period_s == expected
+        est.reset()
+        assert est.denoiser is networks.reference
+
+
+@pytest.mark.parametrize(("sigma", "old_factor"), [(0.05, 10.0), (0.1, 5.0), (0.2, 1.4)])
+def test_sdae_r_at_0p4_s_tracks_the_true_variance_where_the_0p1_s_network_does_not(sigma, old_factor):
+    """The bug this fixes: at 0.4 s the 0.1 s network reads the motion as noise (R many times too large)."""
+    measured = _measured(0.4, sigma, 200, int(sigma * 1000))
+    aware, old = SdaeR(), SdaeR(default_checkpoint_path("sdae"))
+    r_aware = np.array([np.diag(aware.estimate(_ctx(0.4 * k, z))) for k, z in enumerate(measured)])
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # 0.4 s is 4x from the 0.1 s network: it says so (tested below)
+        r_old = np.array([np.diag(old.estimate(_ctx(0.4 * k, z))) for k, z in enumerate(measured)])
+    ratio_aware = np.median(r_aware[30:]) / sigma**2  # both axes pooled (measured 0.73-1.51 over 8 seeds)
+    ratio_old = np.median(r_old[30:]) / sigma**2
+    assert 0.5 < ratio_aware < 2.0, ratio_aware
+    assert ratio_old > old_factor * ratio_aware, (ratio_old, ratio_aware)  # measured: 41x, 18x, 1.9x
+
+
+def test_the_0p1_s_path_is_the_single_0p1_s_network():
+    """At 0.1 s the default estimator gives exactly what the 0.1 s checkpoint alone gives (the numbers of before)."""
+    measured = _measured(0.1, 0.05, 60, 3)
+    for name in ("sdae", "sdae-paper", "dae"):
+        default, alone = (
+            SDAE_R_ESTIMATORS[name](),
+            SDAE_R_ESTIMATORS[name](default_checkpoint_path(SDAE_R_ESTIMATORS[name].default_kind)),
+        )
+        for k, z in enumerate(measured):
+            np.testing.assert_array_equal(default.estimate(_ctx(0.1 * k, z)), alone.estimate(_ctx(0.1 * k, z)))
+
+
+@pytest.mark.parametrize("name", ["sdae", "sdae-paper"])
+def test_batched_twin_serves_tracks_of_different_periods_in_one_call(name):
+    """Tracks 0 and 2 at 0.1 s, track 1 at 0.4 s, updated together: the same R as three per-track estimators."""
+    periods = (0.1, 0.4, 0.1)
+    series = [_measured(dt, 0.1, 16, i) for i, dt in enumerate(periods)]
+    singles = [SDAE_R_ESTIMATORS[name]() for _ in periods]
+    batch = singles[0].batched()
+    batch.reset(len(periods))
+    rows = np.arange(len(periods))
+    for k in range(16):
+        t = np.array([k * dt for dt in periods])
+        z = np.array([s[k] for s in series])
+        ctx = BatchRContext(t, z, z.copy(), np.stack([np.eye(2) * 0.01] * 3), np.full(3, 0.1))
+        expected = [est.estimate(_ctx(t[u], z[u])) for u, est in enumerate(singles)]
+        np.testing.assert_array_equal(batch.estimate(rows, ctx), np.stack(expected))
+    assert [est.denoiser.sample_period_s for est in singles] == [0.1, 0.4, 0.1]
+
+
+# --- explicit checkpoints, far periods, bad sets ---------------------------------------------------------------------
+
+
+def test_an_explicit_checkpoint_is_used_at_every_period_with_a_warning_far_from_it(tmp_path):
+    path = tmp_path / "only.safetensors"
+    path.write_bytes(default_checkpoint_path("sdae").read_bytes())
+    est = SdaeR(path)
+    assert len(est.networks.denoisers) == 1
+    with pytest.warns(UserWarning, match="more than 2x from every network"):
+        for k, z in enumerate(_measured(0.4, 0.1, 12, 1)):
+            est.estimate(_ctx(0.4 * k, z))
+    assert est.denoiser.path == path.resolve()
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # one warning per network and process
+        est.reset()
+        for k, z in enumerate(_measured(0.4, 0.1, 12, 2)):
+            est.estimate(_ctx(0.4 * k, z))
+
+
+def _denoiser(window: int, period_s: float) -> WindowDenoiser:
+    rng = np.random.default_rng(window)
+    layers = [(rng.normal(size=(4, 2 * window)), np.zeros(4)), (rng.normal(size=(2 * window, 4)), np.zeros(2 * window))]
+    return WindowDenoiser(layers, Normalisation("mean", 0.3), window, sample_period_s=period_s)
+
+
+def test_a_network_set_needs_one_window_and_distinct_periods():
+    with pytest.raises(CheckpointError, match="share one window length"):
+        PeriodNetworks([_denoiser(10, 0.1), _denoiser(6, 0.4)])
+    with pytest.raises(CheckpointError, match="same sample period"):
+        PeriodNetworks([_denoiser(10, 0.4), _denoiser(10, 0.4)])
+    nets = PeriodNetworks([_denoiser(10, 0.4), _denoiser(10, 1.6)])
+    assert nets.periods_s == (0.4, 1.6) and nets.reference_index == 0
+
+
+def test_a_checkpoint_with_a_bad_training_period_is_refused(tmp_path):
+    from estimation.sdae_checkpoint import write_payload
+
+    payload = read_payload(default_checkpoint_path("dae"))
+    payload["config"] = {**payload["config"], "data": {**payload["config"]["data"], "dt_s": -0.4}}
+    path = write_payload(payload, tmp_path / "bad.safetensors")
+    with pytest.raises(CheckpointError, match="invalid training sample period"):
+        read_inference_checkpoint(path)
