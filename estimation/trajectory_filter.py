@@ -17,11 +17,17 @@ of all N series together:
    symmetric positive definite as in the tracker, and the updates run as one stacked Joseph-form update per
    motion model (a unicycle track is a CV filter for its first ``unicycle_init_updates`` updates).
 
-Outputs go to flat per-sample arrays (the input's row order), so nothing per step is a Python object.
+Outputs go to flat per-sample arrays (the input's row order), so nothing per step is a Python object. With
+``accel_psd_m2ps3`` / ``yaw_accel_psd_rad2ps3`` each series gets its own process noise.
+
+:func:`filter_candidate_positions` runs C differently tuned filters (each its own fixed R and process noise) over
+ONE series at about the cost of one run, the same numbers as C ``filter_trajectory`` runs: the evaluations of the
+hindsight search (:mod:`estimation.hindsight`).
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
 
@@ -253,19 +259,66 @@ class BatchFilterResult:
                             self.updated[sl], self.model, self.method)  # fmt: skip
 
 
-def _cv_predict(x: np.ndarray, p: np.ndarray, dt_s: np.ndarray, q_psd: float) -> tuple[np.ndarray, np.ndarray]:
+def _cv_predict(x: np.ndarray, p: np.ndarray, dt_s: np.ndarray, q_psd) -> tuple[np.ndarray, np.ndarray]:
     """Predict a batch (U, 4), (U, 4, 4): x = F x, P = F P F^T + Q with each row's own dt (U,).
 
     F and Q come from the tracker's cache (:func:`estimation.kalman._cv_f_q`, one pair per distinct dt), so
-    every number is the per-track filter's.
+    every number is the per-track filter's. ``q_psd`` is one PSD or one per row (U,): then Q = q_u Q(dt, 1), whose
+    entries q_u * (dt^3 / 3) etc. are the products :func:`estimation.models.cv_process_noise` forms.
     """
     dts, inverse = np.unique(dt_s, return_inverse=True)
-    pairs = [_cv_f_q(float(dt), q_psd) for dt in dts.tolist()]
+    per_row = np.ndim(q_psd) > 0
+    pairs = [_cv_f_q(float(dt), 1.0 if per_row else q_psd) for dt in dts.tolist()]
     if len(pairs) == 1:
         f, q = pairs[0]
     else:
         f, q = np.array([fq[0] for fq in pairs])[inverse], np.array([fq[1] for fq in pairs])[inverse]
+    if per_row:
+        q = np.asarray(q_psd, dtype=float)[:, None, None] * q
     return (f @ x[:, :, None])[:, :, 0], f @ p @ f.swapaxes(-1, -2) + q
+
+
+def _unicycle_predict(x: np.ndarray, dt_s: np.ndarray, accel_psd, yaw_psd) -> tuple[np.ndarray, ...]:
+    """f(x), F, Q of a batch as ``models.unicycle_predict_batch``; the PSDs scalar or one per row (U,)."""
+    if np.ndim(accel_psd) == 0:
+        return models.unicycle_predict_batch(x, dt_s, accel_psd, yaw_psd)
+    x_next, f, _ = models.unicycle_predict_batch(x, dt_s, 0.0, 0.0)  # f(x) and F do not depend on the PSDs
+    return x_next, f, _unicycle_process_noise_rows(x[:, 2], dt_s, np.asarray(accel_psd), np.asarray(yaw_psd))
+
+
+def _unicycle_process_noise_rows(theta: np.ndarray, dt_s, qa: np.ndarray, qy: np.ndarray, cos_sin=None) -> np.ndarray:
+    """:func:`estimation.models.unicycle_process_noise` (U, 5, 5) of U rows with their own heading, dt and PSDs.
+
+    ``dt_s``: one dt for all rows or one per row (U,); ``cos_sin``: (cos, sin) of the headings when known.
+
+    Written with the same products in the same order, and the powers of dt and the cos / sin of the heading taken
+    in scalar Python as there (numpy's ``dt**3`` rounds differently), so every entry is the per-track filter's.
+    """
+    if np.ndim(dt_s) == 0:
+        dt2, dt3 = float(dt_s) ** 2, float(dt_s) ** 3
+    else:
+        dts, inverse = np.unique(dt_s, return_inverse=True)
+        dt2 = np.array([dt**2 for dt in dts.tolist()])[inverse]
+        dt3 = np.array([dt**3 for dt in dts.tolist()])[inverse]
+    ux, uy = _cos_sin(theta) if cos_sin is None else cos_sin
+    a3, a2, y2 = qa * dt3 / 3.0, qa * dt2 / 2.0, qy * dt2 / 2.0
+    q = np.zeros((len(theta), 5, 5))
+    q[:, 0, 0], q[:, 1, 1] = a3 * (ux * ux), a3 * (uy * uy)
+    q[:, 0, 1] = q[:, 1, 0] = a3 * (ux * uy)
+    q[:, 0, 3] = q[:, 3, 0] = a2 * ux
+    q[:, 1, 3] = q[:, 3, 1] = a2 * uy
+    q[:, 3, 3] = qa * dt_s
+    q[:, 2, 2] = qy * dt3 / 3.0
+    q[:, 2, 4] = q[:, 4, 2] = y2
+    q[:, 4, 4] = qy * dt_s
+    return q
+
+
+def _cos_sin(angle_rad: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The cos and sin of each angle from ``math`` (the per-track filter's functions, whatever numpy's SIMD does)."""
+    values = [(math.cos(a), math.sin(a)) for a in angle_rad.tolist()]
+    both = np.array(values).reshape(len(values), 2)
+    return both[:, 0], both[:, 1]
 
 
 class _Lockstep:
@@ -275,10 +328,12 @@ class _Lockstep:
     (after ``unicycle_init_updates`` updates as a CV filter, as :class:`~estimation.kalman.KalmanTrackFilter`) all.
     """
 
-    def __init__(self, starts: np.ndarray, n_rows: int, settings: TrackerSettings):
+    def __init__(self, starts: np.ndarray, n_rows: int, settings: TrackerSettings, psd=None):
         n = len(starts)
         self.starts = starts
         self.settings = settings
+        # process-noise PSDs: the settings' scalars, or one (accel, yaw) pair per filter (arrays (N,))
+        self.accel_psd, self.yaw_psd = psd or (settings.accel_psd_m2ps3, settings.yaw_accel_psd_rad2ps3)
         self.x, self.P = np.zeros((n, 5)), np.zeros((n, 5, 5))
         self.unicycle = np.zeros(n, dtype=bool)
         self.n_updates = np.zeros(n, dtype=np.int64)
@@ -312,15 +367,14 @@ class _Lockstep:
         idx, dt = idx[move], dt[move]
         if not idx.size:
             return
-        s = self.settings
         uni = self.unicycle[idx]
         cv, dt_cv = (idx, dt) if not uni.any() else (idx[~uni], dt[~uni])
         if cv.size:
             self.x[cv, :4], self.P[cv, :4, :4] = _cv_predict(self.x[cv, :4], self.P[cv, :4, :4], dt_cv,
-                                                             s.accel_psd_m2ps3)  # fmt: skip
+                                                             self._psd(self.accel_psd, cv))  # fmt: skip
         if uni.any():
             un = idx[uni]
-            x, f, q = models.unicycle_predict_batch(self.x[un], dt[uni], s.accel_psd_m2ps3, s.yaw_accel_psd_rad2ps3)
+            x, f, q = _unicycle_predict(self.x[un], dt[uni], self._psd(self.accel_psd, un), self._psd(self.yaw_psd, un))
             self.x[un], self.P[un] = x, f @ self.P[un] @ f.swapaxes(-1, -2) + q
         self.t_s[idx] = t[move]
 
@@ -365,6 +419,11 @@ class _Lockstep:
             self.x[n], self.P[n] = models.cv_to_unicycle(self.x[n, :4], self.P[n, :4, :4], s.init_yaw_rate_sigma_radps)
             self.unicycle[n] = True
 
+    @staticmethod
+    def _psd(value, idx: np.ndarray):
+        """A PSD of the filters ``idx``: the scalar as it is, or the per-filter array's entries."""
+        return value if np.ndim(value) == 0 else value[idx]
+
     def record(self, idx: np.ndarray, rows: np.ndarray) -> None:
         """Write [x, y, vx, vy] and its covariance of filters ``idx`` to output ``rows`` (as ``filter_states``)."""
         x4, p4 = self.x[idx, :4], self.P[idx, :4, :4]
@@ -395,6 +454,8 @@ def filter_trajectories(
     true_sigma_m: float | None = None,
     r_factory: Callable[[], MeasurementNoiseEstimator] | None = None,
     on_step: Callable[[int], None] | None = None,
+    accel_psd_m2ps3: Sequence[float] | None = None,
+    yaw_accel_psd_rad2ps3: Sequence[float] | None = None,
 ) -> BatchFilterResult:
     """Filter N measurement series (times (T_n,), positions (T_n, 2); NaN rows missing) in lockstep.
 
@@ -411,6 +472,13 @@ def filter_trajectories(
         true_sigma_m: true sigma [m] for the oracle, or ``None``.
         r_factory: zero-argument factory of fresh per-track estimators, for estimators without a batched twin.
         on_step: called after each step with the number of samples it processed (progress display).
+        accel_psd_m2ps3: one white-acceleration PSD per series (N,) [m^2/s^3] instead of the settings' one (a
+            batch of differently tuned filters, as :mod:`estimation.hindsight` searches them); ``None``: the settings'.
+        yaw_accel_psd_rad2ps3: one unicycle yaw-acceleration PSD per series (N,) [rad^2/s^3], with
+            ``accel_psd_m2ps3`` (default: the settings' value for every series).
+
+    A batch estimator's ``rows`` are the filters' positions in the lockstep order (longest series first, ties in
+    input order): the input order itself when the series come sorted so.
     """
     settings = _single_model_settings(settings, model)
     est = _batch_of(r_estimator, r_factory)
@@ -418,7 +486,9 @@ def filter_trajectories(
     lengths = np.diff(offsets)
     order = np.argsort(-lengths, kind="stable")  # longest first: the running tracks of step k are a prefix
     running = np.sort(lengths)[::-1]
-    state = _Lockstep(offsets[:-1][order], len(times), settings)
+    psd = _per_series_psd(accel_psd_m2ps3, yaw_accel_psd_rad2ps3, settings, len(series))
+    psd = None if psd is None else (psd[0][order], psd[1][order])  # in the lockstep's order
+    state = _Lockstep(offsets[:-1][order], len(times), settings, psd)
     est.reset(len(series))
     finite_all = np.isfinite(z_all).all(axis=1)
     for k in range(int(running[0]) if len(running) else 0):
@@ -432,6 +502,17 @@ def filter_trajectories(
             on_step(n_k)
     return BatchFilterResult(offsets, times, state.out_x, state.out_p, state.out_r, state.out_y, state.out_s,
                              state.updated, settings.motion_model, "ekf")  # fmt: skip
+
+
+def _per_series_psd(accel_psd, yaw_psd, settings: TrackerSettings, n: int):
+    """(accel (N,), yaw (N,)) PSD arrays of N series, or ``None`` when neither is given (the settings' scalars)."""
+    if accel_psd is None and yaw_psd is None:
+        return None
+    accel = np.full(n, settings.accel_psd_m2ps3) if accel_psd is None else np.asarray(accel_psd, dtype=float)
+    yaw = np.full(n, settings.yaw_accel_psd_rad2ps3) if yaw_psd is None else np.asarray(yaw_psd, dtype=float)
+    if accel.shape != (n,) or yaw.shape != (n,):
+        raise ValueError(f"per-series PSDs must have shape ({n},), got {accel.shape} and {yaw.shape}")
+    return accel, yaw
 
 
 def _step(state: _Lockstep, est, idx, rows, t, z, finite, was, nominal_sigma_m, true_sigma_m) -> None:
@@ -472,3 +553,150 @@ def _batch_of(r_estimator, r_factory) -> BatchNoiseEstimator:
             raise ValueError(f"R estimator {r_estimator.name!r} has no batched twin: pass r_factory")
         return twin
     return batch_estimator(r_estimator, r_factory)
+
+
+# --------------------------------------------------------------------------------------------------------------
+# Many differently tuned filters over one series
+# --------------------------------------------------------------------------------------------------------------
+
+
+def filter_candidate_positions(
+    times_s,
+    measurements_m,
+    r_var_m2,
+    accel_psd_m2ps3,
+    yaw_accel_psd_rad2ps3,
+    settings: TrackerSettings | None = None,
+    *,
+    model: str | None = None,
+    nominal_sigma_m: float = 0.1,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Positions of C Kalman filters over ONE series, filter c with fixed R = r_c I and its own process noise.
+
+    Filter c gives the positions of ``filter_trajectory(times, z, model, FixedR(sigma_m=sqrt(r_c)), settings with
+    q_c, nominal_sigma_m=...)`` (the same arithmetic as :func:`filter_trajectories`), at about the cost of one run:
+    the C filters share the series' time stamps and missing samples, so every step is one batch and nothing is
+    per filter but the numbers. A filter whose update turns non-finite (which the per-series filter would skip,
+    then go on differently) is reported as failed, its positions NaN.
+
+    Args:
+        times_s: (T,) non-decreasing times [s].
+        measurements_m: (T, 2) measured positions [m]; rows with any non-finite value are missing.
+        r_var_m2: (C,) R variance of each filter [m^2] (made symmetric PD as the tracker does).
+        accel_psd_m2ps3: (C,) white-acceleration PSD of each filter [m^2/s^3].
+        yaw_accel_psd_rad2ps3: (C,) yaw-acceleration PSD of each filter (unicycle) [rad^2/s^3].
+        settings: filter settings (priors; its PSDs are not used); default :class:`TrackerSettings`.
+        model: ``"cv"``, ``"unicycle"`` or ``None`` (the settings' model).
+        nominal_sigma_m: nominal sensor sigma [m] (initial position variance).
+
+    Returns:
+        positions (C, T, 2) [m] (NaN before the first measurement and for failed filters) and failed (C,).
+    """
+    settings = _single_model_settings(settings, model)
+    times, z_all = checked_series(times_s, measurements_m)
+    qa, qy = np.asarray(accel_psd_m2ps3, dtype=float), np.asarray(yaw_accel_psd_rad2ps3, dtype=float)
+    n_c = len(qa)
+    r_var = np.asarray(r_var_m2, dtype=float)
+    r = np.zeros((n_c, 2, 2))
+    r[:, 0, 0] = r[:, 1, 1] = r_var
+    r = safe_r_batch(r, r)
+    out = np.full((n_c, len(times), 2), np.nan)
+    failed = np.zeros(n_c, dtype=bool)
+    finite = np.isfinite(z_all).all(axis=1)
+    if not finite.any():
+        return out, failed
+    k0 = int(np.argmax(finite))
+    var = max(float(nominal_sigma_m) ** 2, DEFAULT_FLOOR_M2)
+    x, p = np.zeros((n_c, 5)), np.zeros((n_c, 5, 5))
+    x[:, :2] = z_all[k0]
+    p[:, 0, 0] = p[:, 1, 1] = var
+    p[:, 2, 2] = p[:, 3, 3] = settings.init_speed_sigma_mps**2
+    out[:, k0] = x[:, :2]
+    state = {"t_s": float(times[k0]), "model": "cv", "n_updates": 0}
+    for k in range(k0 + 1, len(times)):
+        _candidates_predict(x, p, state, float(times[k]), qa, qy)
+        if finite[k]:
+            failed |= _candidates_update(x, p, state, z_all[k], r, settings)
+        out[:, k] = x[:, :2]
+    out[failed] = np.nan
+    return out, failed
+
+
+def _candidates_predict(x, p, state: dict, t_s: float, qa: np.ndarray, qy: np.ndarray) -> None:
+    """Predict the C filters (in place) to ``t_s`` (no-op when not after their time), as the lockstep does."""
+    dt = t_s - state["t_s"]
+    if not dt > 0.0:
+        return
+    if state["model"] == "cv":  # _cv_predict with its one (F, Q) pair: F shared, Q = q_c Q(dt, 1)
+        f, q_unit = _cv_f_q(dt, 1.0)
+        x[:, :4] = (f @ x[:, :4, None])[:, :, 0]
+        p[:, :4, :4] = f @ p[:, :4, :4] @ f.swapaxes(-1, -2) + qa[:, None, None] * q_unit
+    else:
+        x_next, f, cos_sin = _unicycle_motion_rows(x, dt)
+        x[:], p[:] = x_next, f @ p @ f.swapaxes(-1, -2) + _unicycle_process_noise_rows(x[:, 2], dt, qa, qy, cos_sin)
+    state["t_s"] = t_s
+
+
+def _unicycle_motion_rows(x: np.ndarray, dt_s: float) -> tuple[np.ndarray, np.ndarray, tuple[np.ndarray, ...]]:
+    """f(x) (C, 5), its Jacobian F (C, 5, 5) and (cos, sin) of the headings of C unicycle states over one ``dt_s``.
+
+    ``models.unicycle_predict_batch`` (which loops over the states in scalar Python) written elementwise with
+    the same products in the same order, the sines and cosines from ``math`` as there and the Taylor branch of
+    the turn terms where |omega dt| < ``models.SMALL_TURN_RAD``, so every number is the same.
+    """
+    px, py, theta, v, omega = x.T
+    w = omega * dt_s
+    s, c, ds, dc = _turn_terms_rows(w)
+    cos_t, sin_t = _cos_sin(theta)
+    a = cos_t * s - sin_t * c
+    b = sin_t * s + cos_t * c
+    vdt, vdt2 = v * dt_s, v * dt_s**2
+    x_next = np.stack([px + vdt * a, py + vdt * b, (theta + omega * dt_s + math.pi) % (2.0 * math.pi) - math.pi,
+                       v, omega], axis=1)  # fmt: skip
+    f = np.zeros((len(x), 5, 5))
+    f[:, range(5), range(5)] = 1.0
+    f[:, 0, 2], f[:, 0, 3], f[:, 0, 4] = -vdt * b, dt_s * a, vdt2 * (cos_t * ds - sin_t * dc)
+    f[:, 1, 2], f[:, 1, 3], f[:, 1, 4] = vdt * a, dt_s * b, vdt2 * (sin_t * ds + cos_t * dc)
+    f[:, 2, 4] = dt_s
+    return x_next, f, (cos_t, sin_t)
+
+
+def _turn_terms_rows(w: np.ndarray) -> tuple[np.ndarray, ...]:
+    """``models._turn_terms_scalar`` (s, c, ds/dw, dc/dw) of each w, elementwise (a branch computed only if used)."""
+    small = np.abs(w) < models.SMALL_TURN_RAD
+    exact = series = None
+    if not small.all():
+        w_safe = np.where(small, 1.0, w)
+        sin_w, cos_w = _cos_sin(w_safe)[::-1]
+        w_w = w_safe * w_safe
+        exact = (sin_w / w_safe, (1.0 - cos_w) / w_safe, (w_safe * cos_w - sin_w) / w_w,
+                 (w_safe * sin_w - (1.0 - cos_w)) / w_w)  # fmt: skip
+    if small.any():
+        w2 = w * w
+        series = (1.0 - w2 / 6.0 + w2 * w2 / 120.0, w / 2.0 - w * w2 / 24.0 + w * w2 * w2 / 720.0,
+                  -w / 3.0 + w * w2 / 30.0, 0.5 - w2 / 8.0 + w2 * w2 / 144.0)  # fmt: skip
+    if series is None or exact is None:
+        return exact or series
+    return tuple(np.where(small, a, b) for a, b in zip(series, exact, strict=True))
+
+
+def _candidates_update(x, p, state: dict, z: np.ndarray, r: np.ndarray, settings: TrackerSettings) -> np.ndarray:
+    """Joseph-form update of the C filters (in place) with measurement z (2,); returns the failed ones (C,)."""
+    model = state["model"]
+    n = models.STATE_DIM[model]
+    h, eye = _H_I[model]
+    _, _, _, _, x_post, p_post = _joseph_update(x[:, :n, None], p[:, :n, :n], z[None, :, None], r, h, eye)
+    ok = np.isfinite(x_post.reshape(len(x), -1).sum(axis=1) + p_post.reshape(len(x), -1).sum(axis=1))  # inf/NaN sum
+    p_post = 0.5 * (p_post + p_post.swapaxes(-1, -2))
+    if model == "unicycle":
+        x_post[:, 2, 0] = models.wrap_angle(x_post[:, 2, 0])
+    if ok.all():
+        x[:, :n], p[:, :n, :n] = x_post[:, :, 0], p_post
+    else:
+        x[ok, :n], p[ok, :n, :n] = x_post[ok, :, 0], p_post[ok]
+    state["n_updates"] += 1
+    if settings.motion_model == "unicycle" and model == "cv" and state["n_updates"] >= settings.unicycle_init_updates:
+        for c in range(len(x)):
+            x[c], p[c] = models.cv_to_unicycle(x[c, :4], p[c, :4, :4], settings.init_yaw_rate_sigma_radps)
+        state["model"] = "unicycle"
+    return ~ok
