@@ -4,7 +4,8 @@ Run: ``.venv/bin/python benchmarks/bench_tracking.py [--quick] [--out DIR] [--no
 tracking``); the ETH/UCY files are read from ``$SDAENAV_DATA/eth_ucy`` (default ``../shared/data`` beside the
 repository). Writes ``tables.md``, ``results.csv`` and the figures into ``--out`` (default ``out/bench_tracking``)
 and prints the tables and the PASS/FAIL line of every bar (the paper's, then issue 7's against the hindsight
-limit). Asserts nothing: the bars are measured and reported.
+limit), the CPU time per experiment and per row (from the sweep's ``results.csv``: the ``hindsight`` row's search
+is the one to watch). Asserts nothing: the bars are measured and reported.
 
 Timing: one :class:`estimation.tracker.EkfTracker` tick with 8 confirmed tracks, for the ``fixed`` and ``sdae``
 R estimators (median over 500 ticks after 50 warm-up ticks; the bar is < 1 ms per tick for ``sdae``), and the
@@ -75,6 +76,20 @@ def training_seconds() -> str:
     return f"train_sdae(TrainingConfig()): {wall:.1f} s wall ({history.get('train_seconds', wall):.1f} s inside)"
 
 
+def cpu_by_row(results_csv: Path) -> dict[str, float]:
+    """CPU seconds of the benchmark's sweep units summed per row (estimator), from the sweep's ``results.csv``."""
+    import csv
+
+    if not results_csv.is_file():
+        return {}
+    total: dict[str, float] = {}
+    with results_csv.open(newline="") as f:
+        for unit in csv.DictReader(f):
+            if unit.get("unit_cpu_s"):
+                total[unit["estimator"]] = total.get(unit["estimator"], 0.0) + float(unit["unit_cpu_s"])
+    return total
+
+
 def main(argv: list[str] | None = None) -> int:
     """Run the benchmark, print its tables and bars, then the timing section."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -94,6 +109,9 @@ def main(argv: list[str] | None = None) -> int:
     cpu = report.cell_cpu_seconds
     print(f"benchmark: {report.elapsed_s:.0f} s wall, {sum(cpu.values()):.0f} s CPU in cells;",
           "CPU by experiment [s]:", ", ".join(f"{k} {v:.0f}" for k, v in cpu.items()))  # fmt: skip
+    by_row = cpu_by_row(args.out / "sweep" / "results.csv")
+    if by_row:
+        print("CPU by row [s]:", ", ".join(f"{k} {v:.0f}" for k, v in sorted(by_row.items(), key=lambda kv: -kv[1])))
     if report.missing_rows:
         print("MISSING ROWS (R estimator not available):", report.missing_rows)
     print("\n## Bars")
