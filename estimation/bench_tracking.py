@@ -18,10 +18,15 @@ Every experiment runs the single-target filter of :func:`estimation.tracker.filt
   CV Kalman filter, nominal sigma ``maneuver_nominal_m`` and a true sigma of 1, 1/3 and 3 times it.
 * ``eth-ucy-0.4``    the ETH/UCY tracks of the files recorded at 0.4 s (every file but ``biwi_eth.txt``), at that
   period, white noise: the period the SDAE was not trained at.
+* ``heavy-tails``    linear motion and piecewise turns (CV Kalman filter) under Student-t noise (3 degrees of
+  freedom) and white noise with 5 % clutter outliers (:func:`estimation.noise.heavy_tailed_noise`), nominal = sigma
+  of the bulk: where a robust update (``TrackerSettings.robust_update``) has to earn its place.
 
 Rows: the filters of :data:`ROWS`, plus ``hindsight`` (:mod:`estimation.hindsight`: the same Kalman filter with q
 and the R scale tuned on the truth of the very run, the limit every other row is measured against as RMSE /
-hindsight) and the interacting-multiple-model filters ``imm`` / ``imm-sdae`` (:mod:`estimation.imm`).
+hindsight), the interacting-multiple-model filters ``imm`` / ``imm-sdae`` (:mod:`estimation.imm`) and rows with
+their own filter settings (``EstimatorRow.tracker_overrides``): ``sdae-aq`` / ``fixed-aq`` adapt q per track
+(``adaptive_q="whiteness"``), ``sdae-aq-huber`` adds the Huber update (``robust_update="huber"``).
 
 Metrics per run (:func:`estimation.metrics.tracking_metrics`): ISE, IAE (eq. 20-21), MAE, RMSE of the position,
 the position ANEES, and the prediction error a planner sees (:func:`prediction_errors`): ADE and FDE of the path
@@ -52,7 +57,14 @@ from scipy import stats
 
 from estimation import models
 from estimation.metrics import chi2_average_bounds, pcrb_position_rmse, tracking_metrics
-from estimation.noise import colored_noise
+from estimation.noise import (
+    CLUTTER_PROBABILITY,
+    CLUTTER_RADIUS_SIGMAS,
+    HEAVY_TAILED_KINDS,
+    STUDENT_T_DOF,
+    colored_noise,
+    heavy_tailed_noise,
+)
 from estimation.r_base import MeasurementNoiseEstimator
 from estimation.r_estimators import R_ESTIMATORS
 from estimation.tracker import TrackerSettings, filter_trajectory
@@ -73,12 +85,12 @@ CSV_HEADER = ("experiment", "motion", "noise", "sigma", "nominal", "estimator", 
 
 #: spawn-key codes of the experiments and motions (part of every seed: changing them changes every number)
 EXPERIMENT_CODES = {"matched": 1, "wrong-nominal": 2, "drift": 3, "consistency": 4, "eth-ucy": 5, "maneuver": 6,
-                    "eth-ucy-0.4": 7}  # fmt: skip
+                    "eth-ucy-0.4": 7, "heavy-tails": 8}  # fmt: skip
 MOTION_CODES = {"linear": 1, "unicycle": 2, "circular": 3, "cv-white-accel": 4, "pedestrian": 5, "turns": 6,
                 "figure-eight": 7, "stop-and-go": 8}  # fmt: skip
 ETH_EXPERIMENTS = ("eth-ucy", "eth-ucy-0.4")  # experiments on the ETH/UCY tracks (the seed is the track index)
 MANEUVER_MOTIONS = ("turns", "figure-eight", "stop-and-go")  # motions of the maneuver experiment (CV filter)
-NOISE_CODES = {"white": 0, "pink": 1, "brown": 2, "blue": 3}
+NOISE_CODES = {"white": 0, "pink": 1, "brown": 2, "blue": 3, "student-t": 4, "clutter": 5}
 #: clean trajectory generator (``training_data.clean_trajectories``) and filter model of each simulated motion
 MOTION_SOURCES = {"linear": ("constant-velocity", "cv"), "unicycle": ("unicycle", "unicycle"),
                   "circular": ("circular", "unicycle")}  # fmt: skip
@@ -94,12 +106,15 @@ class EstimatorRow:
         r_name: registered R estimator name (``estimation.r_estimators.R_ESTIMATORS``).
         method: ``"ekf"``, ``"pf"``, ``"hindsight"`` (:mod:`estimation.hindsight`, R from ``r_name`` is unused)
             or ``"imm"`` (:mod:`estimation.imm` with the R estimator ``r_name``).
+        tracker_overrides: (field, value) pairs of :class:`TrackerSettings` this row sets over the cell's filter
+            settings (``"ekf"`` rows: e.g. adaptive Q, the robust update).
     """
 
     label: str
     key: str
     r_name: str
     method: str = "ekf"
+    tracker_overrides: tuple[tuple[str, object], ...] = ()
 
 
 ROWS: tuple[EstimatorRow, ...] = (
@@ -117,6 +132,14 @@ ROWS: tuple[EstimatorRow, ...] = (
     EstimatorRow("Hindsight-tuned KF (limit)", "hindsight", "fixed", "hindsight"),
     EstimatorRow("IMM (CV/CT/stationary)", "imm", "fixed", "imm"),
     EstimatorRow("IMM with SDAE R", "imm-sdae", "sdae", "imm"),
+    EstimatorRow("SDAE-EKF, adaptive Q", "sdae-aq", "sdae", tracker_overrides=(("adaptive_q", "whiteness"),)),
+    EstimatorRow(
+        "SDAE-EKF, adaptive Q, Huber update",
+        "sdae-aq-huber",
+        "sdae",
+        tracker_overrides=(("adaptive_q", "whiteness"), ("robust_update", "huber")),
+    ),
+    EstimatorRow("Conventional KF, adaptive Q", "fixed-aq", "fixed", tracker_overrides=(("adaptive_q", "whiteness"),)),
 )  # new rows go at the end: a row's index is part of the particle filter's seed
 ROW_BY_KEY = {row.key: row for row in ROWS}
 #: rows run only in the paper's own settings (matched, ETH/UCY): the particle filter uses the fixed nominal R, so
@@ -161,6 +184,9 @@ class BenchmarkSettings:
         maneuver_motions: motions of the maneuver experiment.
         maneuver_nominal_m: nominal sigma of the maneuver experiment [m].
         maneuver_sigma_factors: true sigma / nominal sigma of the maneuver experiment.
+        heavy_tail_motions: motions of the heavy-tails experiment.
+        heavy_tail_noise_kinds: noise kinds of the heavy-tails experiment (:data:`estimation.noise.HEAVY_TAILED_KINDS`).
+        heavy_tail_sigma_m: sigma (of the unit-variance noise; nominal the same) of the heavy-tails experiment [m].
         hindsight_refine_evaluations: most filter runs of the hindsight row's Nelder-Mead refinement.
         pf_particles: particles of the particle-filter row.
         tracker: filter settings (process noise, priors) of every row.
@@ -196,6 +222,9 @@ class BenchmarkSettings:
     maneuver_motions: tuple[str, ...] = MANEUVER_MOTIONS
     maneuver_nominal_m: float = 0.1
     maneuver_sigma_factors: tuple[float, ...] = (1.0, 1.0 / 3.0, 3.0)
+    heavy_tail_motions: tuple[str, ...] = ("linear", "turns")
+    heavy_tail_noise_kinds: tuple[str, ...] = HEAVY_TAILED_KINDS
+    heavy_tail_sigma_m: float = 0.1
     hindsight_refine_evaluations: int = 24
     pf_particles: int = 500
     tracker: TrackerSettings = field(default_factory=TrackerSettings)
@@ -507,6 +536,8 @@ def true_sigma_series(settings: BenchmarkSettings, cell: Cell, n_steps: int) -> 
 def unit_noise(settings: BenchmarkSettings, cell: Cell, seed: int, n_steps: int) -> np.ndarray:
     """Unit-variance noise (T, 2) of the cell's kind, independent per axis (same for every sigma level)."""
     rng = _rng(settings, cell, seed, 1, NOISE_CODES[cell.noise])
+    if cell.noise in HEAVY_TAILED_KINDS:
+        return heavy_tailed_noise(cell.noise, n_steps, rng)
     return colored_noise(cell.noise, (2, n_steps), rng).T
 
 
@@ -596,12 +627,15 @@ def run_row(
         return filter_trajectory_imm(times_s, measurements_m, r_estimator_factory(row.r_name)(),
                                      nominal_sigma_m=nominal_m, true_sigma_m=true_sigma_m,
                                      snapshot_steps=prediction_origins(times_s))  # fmt: skip
+    tracker = tracker or settings.tracker
+    if row.tracker_overrides:
+        tracker = replace(tracker, **dict(row.tracker_overrides))
     return filter_trajectory(
         times_s,
         measurements_m,
         model,
         r_estimator_factory(row.r_name)(),
-        tracker or settings.tracker,
+        tracker,
         nominal_sigma_m=nominal_m,
         true_sigma_m=true_sigma_m,
         method=row.method,
@@ -760,6 +794,10 @@ def make_cells(settings: BenchmarkSettings, n_eth_tracks: int, n_eth04_tracks: i
     for kind in settings.eth04_noise_kinds:
         for chunk in chunks:
             cells.append(Cell("eth-ucy-0.4", "pedestrian", kind, settings.eth_sigma_m, settings.eth_sigma_m, chunk))
+    for motion in settings.heavy_tail_motions:
+        for kind in settings.heavy_tail_noise_kinds:
+            sigma = settings.heavy_tail_sigma_m
+            cells.append(Cell("heavy-tails", motion, kind, sigma, sigma, seeds))
     return cells
 
 
@@ -1027,6 +1065,13 @@ def maneuver_keys(settings: BenchmarkSettings) -> list[CellKey]:
         for motion in settings.maneuver_motions
         for factor in settings.maneuver_sigma_factors
     ]
+
+
+def heavy_tail_keys(settings: BenchmarkSettings) -> list[CellKey]:
+    """Cell keys of the heavy-tails experiment (motion x noise kind)."""
+    sigma = round(settings.heavy_tail_sigma_m, 9)
+    kinds = settings.heavy_tail_noise_kinds
+    return [("heavy-tails", m, k, sigma, sigma) for m in settings.heavy_tail_motions for k in kinds]
 
 
 def eth_keys(settings: BenchmarkSettings, experiment: str = "eth-ucy") -> list[CellKey]:
@@ -1482,6 +1527,8 @@ def build_tables(table: ResultTable, rows, settings: BenchmarkSettings, bars: li
     maneuver = "**RMSE [m]**\n\n" + metric_table(table, side, maneuver_keys(settings), "rmse")
     maneuver += "\n\n**ANEES (position)**\n\n" + metric_table(table, side, maneuver_keys(settings), "anees")
     eth04 = "**RMSE [m]**\n\n" + metric_table(table, rows, eth_keys(settings, "eth-ucy-0.4"), "rmse")
+    heavy = "**RMSE [m]**\n\n" + metric_table(table, side, heavy_tail_keys(settings), "rmse")
+    heavy += "\n\n**ANEES (position)**\n\n" + metric_table(table, side, heavy_tail_keys(settings), "anees")
     nominal = round(settings.maneuver_nominal_m, 9)
     predicted = [("maneuver", m, "white", nominal, nominal) for m in settings.maneuver_motions]
     predicted += eth_keys(settings, "eth-ucy-0.4")[:1] + eth_keys(settings)[:1]
@@ -1494,6 +1541,7 @@ def build_tables(table: ResultTable, rows, settings: BenchmarkSettings, bars: li
         "eth_ucy": eth_table(table, rows, settings) + "\n\n" + ratio_table(table, rows, eth_keys(settings)),
         "maneuver": maneuver + "\n\n" + ratio_table(table, side, maneuver_keys(settings)),
         "eth_ucy_04": eth04 + "\n\n" + ratio_table(table, rows, eth_keys(settings, "eth-ucy-0.4")),
+        "heavy_tails": heavy + "\n\n" + ratio_table(table, side, heavy_tail_keys(settings)),
         "prediction": "\n\n".join(prediction_table(table, rows, k) for k in predicted if k in table.cells),
         "limit": limit_summary_table(table, rows),
         "ordering": ordering_table(table, rows),
@@ -1551,6 +1599,12 @@ def _tables_markdown(
         (
             f"ETH/UCY pedestrians at their own {s.eth_native_period_s:g} s period (every file recorded at it; CV KF)",
             tables["eth_ucy_04"],
+        ),
+        (
+            f"Heavy tails and outliers (CV KF; Student-t noise, {STUDENT_T_DOF:g} dof, and white noise with "
+            f"{100 * CLUTTER_PROBABILITY:g} % clutter outliers within {CLUTTER_RADIUS_SIGMAS:g} σ; σ = nominal = "
+            f"{s.heavy_tail_sigma_m:g} m)",
+            tables["heavy_tails"],
         ),
         (
             "Prediction error a planner sees: ADE / FDE [m] of the path predicted "

@@ -116,6 +116,15 @@ def tuned_settings(tracker: TrackerSettings, accel_psd_m2ps3: float) -> TrackerS
     return replace(tracker, accel_psd_m2ps3=float(accel_psd_m2ps3), yaw_accel_psd_rad2ps3=yaw)
 
 
+def plain_filter_settings(tracker: TrackerSettings) -> TrackerSettings:
+    """``tracker`` with the filter variants (adapted Q, robust update) off where the settings have them.
+
+    The hindsight filter is the plain Kalman filter with a tuned q and R; its fast evaluations implement only it.
+    """
+    off = {name: "off" for name in ("adaptive_q", "robust_update") if hasattr(tracker, name)}
+    return replace(tracker, **off) if off else tracker
+
+
 def _yaw_psd(tracker: TrackerSettings, accel_psd_m2ps3: float) -> float:
     """The yaw-acceleration PSD that goes with acceleration PSD q: the base one times q / q_base [rad^2/s^3]."""
     base = tracker.accel_psd_m2ps3
@@ -433,7 +442,7 @@ def hindsight_filters(
     that step may ask next) is one batched filter run, and each series' result is what :func:`hindsight_filter`
     gives on it alone.
     """
-    tracker = tracker or TrackerSettings()
+    tracker = plain_filter_settings(tracker or TrackerSettings())
     settings = settings or HindsightSettings()
     data = []
     for times_s, measurements_m, truth_m in series:
@@ -533,7 +542,8 @@ def hindsight_filter(
         truth_m: (T, 2) true positions [m] (what the search looks at: hindsight).
         model: ``"cv"`` or ``"unicycle"``.
         nominal_sigma_m: nominal sensor sigma [m] (R = (s nominal)^2 I; initial position variance nominal^2).
-        tracker: base filter settings (q_base = its acceleration PSD); default :class:`TrackerSettings`.
+        tracker: base filter settings (q_base = its acceleration PSD; an adapted Q or a robust update is turned
+            off, :func:`plain_filter_settings`); default :class:`TrackerSettings`.
         settings: the search; default :class:`HindsightSettings`.
     """
     return hindsight_filters([(times_s, measurements_m, truth_m)], model, nominal_sigma_m, tracker, settings)[0]

@@ -4,6 +4,8 @@
 container (x, P, F, Q, R, H); :func:`predict_filters` / :func:`update_filters` run many of them as stacked arrays
 (the Joseph-form update :func:`_joseph_update`), :func:`predict_filter_paths` propagates them over a horizon.
 :func:`_safe_r` / :func:`safe_r_batch` make an estimator's R symmetric positive definite before an update.
+Behind settings (default off): per-track adaptive process noise (:func:`whiteness_accel_psd`,
+:func:`matched_accel_psd`) and a robust update (:func:`robust_r_factor`, :func:`kalman_update`).
 :class:`TrackerSettings` are the settings of the filter and of the tracker built on it (:mod:`estimation.tracker`).
 """
 
@@ -24,6 +26,11 @@ from estimation.r_estimators import DEFAULT_FLOOR_M2, clip_to_floor, clip_to_flo
 
 if TYPE_CHECKING:
     from filterpy.kalman import KalmanFilter
+
+
+ADAPTIVE_Q_METHODS = ("off", "matching", "whiteness")  # values of TrackerSettings.adaptive_q
+ROBUST_UPDATES = ("off", "huber", "student-t")  # values of TrackerSettings.robust_update
+MEASUREMENT_DIM = 2  # m, the dimension of z (position) [-]
 
 
 @dataclass(frozen=True)
@@ -52,6 +59,20 @@ class TrackerSettings:
         imm_prediction_settings: IMM settings whose process noise the predicted paths use (``predict_paths``), in
             the same forms; ``None``: those of the filter. The mixture prediction ignores mode switches within the
             horizon and motion outside the three models, so a planner may want it wider than the filter's own.
+        adaptive_q: ``"off"`` (the fixed ``accel_psd_m2ps3``), ``"matching"`` or ``"whiteness"``: each
+            constant-velocity track adapts its own acceleration PSD q, by covariance matching of its velocity
+            corrections (:func:`matched_accel_psd`) or by driving the lag-1 correlation of its whitened innovations
+            to zero (:func:`whiteness_accel_psd`); the predicted paths use each track's q. Unicycle tracks keep the
+            fixed PSDs.
+        adaptive_q_time_constant_s: time constant of the fading-memory average of the matching [s].
+        adaptive_q_min_factor: lower bound of the adapted q, as a multiple of ``accel_psd_m2ps3`` [-].
+        adaptive_q_max_factor: upper bound of the adapted q, as a multiple of ``accel_psd_m2ps3`` [-].
+        adaptive_q_whiteness_gain: gain kappa of the ``"whiteness"`` law: ln q moves by kappa per time constant at a
+            lag-1 correlation of one [-].
+        robust_update: ``"off"`` (Gaussian), ``"huber"`` or ``"student-t"``: the update inflates R by a factor of the
+            innovation's Mahalanobis distance (:func:`robust_r_factor`), Joseph form kept.
+        robust_huber_threshold: Mahalanobis distance d = sqrt(y^T S^-1 y) beyond which Huber inflates R by d / c [-].
+        robust_student_dof: degrees of freedom nu of the Student-t measurement noise [-].
     """
 
     motion_model: str = "cv"
@@ -69,6 +90,14 @@ class TrackerSettings:
     truth_match_m: float = 1.0
     imm_settings: ImmSettings | dict | None = None
     imm_prediction_settings: ImmSettings | dict | None = None
+    adaptive_q: str = "off"
+    adaptive_q_time_constant_s: float = 2.0
+    adaptive_q_min_factor: float = 0.25
+    adaptive_q_max_factor: float = 16.0
+    adaptive_q_whiteness_gain: float = 1.0
+    robust_update: str = "off"
+    robust_huber_threshold: float = 2.5
+    robust_student_dof: float = 4.0
 
     def __post_init__(self):
         models.check_model(self.motion_model, models.TRACKER_MODELS)
@@ -83,6 +112,24 @@ class TrackerSettings:
             raise ValueError(f"need 1 <= confirm_hits <= confirm_window, got {self.confirm_hits}/{self.confirm_window}")
         if self.delete_after_s <= 0.0 or self.accel_psd_m2ps3 < 0.0 or self.yaw_accel_psd_rad2ps3 < 0.0:
             raise ValueError("delete_after_s must be > 0 and the noise PSDs >= 0")
+        self._check_adaptive()
+
+    def _check_adaptive(self) -> None:
+        """Validate the adaptive-Q and robust-update settings."""
+        if self.adaptive_q not in ADAPTIVE_Q_METHODS:
+            raise ValueError(f"adaptive_q must be one of {ADAPTIVE_Q_METHODS}, got {self.adaptive_q!r}")
+        if self.adaptive_q != "off" and self.motion_model == "imm":
+            raise ValueError("adaptive_q: the IMM has its own process noises; use motion_model 'cv' or 'unicycle'")
+        if self.robust_update != "off" and self.motion_model == "imm":
+            raise ValueError("robust_update: not in the IMM (estimation.imm's offline filter has none); use 'cv' or "
+                             "'unicycle'")  # fmt: skip
+        if not (self.adaptive_q_time_constant_s > 0.0 and 0.0 < self.adaptive_q_min_factor <= 1.0
+                <= self.adaptive_q_max_factor):  # fmt: skip
+            raise ValueError("need adaptive_q_time_constant_s > 0 and 0 < adaptive_q_min_factor <= 1 <= max_factor")
+        if self.robust_update not in ROBUST_UPDATES:
+            raise ValueError(f"robust_update must be one of {ROBUST_UPDATES}, got {self.robust_update!r}")
+        if not (self.robust_huber_threshold > 0.0 and self.robust_student_dof > 0.0):
+            raise ValueError("robust_huber_threshold and robust_student_dof must be > 0")
 
 
 def _imm_settings_from_table(table: dict) -> ImmSettings:
@@ -157,6 +204,12 @@ def _cv_f_q(dt_s: float, accel_psd_m2ps3: float) -> tuple[np.ndarray, np.ndarray
     return f, q
 
 
+def _adapted_f_q(dt_s: float, q_psd: float) -> tuple[np.ndarray, np.ndarray]:
+    """F and Q = q Q(dt, 1) of a CV filter with its own (adapted) PSD (the per-row form of the batched filters)."""
+    f, q_unit = _cv_f_q(dt_s, 1.0)
+    return f, q_psd * q_unit
+
+
 _ADJ_SIGN = np.array([[1.0, -1.0], [-1.0, 1.0]])
 _EYE2 = np.eye(2)
 _EYE2.setflags(write=False)
@@ -186,6 +239,9 @@ class KalmanTrackFilter:
         self.settings = settings
         self.model = "cv"
         self.t_s = float(t_s)
+        self.t_update_s = float(t_s)  # time of the last update (or birth): the dt of the adaptive-Q matching
+        self.q_psd = float(settings.accel_psd_m2ps3)  # acceleration PSD in force (adapted with adaptive_q) [m^2/s^3]
+        self.u_prev = np.zeros(2)  # whitened innovation of the last update (adaptive_q "whiteness")
         self.n_updates = 0
         v_var = settings.init_speed_sigma_mps**2
         self.kf = self._new_kf(
@@ -274,7 +330,11 @@ def predict_filters(filters: list[KalmanTrackFilter], t_s: float) -> None:
         s = group[0].settings
         dts = [t - flt.t_s for flt in group]
         x = np.array([flt.kf.x for flt in group])  # (N, n, 1)
-        if group[0].model == "cv":
+        if group[0].model == "cv" and s.adaptive_q != "off":  # each filter's own q: Q = q_i Q(dt, 1)
+            Fs, Qs = zip(*(_adapted_f_q(dt, flt.q_psd) for dt, flt in zip(dts, group, strict=True)), strict=True)
+            F, Q = np.array(Fs), np.array(Qs)
+            x = F @ x
+        elif group[0].model == "cv":
             fq = [_cv_f_q(dt, s.accel_psd_m2ps3) for dt in dict.fromkeys(dts)]
             if len(fq) == 1:  # the usual case: every track was last predicted at the previous tick
                 F, Q = fq[0]  # filterpy's names; read-only, shared by the group
@@ -296,6 +356,8 @@ def update_filters(filters: list[KalmanTrackFilter], zs, rs) -> list[tuple[np.nd
     """Kalman-update each filter with its measurement z (2,) and covariance R (2, 2), stacked per model.
 
     Per filter, (y, S) of the update, or ``None`` where the result was non-finite (that filter keeps its prior).
+    With ``robust_update`` S holds the inflated R (:func:`kalman_update`; the filter's ``kf.R`` keeps the given R);
+    with ``adaptive_q`` a CV filter's ``q_psd`` is matched (:func:`matched_accel_psd`).
     """
     results: list[tuple[np.ndarray, np.ndarray] | None] = [None] * len(filters)
     z_all = np.asarray(zs, dtype=float).reshape(-1, 2, 1)
@@ -306,14 +368,24 @@ def update_filters(filters: list[KalmanTrackFilter], zs, rs) -> list[tuple[np.nd
         R = r_all[idx]
         x = np.array([flt.kf.x for flt in group])
         P = np.array([flt.kf.P for flt in group])
-        y, S, SI, K, x_post, P_post = _joseph_update(x, P, z_all[idx], R, kf0.H, kf0._I)
+        settings = group[0].settings
+        y, S, SI, K, x_post, P_post, _ = kalman_update(x, P, z_all[idx], R, kf0.H, kf0._I, settings)
         ok = (np.isfinite(x_post).all(axis=(1, 2)) & np.isfinite(P_post).all(axis=(1, 2))).tolist()
         P_post = 0.5 * (P_post + P_post.swapaxes(-1, -2))
+        q_new = None
+        if settings.adaptive_q != "off" and group[0].model == "cv":
+            q_old, u_prev = np.array([flt.q_psd for flt in group]), np.array([flt.u_prev for flt in group])
+            dts = np.array([flt.t_s - flt.t_update_s for flt in group])
+            q_new, u_new = adapted_accel_psd(q_old, settings.accel_psd_m2ps3, K, S, y, u_prev, dts, settings)
+            q_new = q_new.tolist()
         for n, (i, flt) in enumerate(zip(idx, group, strict=True)):
             if ok[n]:
                 kf = flt.kf
                 kf.y, kf.S, kf.SI, kf.K, kf.x, kf.P = y[n], S[n], SI[n], K[n], x_post[n], P_post[n]
                 results[i] = y[n, :, 0], S[n]
+                flt.t_update_s = flt.t_s
+                if q_new is not None:
+                    flt.q_psd, flt.u_prev = q_new[n], u_new[n]
                 flt._after_update(R[n])
     return results
 
@@ -332,6 +404,126 @@ def _joseph_update(x, P, z, R, H, I):  # noqa: E741 - textbook names
     I_KH = I - K @ H
     P_post = I_KH @ P @ I_KH.swapaxes(-1, -2) + K @ R @ K.swapaxes(-1, -2)
     return y, S, SI, K, x + K @ y, P_post
+
+
+def robust_r_factor(y: np.ndarray, S: np.ndarray, settings: TrackerSettings) -> np.ndarray | None:  # noqa: N803
+    """Per update, the factor lambda (U,) that inflates R (R -> lambda R) in a robust update; ``None`` when off.
+
+    With d^2 = y^T S^-1 y the squared Mahalanobis distance of the innovation y (U, 2, 1) in S = H P H^T + R
+    (U, 2, 2), one pass of the iteratively reweighted update (the Gaussian update with a weight w = 1 / lambda on
+    the measurement):
+
+    * Huber (Karlgaard & Schaub's Huber-based filter, weight min(1, c / d)): lambda = max(1, d / c);
+    * Student-t noise of nu degrees of freedom (the EM / variational weight of Roth et al. 2013 and Piche et al.
+      2012, from the prior residual): lambda = (nu + d^2) / (nu + m), m = 2.
+
+    An innovation in the bulk (d <= c for Huber; d^2 ~ m for Student-t) keeps lambda near 1; an outlier's weight
+    falls as 1 / d (Huber) or 1 / d^2 (Student-t), so it moves the state little and P stays large.
+    """
+    if settings.robust_update == "off":
+        return None
+    d2 = (y.swapaxes(-1, -2) @ _inv_2x2(S) @ y)[:, 0, 0]
+    d2 = np.maximum(d2, 0.0)
+    if settings.robust_update == "huber":
+        return np.maximum(1.0, np.sqrt(d2) / settings.robust_huber_threshold)
+    nu = settings.robust_student_dof
+    return (nu + d2) / (nu + MEASUREMENT_DIM)
+
+
+def kalman_update(x, P, z, R, H, I, settings: TrackerSettings):  # noqa: N803, E741 - textbook names
+    """:func:`_joseph_update` with the robust R of ``settings`` (:func:`robust_r_factor`); also returns that R.
+
+    Robust update off: exactly :func:`_joseph_update` with R. On: R_eff = lambda R from the prior innovation, then
+    the same Joseph-form update with R_eff (so P stays symmetric PSD whatever lambda is).
+    """
+    if settings.robust_update != "off":
+        y = z - x[:, :2]
+        lam = robust_r_factor(y, P[:, :2, :2] + R, settings)
+        R = lam[:, None, None] * R  # noqa: N806
+    return (*_joseph_update(x, P, z, R, H, I), R)
+
+
+def whitened_innovation(y: np.ndarray, S: np.ndarray) -> np.ndarray:  # noqa: N803
+    """Whitened innovations u = L^-1 y (U, 2) of y (U, 2, 1), S = L L^T (closed-form Cholesky factor of each S)."""
+    l00 = np.sqrt(S[:, 0, 0])
+    l10 = S[:, 1, 0] / l00
+    l11 = np.sqrt(np.maximum(S[:, 1, 1] - l10 * l10, 1e-300))
+    u0 = y[:, 0, 0] / l00
+    return np.stack([u0, (y[:, 1, 0] - l10 * u0) / l11], axis=1)
+
+
+def whiteness_accel_psd(
+    q_psd: np.ndarray, q0_psd, u: np.ndarray, u_prev: np.ndarray, dt_s: np.ndarray, settings: TrackerSettings
+) -> np.ndarray:
+    """Adapted PSDs q (U,) of CV tracks from the whiteness of their innovations (Mehra's optimality test).
+
+    The innovations of the optimal filter are white, E[u_k . u_{k-1}] = 0 for the whitened innovations u; a gain
+    too small for the target (q too low: the track lags a maneuver) makes consecutive innovations positively
+    correlated, a gain too large (q too high, or R too small) negatively. Since in steady state the CV gain depends
+    on q / R only, driving the lag-1 correlation to zero finds the gain of the least error whatever the error of R:
+
+        ln q_k = ln q_{k-1} + kappa (1 - a) (u_k . u_{k-1}) / m,   a = exp(-dt / tau), m = 2,
+
+    clipped to [min_factor, max_factor] q0 (``u_prev`` is zero before a track's first update: no step).
+    """
+    dt = np.maximum(np.asarray(dt_s, dtype=float), 1e-9)
+    fade = -np.expm1(-dt / settings.adaptive_q_time_constant_s)
+    corr = (u * u_prev).sum(axis=1) / MEASUREMENT_DIM
+    q = q_psd * np.exp(settings.adaptive_q_whiteness_gain * fade * np.clip(corr, -3.0, 3.0))
+    return np.clip(q, settings.adaptive_q_min_factor * q0_psd, settings.adaptive_q_max_factor * q0_psd)
+
+
+def adapted_accel_psd(q_psd, q0_psd, K, S, y, u_prev, dt_s, settings: TrackerSettings):  # noqa: N803
+    """(q after the update (U,), whitened innovations u (U, 2)) by the ``adaptive_q`` method of ``settings``."""
+    u = whitened_innovation(y, S)
+    if settings.adaptive_q == "whiteness":
+        return whiteness_accel_psd(q_psd, q0_psd, u, u_prev, dt_s, settings), u
+    return matched_accel_psd(q_psd, q0_psd, K, S, y, dt_s, settings), u
+
+
+def matched_accel_psd(
+    q_psd: np.ndarray,
+    q0_psd: np.ndarray | float,
+    K: np.ndarray,  # noqa: N803
+    S: np.ndarray,  # noqa: N803
+    y: np.ndarray,
+    dt_s: np.ndarray,
+    settings: TrackerSettings,
+) -> np.ndarray:
+    """Adapted white-acceleration PSDs q (U,) [m^2/s^3] of CV tracks after an update, by covariance matching.
+
+    The method: covariance matching of the process noise (Mohamed & Schwarz 1999; Akhlaghi et al. 2017,
+    Q_k = a Q_{k-1} + (1 - a) K d d^T K^T) projected on the CV family Q = q Q(dt, 1) through its velocity block.
+    For the constant-velocity model the velocity block of F P F^T is P_vv, so the covariance the filter expects of
+    its velocity correction dv = K_v y over the dt since the last update is
+
+        E[dv dv^T] = (K S K^T)_vv = (P^-_vv - P^+_vv), which in steady state is Q_vv = q dt I;
+
+    one update's estimate of q is then the used q plus the excess of the observed correction over the expected one,
+    q_hat = q + (|dv|^2 - tr (K S K^T)_vv) / (2 dt) (unbiased also while P is still converging), and q is its
+    fading-memory average q_k = a q_{k-1} + (1 - a) q_hat with a = exp(-dt / tau), tau =
+    ``adaptive_q_time_constant_s`` (a time, so the memory is the same at any sample period), clipped to
+    [min_factor, max_factor] q0. At its fixed point the corrections are as large as the filter predicts them
+    (NIS-consistent in the direction the velocity is corrected): a maneuver (corrections larger than expected)
+    raises q, a target moving straighter than the model lowers it.
+
+    Args:
+        q_psd: (U,) PSD in force (the one used by the prediction before this update) [m^2/s^3].
+        q0_psd: nominal PSD (scalar or (U,)) that the bounds multiply [m^2/s^3].
+        K: (U, n, 2) Kalman gains of the update (rows 2, 3: the velocity).
+        S: (U, 2, 2) innovation covariances of the update (with the R it used).
+        y: (U, 2, 1) innovations.
+        dt_s: (U,) time since each track's previous update (or birth) [s].
+        settings: the tracker settings (time constant and bounds).
+    """
+    kv = K[:, 2:4, :]
+    dv = (kv @ y)[:, :, 0]
+    expected = ((kv @ S) * kv).sum(axis=(1, 2))  # tr(K_v S K_v^T)
+    observed = (dv * dv).sum(axis=1)
+    dt = np.maximum(np.asarray(dt_s, dtype=float), 1e-9)
+    fade = -np.expm1(-dt / settings.adaptive_q_time_constant_s)  # 1 - a
+    q = q_psd + fade * (observed - expected) / (2.0 * dt)
+    return np.clip(q, settings.adaptive_q_min_factor * q0_psd, settings.adaptive_q_max_factor * q0_psd)
 
 
 def filter_states(filters: list[KalmanTrackFilter]) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
@@ -386,19 +578,23 @@ def predict_filter_paths(
         x = np.array([flt.kf.x[:, 0] for flt in group])
         p = np.array([flt.kf.P for flt in group])
         first = np.maximum(float(times[0]) - np.array([flt.t_s for flt in group]), 0.0)  # may sit before t_s
-        predict = _cv_paths if group[0].model == "cv" else _unicycle_paths
-        means[idx], covs[idx] = predict(x, p, first, horizon_steps, dt_s, group[0].settings)
+        if group[0].model == "cv":
+            q = np.array([flt.q_psd for flt in group]) if group[0].settings.adaptive_q != "off" else None
+            means[idx], covs[idx] = _cv_paths(x, p, first, horizon_steps, dt_s, group[0].settings, q)
+        else:
+            means[idx], covs[idx] = _unicycle_paths(x, p, first, horizon_steps, dt_s, group[0].settings)
     covs = 0.5 * (covs + covs.swapaxes(-1, -2))
     return times, means, covs
 
 
-def _cv_paths(x, p, first, horizon_steps, dt_s, settings):
+def _cv_paths(x, p, first, horizon_steps, dt_s, settings, accel_psd=None):
     """Constant-velocity paths of a batch, in closed form over the horizon.
 
     With T the time from the filter to a point, k one-step predictions compose exactly (white acceleration):
     x(T) = F(T) x, P(T) = F(T) P F(T)^T + Q(T), whose position block is
-    Pxx + T (Pxv + Pvx) + T^2 Pvv + q T^3/3 I.
+    Pxx + T (Pxv + Pvx) + T^2 Pvv + q T^3/3 I. ``accel_psd``: one q per row (N,) (adapted), else the settings' q.
     """
+    q = settings.accel_psd_m2ps3 if accel_psd is None else np.asarray(accel_psd, dtype=float)[:, None]
     tau = first[:, None] + dt_s * np.arange(horizon_steps)[None, :]  # (N, K)
     means = x[:, None, :2] + tau[..., None] * x[:, None, 2:]
     cross = p[:, :2, 2:] + p[:, 2:, :2]
@@ -406,7 +602,7 @@ def _cv_paths(x, p, first, horizon_steps, dt_s, settings):
         p[:, None, :2, :2]
         + tau[..., None, None] * cross[:, None]
         + (tau**2)[..., None, None] * p[:, None, 2:, 2:]
-        + (settings.accel_psd_m2ps3 * tau**3 / 3.0)[..., None, None] * _EYE2
+        + (q * tau**3 / 3.0)[..., None, None] * _EYE2
     )
     return means, covs
 

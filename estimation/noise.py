@@ -36,6 +36,34 @@ def colored_noise(kind: str, size: int | tuple[int, ...], rng: np.random.Generat
     return np.asarray(colorednoise.powerlaw_psd_gaussian(alpha, shape, random_state=rng), dtype=float)
 
 
+#: heavy-tailed noise kinds (:func:`heavy_tailed_noise`): Student-t per axis, and white noise with clutter outliers
+HEAVY_TAILED_KINDS = ("student-t", "clutter")
+STUDENT_T_DOF = 3.0  # degrees of freedom of the "student-t" kind (finite variance, infinite kurtosis) [-]
+CLUTTER_PROBABILITY = 0.05  # fraction of "clutter" samples that are outliers [-]
+CLUTTER_RADIUS_SIGMAS = 10.0  # an outlier lies uniformly in a disc of this radius, in units of sigma [-]
+
+
+def heavy_tailed_noise(kind: str, n_steps: int, rng: np.random.Generator) -> np.ndarray:
+    """Heavy-tailed 2-D noise (n_steps, 2), to be scaled by sigma like :func:`colored_noise`'s unit noise.
+
+    ``"student-t"``: each axis Student-t with ``STUDENT_T_DOF`` degrees of freedom, scaled to unit variance
+    (t sqrt((nu - 2) / nu)). ``"clutter"``: unit white Gaussian noise of which a fraction ``CLUTTER_PROBABILITY``
+    of the samples (both axes at once) is replaced by an outlier uniform in the disc of radius
+    ``CLUTTER_RADIUS_SIGMAS`` (a spurious detection near the target: beyond the bulk, often inside a tracker's gate).
+    """
+    if kind == "student-t":
+        nu = STUDENT_T_DOF
+        return rng.standard_t(nu, (n_steps, 2)) * np.sqrt((nu - 2.0) / nu)
+    if kind == "clutter":
+        out = rng.standard_normal((n_steps, 2))
+        outlier = rng.random(n_steps) < CLUTTER_PROBABILITY
+        radius = CLUTTER_RADIUS_SIGMAS * np.sqrt(rng.random(n_steps))  # uniform over the disc's area
+        angle = rng.uniform(-np.pi, np.pi, n_steps)
+        out[outlier] = np.stack([radius * np.cos(angle), radius * np.sin(angle)], axis=1)[outlier]
+        return out
+    raise ValueError(f"unknown heavy-tailed noise kind {kind!r}; expected one of: {', '.join(HEAVY_TAILED_KINDS)}")
+
+
 def parse_noise_arg(text: str) -> tuple[str, float]:
     """Parse the CLI form ``KIND:SIGMA`` (e.g. ``pink:0.05``; ``none`` alone means no noise)."""
     if text.strip() == "none":

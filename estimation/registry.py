@@ -6,8 +6,9 @@ future paths, the limit) and ``raw-cv`` (raw detections extrapolated at their fi
 filter). Every other name is the EKF tracker of :mod:`estimation.tracker` with that R estimator for its tracks
 (``fixed`` is the paper's conventional KF, ``sdae`` the project's SDAE-tuned EKF, ``sdae-paper`` the paper's
 literal eq. 15, ...). ``sdae-imm`` is the SDAE-tuned tracker whose tracks run the interacting multiple model of
-:mod:`estimation.imm` (``motion_model="imm"``; any tracker takes that setting too). Factories import their
-modules on first use, so listing names does not load torch.
+:mod:`estimation.imm` (``motion_model="imm"``; any tracker takes that setting too); ``sdae-aq`` the SDAE-tuned
+tracker whose tracks adapt their process noise (``adaptive_q="whiteness"``, :mod:`estimation.kalman`).
+Factories import their modules on first use, so listing names does not load torch.
 """
 
 from __future__ import annotations
@@ -26,6 +27,8 @@ CLASSICAL_R_NAMES = ("fixed", "oracle", "sage-husa", "innovation", "vb")
 PREDICTOR_CLASSES = {"ground-truth-future": "GroundTruthFutureEstimator", "raw-cv": "RawCvEstimator"}
 #: trackers whose default motion model is the IMM: name -> R estimator name
 IMM_TRACKER_NAMES = {"sdae-imm": "sdae"}
+#: trackers with adaptive process noise (``adaptive_q="whiteness"``) by default: name -> R estimator name
+ADAPTIVE_Q_TRACKER_NAMES = {"sdae-aq": "sdae"}
 
 
 def _predictor_factory(cls_name: str) -> Callable[..., ObstacleEstimator]:
@@ -57,6 +60,7 @@ ESTIMATORS: FactoryRegistry[ObstacleEstimator] = FactoryRegistry(
         **{n: _predictor_factory(c) for n, c in PREDICTOR_CLASSES.items()},
         **{n: _tracker_factory(n) for n in CLASSICAL_R_NAMES + NETWORK_R_NAMES},
         **{n: _tracker_factory(r, motion_model="imm") for n, r in IMM_TRACKER_NAMES.items()},
+        **{n: _tracker_factory(r, adaptive_q="whiteness") for n, r in ADAPTIVE_Q_TRACKER_NAMES.items()},
     },
 )
 register_estimator = ESTIMATORS.register

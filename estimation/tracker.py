@@ -59,6 +59,7 @@ from estimation.kalman import (  # noqa: F401 - re-exported
     _H_I,
     KalmanTrackFilter,
     TrackerSettings,
+    _adapted_f_q,
     _cv_f_q,
     _cv_paths,
     _groups,
@@ -68,11 +69,13 @@ from estimation.kalman import (  # noqa: F401 - re-exported
     _stacked_states,
     _unicycle_paths,
     _unicycle_states_to_cv,
+    adapted_accel_psd,
     filter_states,
     gaussian_likelihood_2d,
     imm_combine,
     imm_mix,
     imm_mixing_probabilities,
+    kalman_update,
     predict_filter_paths,
     predict_filters,
     safe_r_batch,
@@ -184,6 +187,8 @@ class EkfTracker(ObstacleEstimator):
         self._unicycle = np.zeros(n, dtype=bool)
         self._t = np.zeros(n)
         self._n_updates = np.zeros(n, dtype=np.int64)
+        self._q_psd = np.zeros(n)  # acceleration PSD in force per slot (adapted with adaptive_q) [m^2/s^3]
+        self._u_prev = np.zeros((n, 2))  # whitened innovation of the slot's last update (adaptive_q "whiteness")
         self.last_r = np.zeros((n, 2, 2))
         self._last_update = np.zeros(n)
         self._born = np.zeros(n)
@@ -204,8 +209,9 @@ class EkfTracker(ObstacleEstimator):
         if free.size == 0:
             old = len(self._used)
             grow = max(old, 1)
-            for name in ("x", "P", "_unicycle", "_t", "_n_updates", "last_r", "_last_update", "_born", "_hits",
-                         "_n_hits", "_track_id", "_used", "_xm", "_Pm", "_mu", "_cbar", "_M"):  # fmt: skip
+            for name in ("x", "P", "_unicycle", "_t", "_n_updates", "_q_psd", "_u_prev", "last_r", "_last_update",
+                         "_born", "_hits", "_n_hits", "_track_id", "_used", "_xm", "_Pm", "_mu", "_cbar",
+                         "_M"):  # fmt: skip
                 arr = getattr(self, name)
                 pad = np.full((grow, *arr.shape[1:]), -1 if name == "_track_id" else 0, dtype=arr.dtype)
                 setattr(self, name, np.concatenate([arr, pad]))
@@ -278,7 +284,9 @@ class EkfTracker(ObstacleEstimator):
         uni = self._unicycle[slots]
         any_uni = bool(uni.any())
         cv = slots[~uni] if any_uni else slots
-        if cv.size:
+        if cv.size and s.adaptive_q != "off":
+            self._predict_adapted_cv(cv, t)
+        elif cv.size:
             dts = (t - self._t[cv]).tolist()
             fq = [_cv_f_q(dt, s.accel_psd_m2ps3) for dt in dict.fromkeys(dts)]
             if len(fq) == 1:
@@ -295,6 +303,14 @@ class EkfTracker(ObstacleEstimator):
             self.x[un] = x[:, :, None]
             self.P[un] = F @ self.P[un] @ F.swapaxes(-1, -2) + Q
         self._t[slots] = t
+
+    def _predict_adapted_cv(self, cv: np.ndarray, t: float) -> None:
+        """CV prediction of ``cv`` to ``t`` with each track's own (adapted) q: Q = q_i Q(dt, 1), F shared per dt."""
+        dts = (t - self._t[cv]).tolist()
+        fq = [_adapted_f_q(dt, 1.0) for dt in dict.fromkeys(dts)]
+        F, Q = fq[0] if len(fq) == 1 else (np.array([_adapted_f_q(dt, 1.0)[i] for dt in dts]) for i in (0, 1))  # noqa: N806
+        self.x[cv, :4] = F @ self.x[cv, :4]
+        self.P[cv, :4, :4] = F @ self.P[cv, :4, :4] @ F.swapaxes(-1, -2) + self._q_psd[cv, None, None] * Q
 
     def _predict_imm(self, slots: np.ndarray, t: float) -> None:
         """IMM prediction of ``slots`` to ``t``: mix the modes, predict each with its model, combine (filterpy's).
@@ -395,8 +411,14 @@ class EkfTracker(ObstacleEstimator):
         n = models.STATE_DIM[model]
         H, I = _H_I[model]  # noqa: N806, E741 - filterpy's names
         x, P = self.x[slots, :n], self.P[slots, :n, :n]  # noqa: N806
-        _, _, _, _, x_post, P_post = _joseph_update(x, P, z.reshape(-1, 2, 1), r, H, I)  # noqa: N806
+        s = self.settings
+        y, S, _, K, x_post, P_post, _ = kalman_update(x, P, z.reshape(-1, 2, 1), r, H, I, s)  # noqa: N806
         P_post = 0.5 * (P_post + P_post.swapaxes(-1, -2))  # noqa: N806
+        if s.adaptive_q != "off" and model == "cv":  # dt since the last update; rows that fail are not written
+            q, u = adapted_accel_psd(self._q_psd[slots], s.accel_psd_m2ps3, K, S, y, self._u_prev[slots],
+                                     self._t[slots] - self._last_update[slots], s)  # fmt: skip
+            ok_q = np.isfinite(x_post).all(axis=(1, 2)) & np.isfinite(P_post).all(axis=(1, 2)) & np.isfinite(q)
+            self._q_psd[slots[ok_q]], self._u_prev[slots[ok_q]] = q[ok_q], u[ok_q]
         if model == "unicycle":
             x_post[:, 2, 0] = models.wrap_angle(x_post[:, 2, 0])
         if np.isfinite(x_post).all() and np.isfinite(P_post).all():  # the usual case: every update accepted
@@ -426,6 +448,7 @@ class EkfTracker(ObstacleEstimator):
         self.P[slot] = 0.0
         self.P[slot, :4, :4] = np.diag([var, var, v_var, v_var])
         self._unicycle[slot], self._t[slot], self._n_updates[slot] = False, t, 0
+        self._q_psd[slot], self._u_prev[slot] = self.settings.accel_psd_m2ps3, 0.0
         self.last_r[slot] = var * np.eye(2)
         self._last_update[slot] = self._born[slot] = t
         self._hits[slot] = False
@@ -616,8 +639,9 @@ class EkfTracker(ObstacleEstimator):
                 n, predict = (5, _unicycle_paths) if is_uni else (4, _cv_paths)
                 sl = slots[part]
                 if sl.size:
+                    q = (self._q_psd[sl],) if not is_uni and self.settings.adaptive_q != "off" else ()
                     means[part], covs[part] = predict(self.x[sl, :n, 0], self.P[sl, :n, :n], first[part],
-                                                      horizon_steps, dt_s, self.settings)  # fmt: skip
+                                                      horizon_steps, dt_s, self.settings, *q)  # fmt: skip
             covs = 0.5 * (covs + covs.swapaxes(-1, -2))
             for n, k in enumerate(held):
                 est = tracks[k]

@@ -42,6 +42,8 @@ from estimation.kalman import (
     _joseph_update,
     _safe_r,
     _unicycle_states_to_cv,
+    adapted_accel_psd,
+    kalman_update,
     safe_r_batch,
 )
 from estimation.pf import ParticleFilter, PfSettings
@@ -334,6 +336,12 @@ class _Lockstep:
         self.settings = settings
         # process-noise PSDs: the settings' scalars, or one (accel, yaw) pair per filter (arrays (N,))
         self.accel_psd, self.yaw_psd = psd or (settings.accel_psd_m2ps3, settings.yaw_accel_psd_rad2ps3)
+        self.adaptive = settings.adaptive_q != "off"  # then accel_psd is per filter, matched at every CV update
+        if self.adaptive:
+            self.accel_psd0 = np.broadcast_to(np.asarray(self.accel_psd, dtype=float), (n,)).copy()
+            self.accel_psd = self.accel_psd0.copy()
+            self.u_prev = np.zeros((n, 2))  # whitened innovation of each filter's last update
+        self.t_update = np.zeros(n)  # time of each filter's last update (or start) [s]
         self.x, self.P = np.zeros((n, 5)), np.zeros((n, 5, 5))
         self.unicycle = np.zeros(n, dtype=bool)
         self.n_updates = np.zeros(n, dtype=np.int64)
@@ -357,7 +365,7 @@ class _Lockstep:
         self.P[idx, 0, 0] = self.P[idx, 1, 1] = var
         self.P[idx, 2, 2] = self.P[idx, 3, 3] = v_var
         self.last_r[idx] = var[:, None, None] * np.eye(2)
-        self.t_s[idx] = t
+        self.t_s[idx] = self.t_update[idx] = t
         self.started[idx] = True
 
     def predict(self, idx: np.ndarray, t: np.ndarray) -> None:
@@ -374,7 +382,8 @@ class _Lockstep:
                                                              self._psd(self.accel_psd, cv))  # fmt: skip
         if uni.any():
             un = idx[uni]
-            x, f, q = _unicycle_predict(self.x[un], dt[uni], self._psd(self.accel_psd, un), self._psd(self.yaw_psd, un))
+            accel = self.accel_psd0 if self.adaptive else self.accel_psd  # unicycle filters are not adapted
+            x, f, q = _unicycle_predict(self.x[un], dt[uni], self._psd(accel, un), self._psd(self.yaw_psd, un))
             self.x[un], self.P[un] = x, f @ self.P[un] @ f.swapaxes(-1, -2) + q
         self.t_s[idx] = t[move]
 
@@ -399,9 +408,15 @@ class _Lockstep:
         """Joseph-form update of filters ``idx`` of one model; records y, S, R at ``rows``; returns ok (U,)."""
         n = models.STATE_DIM[model]
         h, eye = _H_I[model]
-        y, s, _, _, x_post, p_post = _joseph_update(self.x[idx, :n, None], self.P[idx, :n, :n], z[:, :, None], r, h,
-                                                    eye)  # fmt: skip
+        y, s, _, k, x_post, p_post, _ = kalman_update(self.x[idx, :n, None], self.P[idx, :n, :n], z[:, :, None], r,
+                                                      h, eye, self.settings)  # fmt: skip
         ok = np.isfinite(x_post).all(axis=(1, 2)) & np.isfinite(p_post).all(axis=(1, 2))
+        if self.adaptive and model == "cv":  # as update_filters: dt since the last update, only where ok
+            dt = self.t_s[idx] - self.t_update[idx]
+            q, u = adapted_accel_psd(self.accel_psd[idx], self.accel_psd0[idx], k, s, y, self.u_prev[idx], dt,
+                                     self.settings)  # fmt: skip
+            self.accel_psd[idx[ok]], self.u_prev[idx[ok]] = q[ok], u[ok]
+        self.t_update[idx[ok]] = self.t_s[idx[ok]]
         p_post = 0.5 * (p_post + p_post.swapaxes(-1, -2))
         if model == "unicycle":
             x_post[:, 2, 0] = models.wrap_angle(x_post[:, 2, 0])
@@ -591,8 +606,13 @@ def filter_candidate_positions(
 
     Returns:
         positions (C, T, 2) [m] (NaN before the first measurement and for failed filters) and failed (C,).
+
+    Only the plain Kalman filter: settings asking for an adapted Q or a robust update are refused.
     """
     settings = _single_model_settings(settings, model)
+    for name in ("adaptive_q", "robust_update"):  # filter variants this batch does not implement
+        if getattr(settings, name, "off") != "off":
+            raise ValueError(f"the candidate batch is the plain Kalman filter; got {name}={getattr(settings, name)!r}")
     times, z_all = checked_series(times_s, measurements_m)
     qa, qy = np.asarray(accel_psd_m2ps3, dtype=float), np.asarray(yaw_accel_psd_rad2ps3, dtype=float)
     n_c = len(qa)
