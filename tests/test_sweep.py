@@ -409,3 +409,11 @@ def test_cli_runs_reports_and_compares_sweep_folders(tmp_path, capsys):
     assert text.count("**worse**") == 2 and "estimator=sdae" in text and "REGRESSION" in text
     assert main(["sweep", "compare", str(tmp_path / "a"), str(tmp_path / "b"), "--exact"]) == 1
     assert main(["sweep", "report", str(tmp_path / "nowhere")]) == 2
+
+
+def test_network_warm_up_covers_every_tracker_that_runs_the_sdae():
+    """The IMM and adaptive-Q trackers run the SDAE's R too: their units warm the network up like ``sdae``'s."""
+    from sim.sweep_units import needs_network
+
+    for name, expected in (("sdae", True), ("sdae-imm", True), ("sdae-aq", True), ("fixed", False), ("raw-cv", False)):
+        assert needs_network({"kind": "tracking", "settings": {"estimator": name}}) is expected, name
