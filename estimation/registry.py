@@ -41,14 +41,17 @@ def _predictor_factory(cls_name: str) -> Callable[..., ObstacleEstimator]:
     return factory
 
 
-def _tracker_factory(r_name: str, **defaults: Any) -> Callable[..., ObstacleEstimator]:
+def _tracker_factory(r_name: str, name: str | None = None, **defaults: Any) -> Callable[..., ObstacleEstimator]:
     def factory(r_settings: dict[str, Any] | None = None, **settings: Any) -> ObstacleEstimator:
         """The EKF tracker with ``r_name`` R estimation; ``settings`` are TrackerSettings fields (over ``defaults``)."""
         if r_name in NETWORK_R_NAMES:
             import estimation.sdae_r  # noqa: F401  (registers the network R estimators)
         from estimation.tracker import make_tracker
 
-        return make_tracker(r_name, r_settings, **{**defaults, **settings})
+        tracker = make_tracker(r_name, r_settings, **{**defaults, **settings})
+        if name is not None:  # a registered variant (sdae-imm, sdae-aq) says so in episode.json and the recording id
+            tracker.name = f"ekf-{name}"
+        return tracker
 
     return factory
 
@@ -59,8 +62,8 @@ ESTIMATORS: FactoryRegistry[ObstacleEstimator] = FactoryRegistry(
         "ground-truth": GroundTruthEstimator,
         **{n: _predictor_factory(c) for n, c in PREDICTOR_CLASSES.items()},
         **{n: _tracker_factory(n) for n in CLASSICAL_R_NAMES + NETWORK_R_NAMES},
-        **{n: _tracker_factory(r, motion_model="imm") for n, r in IMM_TRACKER_NAMES.items()},
-        **{n: _tracker_factory(r, adaptive_q="whiteness") for n, r in ADAPTIVE_Q_TRACKER_NAMES.items()},
+        **{n: _tracker_factory(r, n, motion_model="imm") for n, r in IMM_TRACKER_NAMES.items()},
+        **{n: _tracker_factory(r, n, adaptive_q="whiteness") for n, r in ADAPTIVE_Q_TRACKER_NAMES.items()},
     },
 )
 register_estimator = ESTIMATORS.register

@@ -187,5 +187,5 @@ def test_sdae_aq_is_the_sdae_tracker_with_whiteness_adaptation():
 
     assert "sdae-aq" in estimator_names()
     tracker = make_estimator("sdae-aq")
-    assert tracker.settings.adaptive_q == "whiteness" and tracker.name == "ekf-sdae"
+    assert tracker.settings.adaptive_q == "whiteness" and tracker.name == "ekf-sdae-aq"
     assert make_estimator("sdae-aq", adaptive_q="off").settings.adaptive_q == "off"  # the caller's setting wins

@@ -155,7 +155,7 @@ def test_sdae_imm_by_name_and_by_the_estimator_table():
     by_name = make_estimator("sdae-imm")
     by_table = make_estimator("sdae", motion_model="imm")
     assert by_name.settings.motion_model == by_table.settings.motion_model == "imm"
-    assert by_name.name == by_table.name == "ekf-sdae"
+    assert (by_name.name, by_table.name) == ("ekf-sdae-imm", "ekf-sdae")  # the name says which estimator ran
     assert make_estimator("sdae-imm", motion_model="cv").settings.motion_model == "cv"  # the table still wins
 
 
