@@ -365,8 +365,11 @@ class EpisodeRunner:
         """Close the progress bar, the CSVs and the recording (logging an ending the loop did not log)."""
         if bar is not None:
             bar.close()
+        # closing writes the last buffered rows: its time belongs to the stage's cost per tick
+        t0 = time.perf_counter()
         if self.writer is not None:
             self.writer.close()
+        t1 = time.perf_counter()
         if self.recorder is not None:
             if status in ("physics_diverged", "interrupted"):  # the other endings were logged with their tick
                 t_last = ticks[-1].t_s if ticks else 0.0
@@ -374,6 +377,8 @@ class EpisodeRunner:
                     "episode", ENDING_LEVELS[status], f"episode ends: {status} after t = {t_last:.2f} s"
                 )
             self.recorder.close()
+        self.stage_s["outputs"] += t1 - t0
+        self.stage_s["recording"] += time.perf_counter() - t1
 
     def _write_summary(self, result: EpisodeResult) -> None:
         """Write ``episode.json`` (when there is an output folder), listing the outputs that exist now."""
