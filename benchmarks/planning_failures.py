@@ -1,0 +1,121 @@
+"""Why episodes fail: run a block of ``random_mixed`` seeds and describe every collision and timeout.
+
+Run: ``.venv/bin/python benchmarks/planning_failures.py [--seeds 1000:160] [--estimator sdae] [--planner mpc]
+[--estimator-settings JSON] [--planner-settings JSON] [--workers 2]``. This is the tool the MPC's settings were
+chosen with. Use it on selection seeds (1000 and up), never on the benchmark's report seeds 0-99.
+
+For each failed episode it prints:
+- at the first contact, the obstacle's motion model and radius;
+- how fast robot and obstacle were closing along the line between them [m/s];
+- how long the obstacle's current track had existed, and how long the obstacle had been detected without a
+  break [s];
+- the planner's status.
+
+Then the counts. JSON settings are merged over the scenario's ``[estimator]`` / ``[planner]`` tables, e.g.
+``--estimator-settings '{"confirm_hits": 2}' --planner-settings '{"safety_margin_m": 0.15}'``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+from concurrent.futures import ProcessPoolExecutor
+
+os.environ.setdefault("MUJOCO_GL", "disable")
+
+import numpy as np  # noqa: E402
+
+SCENARIO = "random_mixed"
+
+
+def _run_lengths(ticks, j: int, k: int) -> tuple[float | None, float]:
+    """Age of obstacle j's current track and time it has been detected without a break, at tick k [s]."""
+    t = ticks[k]
+    track = t.obstacle_tracks[j]
+    age = None
+    if track is not None:
+        i = k
+        while (
+            i > 0
+            and ticks[i - 1].obstacle_tracks[j] is not None
+            and ticks[i - 1].obstacle_tracks[j].track_id == track.track_id
+        ):
+            i -= 1
+        age = t.t_s - ticks[i].t_s
+    i = k
+    while i > 0 and ticks[i - 1].obstacle_detection[j] >= 0:
+        i -= 1
+    return age, t.t_s - ticks[i].t_s
+
+
+def describe(args: tuple[int, str, str, dict, dict]) -> tuple[int, str, str]:
+    """Run one seed; (seed, status, description of the failure or "")."""
+    from dataclasses import replace
+
+    from sim.config import resolve_scenario
+    from sim.episode import EpisodeSettings, run_episode
+
+    seed, estimator, planner, est_settings, plan_settings = args
+    s, seed = resolve_scenario(SCENARIO, seed, estimator=estimator, planner=planner)
+    if est_settings:
+        s = replace(s, estimator=replace(s.estimator, settings={**s.estimator.settings, **est_settings}))
+    if plan_settings:
+        s = replace(s, planner=replace(s.planner, settings={**s.planner.settings, **plan_settings}))
+    r = run_episode(s, EpisodeSettings(seed=seed, end_on_collision=True))
+    if r.status == "reached" and not r.metrics.get("collisions"):
+        return seed, r.status, ""
+    if not r.metrics.get("collisions"):
+        return seed, r.status, f"goal {r.ticks[-1].goal_dist_m:.1f} m away at the end"
+    k = next(i for i, t in enumerate(r.ticks) if t.min_clearance_m < 0)
+    t, before = r.ticks[k], r.ticks[max(k - 3, 0)]
+    robot = t.pose[:2]
+    gaps = np.hypot(*(t.obstacle_xy_m - robot).T) - t.obstacle_radii_m
+    j = int(np.argmin(gaps))
+    normal = (t.obstacle_xy_m[j] - robot) / max(float(np.linalg.norm(t.obstacle_xy_m[j] - robot)), 1e-9)
+    dt = max(t.t_s - before.t_s, 1e-9)
+    robot_v = (robot - before.pose[:2]) / dt
+    obstacle_v = (t.obstacle_xy_m[j] - before.obstacle_xy_m[j]) / dt
+    age, seen = _run_lengths(r.ticks, j, k)
+    o = s.moving_obstacles[j]
+    age_text = "untracked" if age is None else f"{age:.1f} s"
+    return (
+        seed,
+        r.status,
+        (
+            f"t={t.t_s:.1f} s {o.motion.model} r={o.radius_m:.2f} m; closing: robot {float(robot_v @ normal):+.2f}, "
+            f"obstacle {float(-obstacle_v @ normal):+.2f} m/s; track age {age_text}, detected for {seen:.1f} s; "
+            f"planner {before.planner_status}"
+        ),
+    )
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run the block, print the failures and the counts."""
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seeds", default="1000:160", help="FIRST:COUNT (default 1000:160, selection seeds)")
+    ap.add_argument("--estimator", default="sdae")
+    ap.add_argument("--planner", default="mpc")
+    ap.add_argument("--estimator-settings", type=json.loads, default={}, metavar="JSON")
+    ap.add_argument("--planner-settings", type=json.loads, default={}, metavar="JSON")
+    ap.add_argument("--workers", type=int, default=2)
+    args = ap.parse_args(argv)
+    first, count = (int(x) for x in args.seeds.split(":"))
+    if first < 100:
+        ap.error("--seeds: 0-99 are the benchmark's report seeds; choose settings on others")
+    jobs = [(seed, args.estimator, args.planner, args.estimator_settings, args.planner_settings)
+            for seed in range(first, first + count)]  # fmt: skip
+    with ProcessPoolExecutor(max(args.workers, 1)) as pool:
+        results = list(pool.map(describe, jobs))
+    for seed, status, text in results:
+        if text:
+            print(f"{seed}: {status}: {text}")
+    statuses = [status for _, status, _ in results]
+    reached, collided = statuses.count("reached"), statuses.count("collision")
+    print(f"{args.estimator} + {args.planner}, seeds {first}-{first + count - 1}: reached {reached}/{count}, "
+          f"collisions {collided}, other {count - reached - collided}")  # fmt: skip
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
