@@ -59,7 +59,6 @@ from estimation.kalman import (  # noqa: F401 - re-exported
     _H_I,
     KalmanTrackFilter,
     TrackerSettings,
-    _adapted_f_q,
     _cv_f_q,
     _cv_paths,
     _groups,
@@ -284,16 +283,18 @@ class EkfTracker(ObstacleEstimator):
         uni = self._unicycle[slots]
         any_uni = bool(uni.any())
         cv = slots[~uni] if any_uni else slots
-        if cv.size and s.adaptive_q != "off":
-            self._predict_adapted_cv(cv, t)
-        elif cv.size:
+        if cv.size:
+            adapted = s.adaptive_q != "off"  # then each track's own q: Q = q_i Q(dt, 1)
+            psd = 1.0 if adapted else s.accel_psd_m2ps3
             dts = (t - self._t[cv]).tolist()
-            fq = [_cv_f_q(dt, s.accel_psd_m2ps3) for dt in dict.fromkeys(dts)]
+            fq = [_cv_f_q(dt, psd) for dt in dict.fromkeys(dts)]
             if len(fq) == 1:
                 F, Q = fq[0]  # filterpy's names; read-only, shared by the batch
             else:
-                Fs, Qs = zip(*(_cv_f_q(dt, s.accel_psd_m2ps3) for dt in dts), strict=True)
+                Fs, Qs = zip(*(_cv_f_q(dt, psd) for dt in dts), strict=True)
                 F, Q = np.array(Fs), np.array(Qs)
+            if adapted:
+                Q = self._q_psd[cv, None, None] * Q  # noqa: N806
             self.x[cv, :4] = F @ self.x[cv, :4]
             self.P[cv, :4, :4] = F @ self.P[cv, :4, :4] @ F.swapaxes(-1, -2) + Q
         if any_uni:
@@ -303,14 +304,6 @@ class EkfTracker(ObstacleEstimator):
             self.x[un] = x[:, :, None]
             self.P[un] = F @ self.P[un] @ F.swapaxes(-1, -2) + Q
         self._t[slots] = t
-
-    def _predict_adapted_cv(self, cv: np.ndarray, t: float) -> None:
-        """CV prediction of ``cv`` to ``t`` with each track's own (adapted) q: Q = q_i Q(dt, 1), F shared per dt."""
-        dts = (t - self._t[cv]).tolist()
-        fq = [_adapted_f_q(dt, 1.0) for dt in dict.fromkeys(dts)]
-        F, Q = fq[0] if len(fq) == 1 else (np.array([_adapted_f_q(dt, 1.0)[i] for dt in dts]) for i in (0, 1))  # noqa: N806
-        self.x[cv, :4] = F @ self.x[cv, :4]
-        self.P[cv, :4, :4] = F @ self.P[cv, :4, :4] @ F.swapaxes(-1, -2) + self._q_psd[cv, None, None] * Q
 
     def _predict_imm(self, slots: np.ndarray, t: float) -> None:
         """IMM prediction of ``slots`` to ``t``: mix the modes, predict each with its model, combine (filterpy's).
@@ -631,10 +624,11 @@ class EkfTracker(ObstacleEstimator):
             covs = np.empty((len(slots), horizon_steps, 2, 2))
             first = np.maximum(float(times[0]) - self._t[slots], 0.0)  # a filter may sit before t_s
             uni = self._unicycle[slots]
-            parts = [(False, slice(None))] if not uni.any() else [(False, ~uni), (True, uni)]
             if self._is_imm:
-                parts = []
+                parts = []  # every track an IMM: the mixture prediction
                 means[:], covs[:] = self._imm_paths(slots, first, horizon_steps, dt_s)
+            else:
+                parts = [(False, slice(None))] if not uni.any() else [(False, ~uni), (True, uni)]
             for is_uni, part in parts:
                 n, predict = (5, _unicycle_paths) if is_uni else (4, _cv_paths)
                 sl = slots[part]
