@@ -117,12 +117,11 @@ def tuned_settings(tracker: TrackerSettings, accel_psd_m2ps3: float) -> TrackerS
 
 
 def plain_filter_settings(tracker: TrackerSettings) -> TrackerSettings:
-    """``tracker`` with the filter variants (adapted Q, robust update) off where the settings have them.
+    """``tracker`` with the filter variants (adapted Q, robust update) off.
 
     The hindsight filter is the plain Kalman filter with a tuned q and R; its fast evaluations implement only it.
     """
-    off = {name: "off" for name in ("adaptive_q", "robust_update") if hasattr(tracker, name)}
-    return replace(tracker, **off) if off else tracker
+    return replace(tracker, adaptive_q="off", robust_update="off")
 
 
 def _yaw_psd(tracker: TrackerSettings, accel_psd_m2ps3: float) -> float:

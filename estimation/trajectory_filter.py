@@ -611,7 +611,7 @@ def filter_candidate_positions(
     """
     settings = _single_model_settings(settings, model)
     for name in ("adaptive_q", "robust_update"):  # filter variants this batch does not implement
-        if getattr(settings, name, "off") != "off":
+        if getattr(settings, name) != "off":
             raise ValueError(f"the candidate batch is the plain Kalman filter; got {name}={getattr(settings, name)!r}")
     times, z_all = checked_series(times_s, measurements_m)
     qa, qy = np.asarray(accel_psd_m2ps3, dtype=float), np.asarray(yaw_accel_psd_rad2ps3, dtype=float)
@@ -671,8 +671,7 @@ def _unicycle_motion_rows(x: np.ndarray, dt_s: float) -> tuple[np.ndarray, np.nd
     a = cos_t * s - sin_t * c
     b = sin_t * s + cos_t * c
     vdt, vdt2 = v * dt_s, v * dt_s**2
-    x_next = np.stack([px + vdt * a, py + vdt * b, (theta + omega * dt_s + math.pi) % (2.0 * math.pi) - math.pi,
-                       v, omega], axis=1)  # fmt: skip
+    x_next = np.stack([px + vdt * a, py + vdt * b, models.wrap_angle(theta + omega * dt_s), v, omega], axis=1)
     f = np.zeros((len(x), 5, 5))
     f[:, range(5), range(5)] = 1.0
     f[:, 0, 2], f[:, 0, 3], f[:, 0, 4] = -vdt * b, dt_s * a, vdt2 * (cos_t * ds - sin_t * dc)
