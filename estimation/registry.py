@@ -31,6 +31,11 @@ IMM_TRACKER_NAMES = {"sdae-imm": "sdae"}
 ADAPTIVE_Q_TRACKER_NAMES = {"sdae-aq": "sdae"}
 
 
+def runs_network(name: str) -> bool:
+    """Whether estimator ``name`` runs an SDAE/DAE network: its R estimator's, or that of the variant it names."""
+    return {**IMM_TRACKER_NAMES, **ADAPTIVE_Q_TRACKER_NAMES}.get(name, name) in NETWORK_R_NAMES
+
+
 def _predictor_factory(cls_name: str) -> Callable[..., ObstacleEstimator]:
     def factory(**settings: Any) -> ObstacleEstimator:
         """The predictor ``cls_name`` of :mod:`estimation.predictors`; ``settings`` are its dataclass fields."""

@@ -44,7 +44,8 @@ from typing import Any
 import numpy as np
 from scipy import stats
 
-SCENARIO_DIR = Path(__file__).resolve().parents[1] / "scenarios"
+from sim.config import SCENARIO_DIR
+
 PAPER_SCENARIOS = ("paper_scenario1", "paper_scenario2", "paper_scenario3")
 NARROW_SCENARIO = "narrow_passage"
 RANDOM_SCENARIO = "random_mixed"

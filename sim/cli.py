@@ -17,7 +17,6 @@ import threading
 from collections.abc import Sequence
 from pathlib import Path
 
-SCENARIO_DIR = Path(__file__).resolve().parents[1] / "scenarios"
 EXIT_USAGE = 2
 EXIT_INTERRUPTED = 130  # 128 + SIGINT, what shells report for Ctrl-C
 MAX_SEED = 2**63 - 1  # seeds are non-negative 64-bit integers (as a scenario's ``seed``)
@@ -578,6 +577,7 @@ def _run_each_estimator(args: argparse.Namespace) -> int:
 
 def cmd_scenarios(args: argparse.Namespace) -> int:
     """``sdaenav scenarios``: name and description of every shipped scenario."""
+    from sim.config import SCENARIO_DIR
     from sim.scenario import ScenarioError, load_scenario
 
     files = sorted(SCENARIO_DIR.glob("*.toml"))

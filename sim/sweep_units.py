@@ -414,7 +414,7 @@ def run_units(tasks: list[dict[str, Any]]) -> list[dict[str, Any]]:
 
 def needs_network(task: dict[str, Any]) -> bool:
     """Whether a unit may use the SDAE/DAE networks (its estimator, or its scenario's, is one of them)."""
-    from estimation.registry import ADAPTIVE_Q_TRACKER_NAMES, IMM_TRACKER_NAMES, NETWORK_R_NAMES
+    from estimation.registry import runs_network
     from sim.scenario import read_scenario_data
 
     settings = task["settings"]
@@ -422,8 +422,7 @@ def needs_network(task: dict[str, Any]) -> bool:
     if name is None and task["kind"] == "episode":
         with contextlib.suppress(Exception):  # an unreadable file fails the unit itself, with the reason
             name = read_scenario_data(settings["scenario"]).get("estimator", {}).get("name")
-    r_name = {**IMM_TRACKER_NAMES, **ADAPTIVE_Q_TRACKER_NAMES}.get(name, name)  # e.g. sdae-imm runs the sdae R
-    return name is None or r_name in NETWORK_R_NAMES
+    return name is None or runs_network(name)
 
 
 def load_heavy_modules(network: bool = True, episodes: bool = True) -> None:
