@@ -33,11 +33,11 @@ DEFAULT_CHECKPOINT_FILES: dict[str, str] = {
     "sdae-sgd": "sdae_sgd_default.safetensors",
 }
 REFERENCE_PERIOD_S = 0.1  # sample period of the DEFAULT_CHECKPOINT_FILES (the 10 Hz control tick) [s]
+OTHER_PERIODS_S = (0.4,)  # sample periods of the other shipped networks, file "<kind>_<period>s.safetensors" [s]
 #: checkpoint kind -> {sample period it was trained at [s]: file name}: every shipped network, one per period
 PERIOD_CHECKPOINT_FILES: dict[str, dict[float, str]] = {
-    "sdae": {REFERENCE_PERIOD_S: "sdae_default.safetensors", 0.4: "sdae_0.4s.safetensors"},
-    "dae": {REFERENCE_PERIOD_S: "dae_default.safetensors", 0.4: "dae_0.4s.safetensors"},
-    "sdae-sgd": {REFERENCE_PERIOD_S: "sdae_sgd_default.safetensors", 0.4: "sdae_sgd_0.4s.safetensors"},
+    kind: {REFERENCE_PERIOD_S: name, **{p: name.replace("_default", f"_{p:g}s") for p in OTHER_PERIODS_S}}
+    for kind, name in DEFAULT_CHECKPOINT_FILES.items()
 }
 MAX_PERIOD_RATIO = 2.0  # farthest a track's sample period may be from its network's, as a factor, unwarned [-]
 METADATA_KEY = "sdaenav"  # the safetensors metadata entry that holds the JSON payload
