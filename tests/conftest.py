@@ -30,3 +30,24 @@ start = [3.0, 0.0]
 @pytest.fixture
 def scenario_files():
     return sorted(SCENARIO_DIR.glob("*.toml"))
+
+
+def turning_target_track_counts(tracker, dt_s: float = 0.1, nominal_sigma_m: float = 0.02):
+    """(tracks reported per tick, every track id) of ``tracker`` on a target at 1 m/s that turns 90 degrees at once.
+
+    The target runs along x for 2 s, then along y, one detection per tick: the stale track's gate misses the turn
+    and a second track starts on the target (the hand-over tests of the CV and the IMM tracker).
+    """
+    import numpy as np
+
+    from estimation.interfaces import EstimatorInput
+
+    counts, ids = [], set()
+    for k in range(40):
+        t = dt_s * k
+        xy = [t, 0.0] if t <= 2.0 else [2.0, 1.0 * (t - 2.0)]
+        tick = EstimatorInput(t, np.array([xy]), np.zeros(2), nominal_sigma_m, true_sigma_m=nominal_sigma_m)
+        est = tracker.step(tick)
+        counts.append(len(est))
+        ids.update(e.track_id for e in est)
+    return counts, ids

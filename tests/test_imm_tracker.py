@@ -4,6 +4,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import turning_target_track_counts
 
 from estimation import imm
 from estimation.interfaces import EstimatorInput
@@ -204,14 +205,7 @@ def _turning_target_imm_tracks(handover_probability):
     """
     tracker = make_tracker("fixed", motion_model="imm", handover_probability=handover_probability,
                            imm_settings=dict(PLANNING_IMM))  # fmt: skip
-    counts, ids = [], set()
-    for k in range(40):
-        t = DT_S * k
-        xy = [t, 0.0] if t <= 2.0 else [2.0, 1.0 * (t - 2.0)]
-        est = tracker.step(EstimatorInput(t, np.array([xy]), np.zeros(2), 0.02))
-        counts.append(len(est))
-        ids.update(e.track_id for e in est)
-    return counts, ids
+    return turning_target_track_counts(tracker, DT_S)
 
 
 def test_an_imm_track_is_handed_over_like_the_others():

@@ -2,6 +2,7 @@
 
 import numpy as np
 import pytest
+from conftest import turning_target_track_counts
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -228,14 +229,7 @@ def test_make_tracker_rejects_unknown_names_and_settings():
 def _turning_target_tracks(handover_probability):
     """A target at 1 m/s that turns 90 degrees at once: its track's gate misses, a second track starts on it."""
     tracker = EkfTracker(TrackerSettings(handover_probability=handover_probability, gate_probability=0.99))
-    counts, ids = [], set()
-    for k in range(40):
-        t = DT_S * k
-        xy = [t, 0.0] if t <= 2.0 else [2.0, 1.0 * (t - 2.0)]
-        est = tracker.step(tick(t, [xy], nominal=0.02))
-        counts.append(len(est))
-        ids.update(e.track_id for e in est)
-    return counts, ids
+    return turning_target_track_counts(tracker, DT_S)
 
 
 def test_a_second_track_on_one_target_is_handed_over_or_dropped():
