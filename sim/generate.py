@@ -15,7 +15,8 @@ scenario. Two kinds:
 
 In both, no obstacle starts within ``keep_out_m`` of the start or the goal. In ``mixed``, no obstacle starts inside
 a block, and the paths of all but the random-acceleration obstacles (which depend on the episode's own random
-stream) keep clear of the blocks for the whole episode and do not end within ``keep_out_m`` of the start or goal.
+stream) keep clear of the blocks for the whole episode and do not end within ``keep_out_m`` of the start or goal;
+random-acceleration obstacles bounce off the blocks as off the walls (``sim.motion.RandomAccelerationMotion``).
 """
 
 from __future__ import annotations

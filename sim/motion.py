@@ -31,6 +31,7 @@ from pathlib import Path
 import numpy as np
 
 from estimation.interfaces import ObstacleTruth
+from planning.geometry import StaticMap
 from sim.scenario import Arena, MotionSpec, Scenario
 
 GRID_DT_S = 0.01  # step of the integration grid of the gridded models [s]
@@ -272,8 +273,11 @@ class RandomAccelerationMotion(GriddedMotion):
     (discrete white noise acceleration) and integrated on the grid by semi-implicit Euler:
     v_k+1 = cap(v_k + a dt), p_k+1 = p_k + v_k+1 dt, where cap scales a speed above ``max_speed`` back to it.
     A position beyond a wall (inset by the obstacle radius) is mirrored back inside, and the velocity and
-    acceleration components normal to that wall flip sign. Positions are interpolated linearly, so the speed
-    never exceeds ``max_speed`` and the centre never leaves the inset arena, at any time.
+    acceleration components normal to that wall flip sign. With ``blocks`` (the static shapes), the obstacle's
+    disc bounces off them the same way: a centre closer than ``radius_m`` to a block is put back on that
+    distance along the block's outward normal, and the velocity and acceleration components into the block flip
+    sign (a kinematic body does not drive through a solid one, where the sensor could not see it). Positions are
+    interpolated linearly, so the speed never exceeds ``max_speed`` and the centre never leaves the inset arena.
     """
 
     hermite = False
@@ -289,8 +293,13 @@ class RandomAccelerationMotion(GriddedMotion):
         horizon_s: float,
         accel_hold_s: float = 0.1,
         dt_s: float = GRID_DT_S,
+        blocks: StaticMap | None = None,
+        radius_m: float = 0.0,
     ) -> None:
-        """``bounds_m`` = (x_min, x_max, y_min, y_max) of the obstacle centre, i.e. the walls inset by the radius."""
+        """``bounds_m``: (x_min, x_max, y_min, y_max) of the centre (walls inset by the radius); ``blocks``: shapes.
+
+        ``blocks`` are static shapes without walls that the disc of ``radius_m`` bounces off.
+        """
         x_lo, x_hi, y_lo, y_hi = bounds_m
         if not (x_lo < x_hi and y_lo < y_hi):
             raise ValueError(f"random_acceleration: the arena inset by the obstacle radius is empty: {bounds_m}")
@@ -310,6 +319,11 @@ class RandomAccelerationMotion(GriddedMotion):
         self._v = self._capped([float(velocity_mps[0]), float(velocity_mps[1])])
         self._a = [0.0, 0.0]
         self._step_index = 0
+        self._blocks = blocks if blocks is not None and blocks.num_shapes else None
+        self._radius_m = float(radius_m)
+        # a bounding circle per block (centre, squared reach), to skip the exact distance when far from every one
+        reach_m = self._radius_m + max_speed_mps * dt_s
+        self._reach = [] if self._blocks is None else _bounding_circles(self._blocks, reach_m)
         super().__init__(horizon_s, dt_s)
 
     def _capped(self, v: list[float]) -> list[float]:
@@ -331,6 +345,24 @@ class RandomAccelerationMotion(GriddedMotion):
         self._v[axis] = -self._v[axis]
         self._a[axis] = -self._a[axis]
 
+    def _bounce_off_blocks(self) -> None:
+        x, y = self._p
+        if not any((x - cx) ** 2 + (y - cy) ** 2 < reach2 for cx, cy, reach2 in self._reach):
+            return
+        d, g = self._blocks.shape_distances(np.array([[x, y]]))
+        k = int(np.argmin(d[0]))
+        gap = float(d[0, k]) - self._radius_m
+        if gap >= 0.0:
+            return
+        nx, ny = float(g[0, k, 0]), float(g[0, k, 1])
+        x, y = x - gap * nx, y - gap * ny
+        lo_x, hi_x, lo_y, hi_y = self.bounds_m
+        self._p = [min(max(x, lo_x), hi_x), min(max(y, lo_y), hi_y)]  # a block against a wall: the wall wins
+        for vec in (self._v, self._a):
+            into = vec[0] * nx + vec[1] * ny
+            if into < 0.0:
+                vec[0], vec[1] = vec[0] - 2.0 * into * nx, vec[1] - 2.0 * into * ny
+
     def _integrate_chunk(self, num_steps: int) -> tuple[np.ndarray, np.ndarray]:
         # Draw the accelerations of every hold interval that starts in this chunk, in order.
         starts = [i for i in range(num_steps) if (self._step_index + i) % self._hold_steps == 0]
@@ -345,6 +377,8 @@ class RandomAccelerationMotion(GriddedMotion):
             self._p = [self._p[0] + self._v[0] * h, self._p[1] + self._v[1] * h]
             self._reflect(0)
             self._reflect(1)
+            if self._reach:
+                self._bounce_off_blocks()
             out[i] = (*self._p, *self._v)
         self._step_index += num_steps
         return out[:, :2], out[:, 2:]
@@ -549,6 +583,13 @@ def _replay(spec: MotionSpec, scenario: Scenario, reader: Callable[[Path], Track
     return ReplayMotion(t, xy, spec.offset, spec.time_offset_s)
 
 
+def _bounding_circles(blocks: StaticMap, margin_m: float) -> list[tuple[float, float, float]]:
+    """(x, y, squared reach) per shape of ``blocks`` (no walls): a circle around it widened by ``margin_m``."""
+    out = [(c.center_m[0], c.center_m[1], (c.radius_m + margin_m) ** 2) for c in blocks.circles]
+    out += [(b.center_m[0], b.center_m[1], (math.hypot(*b.half_extents_m) + margin_m) ** 2) for b in blocks.boxes]
+    return [(float(x), float(y), float(r2)) for x, y, r2 in out]
+
+
 def inset_bounds(arena: Arena, radius_m: float) -> tuple[float, float, float, float]:
     """(x_min, x_max, y_min, y_max) that the centre of an obstacle of ``radius_m`` may reach inside the arena."""
     return (arena.x_min + radius_m, arena.x_max - radius_m, arena.y_min + radius_m, arena.y_max - radius_m)
@@ -567,10 +608,12 @@ def make_motion(spec: MotionSpec, scenario: Scenario, radius_m: float, rng: np.r
     if m == "circular":
         return CircularMotion(spec.center, spec.circle_radius_m, spec.angular_speed_radps, spec.phase_rad)
     if m == "random_acceleration":
+        from sim.world import static_shapes
+
         bounds = inset_bounds(scenario.arena, radius_m)
         return RandomAccelerationMotion(
             spec.start, spec.velocity, spec.accel_sigma_mps2, spec.max_speed_mps, bounds, rng, horizon_s,
-            accel_hold_s=scenario.control_period_s,
+            accel_hold_s=scenario.control_period_s, blocks=StaticMap(None, *static_shapes(scenario)), radius_m=radius_m,
         )  # fmt: skip
     if m == "stop_and_go":
         return StopAndGoMotion(spec.start, spec.velocity, spec.go_s, spec.stop_s)

@@ -89,9 +89,8 @@ def test_obstacles_start_off_start_goal_and_blocks_and_their_paths_miss_the_bloc
         for o in s.moving_obstacles:
             path = obstacle_path(o, s)
             assert min(math.dist(path[0], s.robot.start), math.dist(path[0], s.robot.goal)) >= keep, o.name
-            checked = path[:1] if o.motion.model == "random_acceleration" else path
-            if s.static_obstacles:
-                assert blocks.signed_distance(checked).min() >= o.radius_m, o.name
+            if s.static_obstacles:  # planned paths are drawn to miss them; random walks bounce off them
+                assert blocks.signed_distance(path).min() >= o.radius_m - 1e-6, (o.name, o.motion.model)
 
 
 def test_connectivity_check_sees_a_wall_across_the_arena(mixed):

@@ -171,6 +171,29 @@ def test_random_acceleration_reproducible_bounded_and_capped() -> None:
     assert margin.min() < 0.02
 
 
+@pytest.mark.parametrize("shape", ["box", "circle"])
+def test_random_acceleration_bounces_off_static_blocks(shape) -> None:
+    """Aimed straight at a block, the disc never enters it and comes back (no noise: a pure bounce)."""
+    from planning.geometry import StaticBox, StaticCircle, StaticMap
+
+    block = StaticBox((5.0, 5.0), (1.0, 0.5), 0.3) if shape == "box" else StaticCircle((5.0, 5.0), 0.8)
+    blocks = StaticMap(None, *(((), (block,)) if shape == "box" else ((block,), ())))
+    kwargs = {"accel_sigma_mps2": 0.0, "max_speed_mps": 1.0, "bounds_m": (0.3, 9.7, 0.3, 9.7), "radius_m": 0.3}
+    motion = RandomAccelerationMotion((2.0, 5.0), (0.8, 0.0), rng=np.random.default_rng(0), horizon_s=10.0,
+                                      blocks=blocks, **kwargs)  # fmt: skip
+    pos, vel = motion.states(np.linspace(0.0, 5.0, 501))  # the block is met at about 2.4 s, the wall behind at 7 s
+    assert blocks.signed_distance(pos).min() >= 0.3 - 1e-6  # the disc touches at most
+    assert vel[0, 0] > 0 and vel[-1, 0] < 0  # it came back
+    speed = np.linalg.norm(vel, axis=1)  # the grid step of the bounce itself is shorter
+    assert speed.max() <= 0.8 + 1e-9 and speed[-1] == pytest.approx(0.8)  # an elastic bounce
+    # with noise too, in a small arena with the block in the middle, for a long time
+    noisy = RandomAccelerationMotion((2.0, 2.0), (0.8, 0.3), rng=np.random.default_rng(4), horizon_s=60.0,
+                                     blocks=blocks, **{**kwargs, "accel_sigma_mps2": 1.0})  # fmt: skip
+    pos, _ = noisy.states(np.linspace(0.0, 60.0, 6001))
+    assert blocks.signed_distance(pos).min() >= 0.3 - 1e-6
+    assert blocks.signed_distance(pos).min() < 0.35  # it did meet the block
+
+
 def test_random_acceleration_independent_of_query_order_and_duration() -> None:
     bounds = (0.3, 9.7, 0.3, 9.7)
     kwargs = {"accel_sigma_mps2": 0.5, "max_speed_mps": 1.2, "bounds_m": bounds}
