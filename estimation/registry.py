@@ -31,9 +31,20 @@ IMM_TRACKER_NAMES = {"sdae-imm": "sdae"}
 ADAPTIVE_Q_TRACKER_NAMES = {"sdae-aq": "sdae"}
 
 
+def network_r_name(name: str) -> str | None:
+    """The network R estimator estimator ``name`` runs (its own, or that of the variant it names), else ``None``."""
+    r_name = {**IMM_TRACKER_NAMES, **ADAPTIVE_Q_TRACKER_NAMES}.get(name, name)
+    return r_name if r_name in NETWORK_R_NAMES else None
+
+
 def runs_network(name: str) -> bool:
-    """Whether estimator ``name`` runs an SDAE/DAE network: its R estimator's, or that of the variant it names."""
-    return {**IMM_TRACKER_NAMES, **ADAPTIVE_Q_TRACKER_NAMES}.get(name, name) in NETWORK_R_NAMES
+    """Whether estimator ``name`` runs an SDAE/DAE network (and so takes a checkpoint)."""
+    return network_r_name(name) is not None
+
+
+def network_estimator_names() -> tuple[str, ...]:
+    """The estimator names that take a checkpoint: the network R estimators and the variants of them."""
+    return NETWORK_R_NAMES + tuple(n for n in {**IMM_TRACKER_NAMES, **ADAPTIVE_Q_TRACKER_NAMES} if runs_network(n))
 
 
 def _predictor_factory(cls_name: str) -> Callable[..., ObstacleEstimator]:

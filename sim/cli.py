@@ -381,12 +381,13 @@ def cmd_bench(args: argparse.Namespace) -> int:
 
 def _network_settings(estimator: str, checkpoint: Path | None) -> dict:
     """R-estimator settings for ``--checkpoint`` (only the network estimators take one)."""
-    from estimation.registry import NETWORK_R_NAMES
+    from estimation.registry import network_estimator_names, runs_network
 
     if checkpoint is None:
         return {}
-    if estimator not in NETWORK_R_NAMES:
-        raise CliError(f"--checkpoint: only the network estimators ({', '.join(NETWORK_R_NAMES)}) take a checkpoint")
+    if not runs_network(estimator):
+        names = ", ".join(network_estimator_names())
+        raise CliError(f"--checkpoint: only the network estimators ({names}) take a checkpoint")
     if not checkpoint.is_file():
         raise CliError(f"--checkpoint: {checkpoint}: no such file")
     _check_checkpoint(checkpoint, estimator, "--checkpoint")
@@ -395,10 +396,11 @@ def _network_settings(estimator: str, checkpoint: Path | None) -> dict:
 
 def _check_checkpoint(checkpoint: str | Path, estimator: str, where: str) -> None:
     """Load the checkpoint once: a damaged one, or one of another kind than ``estimator`` runs, is a usage error."""
+    from estimation.registry import network_r_name
     from estimation.sdae_checkpoint import read_inference_checkpoint  # no torch: only training needs it
 
-    try:
-        read_inference_checkpoint(checkpoint, estimator)
+    try:  # a variant (sdae-imm, sdae-aq) runs the network of the R estimator it names
+        read_inference_checkpoint(checkpoint, network_r_name(estimator) or estimator)
     except ValueError as exc:
         raise CliError(f"{where}: {exc}") from None
 

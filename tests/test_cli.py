@@ -89,6 +89,9 @@ def test_train_writes_a_checkpoint_that_run_and_track_accept(tmp_path, capsys):
                  str(tmp_path / "t")]) == 0  # fmt: skip
     assert main(["run", "paper_scenario3", "--duration", "0.5", "--estimator", "sdae-paper", "--checkpoint",
                  str(ckpt), "--no-record", "--out", str(tmp_path / "r")]) == 0  # fmt: skip
+    for variant in ("sdae-aq", "sdae-imm"):  # the variants run the sdae network, so they take its checkpoint
+        assert main(["run", "paper_scenario3", "--duration", "0.5", "--estimator", variant, "--checkpoint",
+                     str(ckpt), "--no-record", "--out", str(tmp_path / variant)]) == 0  # fmt: skip
     capsys.readouterr()
     # a checkpoint of another kind (this stacked one as the one-layer DAE) is refused, not run under the wrong name
     assert main(["run", "paper_scenario3", "--duration", "0.5", "--estimator", "dae", "--checkpoint", str(ckpt),
