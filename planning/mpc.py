@@ -152,7 +152,7 @@ class MpcSettings:
     w_margin_slack: float = 1.0e3
     w_slack: float = 1.0e5
     w_static_slack: float = 1.0e5
-    safety_margin_m: float = 0.1
+    safety_margin_m: float = 0.15
     risk: float = 0.05
     max_inflation_m: float = 1.0
     max_obstacles: int = 8
