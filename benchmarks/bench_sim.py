@@ -98,8 +98,10 @@ def tick_ratio(base, stages_off: dict, stages_on: dict) -> None:
     raw = raw_tick_ms(base)
     non_planner = sum(v for k, v in stages_off.items() if k != "planner")
     print(f"  one tick's raw mj_step calls (sensors off):       {raw:7.3f} ms")
-    print(f"  tick without the planner, recording off:          {non_planner:7.3f} ms = {non_planner / raw:4.2f}x raw "
-          f"physics (bar <= {TICK_RATIO_BAR}x: {'meets' if non_planner / raw <= TICK_RATIO_BAR else 'MISSES'})")
+    print(
+        f"  tick without the planner, recording off:          {non_planner:7.3f} ms = {non_planner / raw:4.2f}x raw "
+        f"physics (bar <= {TICK_RATIO_BAR}x: {'meets' if non_planner / raw <= TICK_RATIO_BAR else 'MISSES'})"
+    )
     rec = stages_on.get("recording", 0.0)
     print(f"  recording per tick:                               {rec:7.3f} ms (bar <= {RECORDING_BAR_MS} ms: "
           f"{'meets' if rec <= RECORDING_BAR_MS else 'MISSES'})")  # fmt: skip

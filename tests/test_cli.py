@@ -155,7 +155,7 @@ def test_python_dash_m_takes_the_same_error_path(tmp_path):
 
 
 def test_an_unknown_key_in_a_planner_sub_table_is_named(tmp_path, capsys):
-    text = (SCENARIO_DIR / "paper_scenario3.toml").read_text() + '\n[planner.shield]\nlook_ahead_s = 1.0\n'
+    text = (SCENARIO_DIR / "paper_scenario3.toml").read_text() + "\n[planner.shield]\nlook_ahead_s = 1.0\n"
     path = tmp_path / "s.toml"
     path.write_text(text)
     assert main(["run", str(path), "--out", str(tmp_path / "o"), "--no-record"]) == 2

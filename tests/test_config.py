@@ -40,9 +40,10 @@ def test_overrides_noise_and_components():
 
 def test_the_sweep_unit_resolves_the_same_scenario():
     settings = {"scenario": str(find_scenario("random_mixed")), "seed": 5, "planner": "apf", "duration_s": 9.0}
-    assert sweep_units.episode_scenario(settings) == resolve_scenario(
-        "random_mixed", 5, planner="apf", overrides={"duration_s": 9.0}
-    )[0]
+    assert (
+        sweep_units.episode_scenario(settings)
+        == resolve_scenario("random_mixed", 5, planner="apf", overrides={"duration_s": 9.0})[0]
+    )
 
 
 @pytest.mark.parametrize(
