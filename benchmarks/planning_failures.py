@@ -11,6 +11,9 @@ For each failed episode it prints:
   break [s];
 - the planner's status.
 
+With ``--last-ticks K`` it also prints the K ticks before the first contact, one line each: time, robot pose
+and speed, the command, the planner's status, the nearest obstacle's gap and the planner's events.
+
 Then the counts. JSON settings are merged over the scenario's ``[estimator]`` / ``[planner]`` tables, e.g.
 ``--estimator-settings '{"confirm_hits": 2}' --planner-settings '{"safety_margin_m": 0.15}'``.
 """
@@ -49,14 +52,29 @@ def _run_lengths(ticks, j: int, k: int) -> tuple[float | None, float]:
     return age, t.t_s - ticks[i].t_s
 
 
-def describe(args: tuple[int, str, str, dict, dict]) -> tuple[int, str, str]:
+def _tick_lines(ticks, k: int, count: int) -> list[str]:
+    """One line per tick for the ``count`` ticks up to and including tick ``k`` (the first contact)."""
+    lines = []
+    for t in ticks[max(k - count + 1, 0) : k + 1]:
+        gaps = np.hypot(*(t.obstacle_xy_m - t.pose[:2]).T) - t.obstacle_radii_m
+        j = int(np.argmin(gaps))
+        events = "; ".join(e.text for e in t.events)
+        lines.append(
+            f"    t={t.t_s:5.1f} pose ({t.pose[0]:.2f}, {t.pose[1]:.2f}, {t.pose[2]:+.2f}) v {t.v_mps:+.2f} "
+            f"cmd ({t.command[0]:+.2f}, {t.command[1]:+.2f}) {t.planner_status}; obstacle {j} "
+            f"{gaps[j]:.2f} m from the robot centre{'; ' + events if events else ''}"
+        )
+    return lines
+
+
+def describe(args: tuple[int, str, str, dict, dict, int]) -> tuple[int, str, str]:
     """Run one seed; (seed, status, description of the failure or "")."""
     from dataclasses import replace
 
     from sim.config import resolve_scenario
     from sim.episode import EpisodeSettings, run_episode
 
-    seed, estimator, planner, est_settings, plan_settings = args
+    seed, estimator, planner, est_settings, plan_settings, last_ticks = args
     s, seed = resolve_scenario(SCENARIO, seed, estimator=estimator, planner=planner)
     if est_settings:
         s = replace(s, estimator=replace(s.estimator, settings={**s.estimator.settings, **est_settings}))
@@ -86,7 +104,8 @@ def describe(args: tuple[int, str, str, dict, dict]) -> tuple[int, str, str]:
             f"t={t.t_s:.1f} s {o.motion.model} r={o.radius_m:.2f} m; closing: robot {float(robot_v @ normal):+.2f}, "
             f"obstacle {float(-obstacle_v @ normal):+.2f} m/s; track age {age_text}, detected for {seen:.1f} s; "
             f"planner {before.planner_status}"
-        ),
+        )
+        + "".join("\n" + line for line in _tick_lines(r.ticks, k, last_ticks)),
     )
 
 
@@ -99,11 +118,14 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--estimator-settings", type=json.loads, default={}, metavar="JSON")
     ap.add_argument("--planner-settings", type=json.loads, default={}, metavar="JSON")
     ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--last-ticks", type=int, default=0, metavar="K", help="print the K ticks before a contact")
     args = ap.parse_args(argv)
     first, count = (int(x) for x in args.seeds.split(":"))
     if first < 100:
         ap.error("--seeds: 0-99 are the benchmark's report seeds; choose settings on others")
-    jobs = [(seed, args.estimator, args.planner, args.estimator_settings, args.planner_settings)
+    if args.last_ticks < 0:
+        ap.error("--last-ticks: a count >= 0")
+    jobs = [(seed, args.estimator, args.planner, args.estimator_settings, args.planner_settings, args.last_ticks)
             for seed in range(first, first + count)]  # fmt: skip
     with ProcessPoolExecutor(max(args.workers, 1)) as pool:
         results = list(pool.map(describe, jobs))

@@ -1,0 +1,27 @@
+"""benchmarks/planning_failures.py: refuses the report seeds, describes a collision and the ticks before it."""
+
+import subprocess
+import sys
+from pathlib import Path
+
+SCRIPT = Path(__file__).resolve().parents[1] / "benchmarks" / "planning_failures.py"
+
+
+def _run(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, str(SCRIPT), *args], capture_output=True, text=True, timeout=300)
+
+
+def test_report_seeds_are_refused():
+    out = _run("--seeds", "5:2")
+    assert out.returncode == 2 and "report seeds" in out.stderr
+
+
+def test_a_collision_is_described_with_the_ticks_before_it():
+    # the obstacle-blind planner collides in almost every random_mixed scene, and early
+    out = _run("--seeds", "1000:1", "--planner", "go-to-goal", "--workers", "1", "--last-ticks", "3")
+    assert out.returncode == 0, out.stderr
+    lines = out.stdout.splitlines()
+    assert lines[0].startswith("1000: collision: t=")
+    ticks = [line for line in lines if line.startswith("    t=")]
+    assert len(ticks) == 3 and all("from the robot centre" in line for line in ticks)
+    assert lines[-1].startswith("sdae + go-to-goal, seeds 1000-1000: reached 0/1, collisions 1")
