@@ -204,10 +204,18 @@ def _cv_f_q(dt_s: float, accel_psd_m2ps3: float) -> tuple[np.ndarray, np.ndarray
     return f, q
 
 
-def _adapted_f_q(dt_s: float, q_psd: float) -> tuple[np.ndarray, np.ndarray]:
-    """F and Q = q Q(dt, 1) of a CV filter with its own (adapted) PSD (the per-row form of the batched filters)."""
-    f, q_unit = _cv_f_q(dt_s, 1.0)
-    return f, q_psd * q_unit
+def _cv_f_q_batch(dts, accel_psd_m2ps3: float) -> tuple[np.ndarray, np.ndarray]:
+    """F and Q of the CV model for a batch of dts (N,), shared when the dts are equal, else stacked.
+
+    One read-only (4, 4) pair when every dt is the same (the usual case: every track was last predicted at the
+    previous tick), else (N, 4, 4) arrays built from one cached pair (:func:`_cv_f_q`) per distinct dt.
+    """
+    dts = np.asarray(dts, dtype=float)
+    if (dts == dts[0]).all():
+        return _cv_f_q(float(dts[0]), accel_psd_m2ps3)
+    distinct, inverse = np.unique(dts, return_inverse=True)
+    pairs = [_cv_f_q(dt, accel_psd_m2ps3) for dt in distinct.tolist()]
+    return np.array([f for f, _ in pairs])[inverse], np.array([q for _, q in pairs])[inverse]
 
 
 _ADJ_SIGN = np.array([[1.0, -1.0], [-1.0, 1.0]])
@@ -330,18 +338,13 @@ def predict_filters(filters: list[KalmanTrackFilter], t_s: float) -> None:
         s = group[0].settings
         dts = [t - flt.t_s for flt in group]
         x = np.array([flt.kf.x for flt in group])  # (N, n, 1)
-        if group[0].model == "cv" and s.adaptive_q != "off":  # each filter's own q: Q = q_i Q(dt, 1)
-            Fs, Qs = zip(*(_adapted_f_q(dt, flt.q_psd) for dt, flt in zip(dts, group, strict=True)), strict=True)
-            F, Q = np.array(Fs), np.array(Qs)
-            x = F @ x
-        elif group[0].model == "cv":
-            fq = [_cv_f_q(dt, s.accel_psd_m2ps3) for dt in dict.fromkeys(dts)]
-            if len(fq) == 1:  # the usual case: every track was last predicted at the previous tick
-                F, Q = fq[0]  # filterpy's names; read-only, shared by the group
-                Fs, Qs = [F] * len(group), [Q] * len(group)
-            else:
-                Fs, Qs = zip(*(_cv_f_q(dt, s.accel_psd_m2ps3) for dt in dts), strict=True)
-                F, Q = np.array(Fs), np.array(Qs)
+        if group[0].model == "cv":
+            adapted = s.adaptive_q != "off"  # then each filter's own q: Q = q_i Q(dt, 1)
+            F, Q = _cv_f_q_batch(dts, 1.0 if adapted else s.accel_psd_m2ps3)  # filterpy's names
+            if adapted:
+                Q = np.array([flt.q_psd for flt in group])[:, None, None] * Q  # noqa: N806
+            Fs = [F] * len(group) if F.ndim == 2 else list(F)  # a shared F is read-only, shared by the group
+            Qs = [Q] * len(group) if Q.ndim == 2 else list(Q)
             x = F @ x
         else:
             x, F, Q = models.unicycle_predict_batch(x[:, :, 0], dts, s.accel_psd_m2ps3, s.yaw_accel_psd_rad2ps3)

@@ -29,11 +29,13 @@ PREDICTOR_CLASSES = {"ground-truth-future": "GroundTruthFutureEstimator", "raw-c
 IMM_TRACKER_NAMES = {"sdae-imm": "sdae"}
 #: trackers with adaptive process noise (``adaptive_q="whiteness"``) by default: name -> R estimator name
 ADAPTIVE_Q_TRACKER_NAMES = {"sdae-aq": "sdae"}
+#: every registered tracker variant: name -> the R estimator it runs
+VARIANT_R_NAMES = {**IMM_TRACKER_NAMES, **ADAPTIVE_Q_TRACKER_NAMES}
 
 
 def network_r_name(name: str) -> str | None:
     """The network R estimator estimator ``name`` runs (its own, or that of the variant it names), else ``None``."""
-    r_name = {**IMM_TRACKER_NAMES, **ADAPTIVE_Q_TRACKER_NAMES}.get(name, name)
+    r_name = VARIANT_R_NAMES.get(name, name)
     return r_name if r_name in NETWORK_R_NAMES else None
 
 
@@ -44,7 +46,7 @@ def runs_network(name: str) -> bool:
 
 def network_estimator_names() -> tuple[str, ...]:
     """The estimator names that take a checkpoint: the network R estimators and the variants of them."""
-    return NETWORK_R_NAMES + tuple(n for n in {**IMM_TRACKER_NAMES, **ADAPTIVE_Q_TRACKER_NAMES} if runs_network(n))
+    return NETWORK_R_NAMES + tuple(n for n in VARIANT_R_NAMES if runs_network(n))
 
 
 def _predictor_factory(cls_name: str) -> Callable[..., ObstacleEstimator]:

@@ -59,7 +59,7 @@ from estimation.kalman import (  # noqa: F401 - re-exported
     _H_I,
     KalmanTrackFilter,
     TrackerSettings,
-    _cv_f_q,
+    _cv_f_q_batch,
     _cv_paths,
     _groups,
     _inv_2x2,
@@ -285,14 +285,8 @@ class EkfTracker(ObstacleEstimator):
         cv = slots[~uni] if any_uni else slots
         if cv.size:
             adapted = s.adaptive_q != "off"  # then each track's own q: Q = q_i Q(dt, 1)
-            psd = 1.0 if adapted else s.accel_psd_m2ps3
             dts = (t - self._t[cv]).tolist()
-            fq = [_cv_f_q(dt, psd) for dt in dict.fromkeys(dts)]
-            if len(fq) == 1:
-                F, Q = fq[0]  # filterpy's names; read-only, shared by the batch
-            else:
-                Fs, Qs = zip(*(_cv_f_q(dt, psd) for dt in dts), strict=True)
-                F, Q = np.array(Fs), np.array(Qs)
+            F, Q = _cv_f_q_batch(dts, 1.0 if adapted else s.accel_psd_m2ps3)  # noqa: N806 - filterpy's names
             if adapted:
                 Q = self._q_psd[cv, None, None] * Q  # noqa: N806
             self.x[cv, :4] = F @ self.x[cv, :4]

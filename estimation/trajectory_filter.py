@@ -39,6 +39,7 @@ from estimation.kalman import (
     KalmanTrackFilter,
     TrackerSettings,
     _cv_f_q,
+    _cv_f_q_batch,
     _joseph_update,
     _safe_r,
     _unicycle_states_to_cv,
@@ -264,17 +265,12 @@ class BatchFilterResult:
 def _cv_predict(x: np.ndarray, p: np.ndarray, dt_s: np.ndarray, q_psd) -> tuple[np.ndarray, np.ndarray]:
     """Predict a batch (U, 4), (U, 4, 4): x = F x, P = F P F^T + Q with each row's own dt (U,).
 
-    F and Q come from the tracker's cache (:func:`estimation.kalman._cv_f_q`, one pair per distinct dt), so
+    F and Q come from the tracker's cache (:func:`estimation.kalman._cv_f_q_batch`, one pair per distinct dt), so
     every number is the per-track filter's. ``q_psd`` is one PSD or one per row (U,): then Q = q_u Q(dt, 1), whose
     entries q_u * (dt^3 / 3) etc. are the products :func:`estimation.models.cv_process_noise` forms.
     """
-    dts, inverse = np.unique(dt_s, return_inverse=True)
     per_row = np.ndim(q_psd) > 0
-    pairs = [_cv_f_q(float(dt), 1.0 if per_row else q_psd) for dt in dts.tolist()]
-    if len(pairs) == 1:
-        f, q = pairs[0]
-    else:
-        f, q = np.array([fq[0] for fq in pairs])[inverse], np.array([fq[1] for fq in pairs])[inverse]
+    f, q = _cv_f_q_batch(dt_s, 1.0 if per_row else q_psd)
     if per_row:
         q = np.asarray(q_psd, dtype=float)[:, None, None] * q
     return (f @ x[:, :, None])[:, :, 0], f @ p @ f.swapaxes(-1, -2) + q
