@@ -23,6 +23,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import sys
 from concurrent.futures import ProcessPoolExecutor
 
 os.environ.setdefault("MUJOCO_GL", "disable")
@@ -67,19 +68,26 @@ def _tick_lines(ticks, k: int, count: int) -> list[str]:
     return lines
 
 
-def describe(args: tuple[int, str, str, dict, dict, int]) -> tuple[int, str, str]:
-    """Run one seed; (seed, status, description of the failure or "")."""
+def episode_scenario(seed: int, estimator: str, planner: str, est_settings: dict, plan_settings: dict):
+    """The scenario of one seed with the estimator, the planner and their settings merged over the file's."""
     from dataclasses import replace
 
     from sim.config import resolve_scenario
-    from sim.episode import EpisodeSettings, run_episode
 
-    seed, estimator, planner, est_settings, plan_settings, last_ticks = args
     s, seed = resolve_scenario(SCENARIO, seed, estimator=estimator, planner=planner)
     if est_settings:
         s = replace(s, estimator=replace(s.estimator, settings={**s.estimator.settings, **est_settings}))
     if plan_settings:
         s = replace(s, planner=replace(s.planner, settings={**s.planner.settings, **plan_settings}))
+    return s, seed
+
+
+def describe(args: tuple[int, str, str, dict, dict, int]) -> tuple[int, str, str]:
+    """Run one seed; (seed, status, description of the failure or "")."""
+    from sim.episode import EpisodeSettings, run_episode
+
+    seed, estimator, planner, est_settings, plan_settings, last_ticks = args
+    s, seed = episode_scenario(seed, estimator, planner, est_settings, plan_settings)
     r = run_episode(s, EpisodeSettings(seed=seed, end_on_collision=True))
     if r.status == "reached" and not r.metrics.get("collisions"):
         return seed, r.status, ""
@@ -109,26 +117,71 @@ def describe(args: tuple[int, str, str, dict, dict, int]) -> tuple[int, str, str
     )
 
 
+def _seed_block(text: str) -> tuple[int, int]:
+    """``FIRST:COUNT`` -> (first, count), for argparse (a malformed block is a usage error)."""
+    first, sep, count = text.partition(":")
+    try:
+        block = int(first), int(count)
+    except ValueError:
+        block = None
+    if not sep or block is None or block[0] < 0 or block[1] < 1:
+        raise argparse.ArgumentTypeError(f"expected FIRST:COUNT (integers, FIRST >= 0, COUNT >= 1), got {text!r}")
+    return block
+
+
+def _settings_table(text: str) -> dict:
+    """A JSON object of settings, for argparse."""
+    try:
+        value = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise argparse.ArgumentTypeError(f"not JSON ({exc})") from None
+    if not isinstance(value, dict):
+        raise argparse.ArgumentTypeError(f"expected a JSON object of settings, got {text!r}")
+    return value
+
+
+def _check_components(ap: argparse.ArgumentParser, args: argparse.Namespace, first: int) -> None:
+    """Build the estimator and the planner of the first seed once: a bad name or setting is a usage error."""
+    from estimation.registry import make_estimator
+    from planning.registry import make_planner
+    from sim.scenario import ScenarioError
+
+    try:
+        s, _ = episode_scenario(first, args.estimator, args.planner, args.estimator_settings, args.planner_settings)
+        make_estimator(s.estimator.name, **s.estimator.settings)
+        make_planner(s.planner.name, **s.planner.settings)
+    except (ScenarioError, ValueError, TypeError) as exc:
+        ap.error(str(exc))
+
+
 def main(argv: list[str] | None = None) -> int:
     """Run the block, print the failures and the counts."""
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--seeds", default="1000:160", help="FIRST:COUNT (default 1000:160, selection seeds)")
+    ap.add_argument("--seeds", type=_seed_block, default="1000:160", metavar="FIRST:COUNT",
+                    help="the seed block (default 1000:160, selection seeds)")  # fmt: skip
     ap.add_argument("--estimator", default="sdae")
     ap.add_argument("--planner", default="mpc")
-    ap.add_argument("--estimator-settings", type=json.loads, default={}, metavar="JSON")
-    ap.add_argument("--planner-settings", type=json.loads, default={}, metavar="JSON")
+    ap.add_argument("--estimator-settings", type=_settings_table, default={}, metavar="JSON")
+    ap.add_argument("--planner-settings", type=_settings_table, default={}, metavar="JSON")
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--last-ticks", type=int, default=0, metavar="K", help="print the K ticks before a contact")
     args = ap.parse_args(argv)
-    first, count = (int(x) for x in args.seeds.split(":"))
+    first, count = args.seeds
     if first < 100:
         ap.error("--seeds: 0-99 are the benchmark's report seeds; choose settings on others")
     if args.last_ticks < 0:
         ap.error("--last-ticks: a count >= 0")
+    if args.workers < 1:
+        ap.error("--workers: at least 1")
+    _check_components(ap, args, first)
     jobs = [(seed, args.estimator, args.planner, args.estimator_settings, args.planner_settings, args.last_ticks)
             for seed in range(first, first + count)]  # fmt: skip
-    with ProcessPoolExecutor(max(args.workers, 1)) as pool:
-        results = list(pool.map(describe, jobs))
+    try:
+        with ProcessPoolExecutor(args.workers) as pool:
+            results = list(pool.map(describe, jobs))
+    except KeyboardInterrupt:
+        print("interrupted: no counts (the block did not finish)", file=sys.stderr)
+        return 130
     for seed, status, text in results:
         if text:
             print(f"{seed}: {status}: {text}")

@@ -4,6 +4,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 SCRIPT = Path(__file__).resolve().parents[1] / "benchmarks" / "planning_failures.py"
 
 
@@ -14,6 +16,25 @@ def _run(*args: str) -> subprocess.CompletedProcess:
 def test_report_seeds_are_refused():
     out = _run("--seeds", "5:2")
     assert out.returncode == 2 and "report seeds" in out.stderr
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (("--seeds", "1000"), "FIRST:COUNT"),
+        (("--seeds", "abc:3"), "FIRST:COUNT"),
+        (("--seeds", "1000:0"), "FIRST:COUNT"),
+        (("--estimator-settings", "[1]"), "JSON object"),
+        (("--planner-settings", "{oops"), "not JSON"),
+        (("--estimator", "nope"), "estimator.name"),
+        (("--planner-settings", '{"bogus": 1}'), "bogus"),
+        (("--workers", "0"), "--workers"),
+    ],
+)
+def test_bad_input_is_one_usage_error(args, message):
+    out = _run("--seeds", "1000:1", *args)
+    assert out.returncode == 2 and message in out.stderr
+    assert "Traceback" not in out.stderr
 
 
 def test_a_collision_is_described_with_the_ticks_before_it():
