@@ -426,7 +426,10 @@ class SdaeR(_WindowedR):
         self,
         checkpoint: str | Path | None = None,
         forgetting: float = 0.9,
-        prior_weight: float = 0.5,
+        # one window, not half: at 0.5 a low first-window estimate (~2 mm for 20 mm noise) collapsed R, the
+        # track's P followed and the next detection fell outside the gate (a split track); 1.0 is neutral in
+        # bench tracking (geometric mean RMSE / hindsight 1.352 vs 1.353)
+        prior_weight: float = 1.0,
         isotropic: bool = False,
         floor_m2: float = R_FLOOR_M2,
     ):
@@ -480,7 +483,7 @@ class BatchSdaeR(_BatchWindowedR):
         self,
         networks: PeriodNetworks,
         forgetting: float = 0.9,
-        prior_weight: float = 0.5,
+        prior_weight: float = 1.0,
         isotropic: bool = False,
         floor_m2: float = R_FLOOR_M2,
     ):

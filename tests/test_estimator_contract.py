@@ -30,11 +30,6 @@ RADIUS_M = 0.3  # true obstacle radius [m]
 ORIGIN_M = np.zeros(2)  # robot position [m]
 #: estimators that read the truth by design: they need it, and only they may depend on it
 NEEDS_TRUTH = {"ground-truth", "ground-truth-future"}
-#: estimators that split a track (a second, confirmed track beside an obstacle): defects
-SPLIT_DEFECTS = {
-    "sdae-imm": "the SDAE R of one track drops to sigma_x = 4 mm at t = 1.0 s (detections: 20 mm), its P follows, the "
-    "next detection falls outside the IMM track's gate and starts a duplicate track, confirmed, coasting for 1 s",
-}
 
 POSITION_TOL_M = 0.15  # largest position error of a track from FIRST_CHECKED_TICK on (measured: 0.08 m, sdae-paper) [m]
 # raw-cv differences two detections: velocity sigma sqrt(2) SIGMA_M / DT_S = 0.28 m/s per axis (measured 0.62 m/s)
@@ -203,12 +198,6 @@ def _assert_follows_the_truth(tracks: list[TrackEstimate], t_s: float) -> None:
 # ---------------------------------------------------------------------------------------------------------
 
 
-def _marked(defects: dict[str, str]) -> list:
-    """Every registered name; those in ``defects`` marked as strict expected failures, the defect as the reason."""
-    xfail = {n: pytest.mark.xfail(strict=True, reason=r) for n, r in defects.items()}
-    return [pytest.param(n, marks=xfail[n]) if n in xfail else n for n in estimator_names()]
-
-
 @pytest.fixture(params=estimator_names())
 def name(request) -> str:
     return request.param
@@ -237,7 +226,6 @@ def test_tracks_follow_targets_on_straight_lines(name):
     _assert_follows_the_truth(history[-1][0], ticks[-1].t_s)
 
 
-@pytest.mark.parametrize("name", _marked(SPLIT_DEFECTS))
 def test_one_track_per_obstacle_on_every_tick_with_stable_ids(name):
     """From FIRST_CHECKED_TICK on, each obstacle has exactly one track near it, and it keeps its id."""
     est = make_estimator(name)
