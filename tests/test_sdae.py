@@ -291,3 +291,17 @@ def test_the_inference_reader_and_the_torch_model_agree(tiny_trained, tmp_path):
     assert ckpt.window == TINY.window and ckpt.hidden == tuple(TINY.hidden)
     with pytest.raises(CheckpointError, match="needs a checkpoint of kind dae"):
         read_inference_checkpoint(path, "dae")
+
+
+def test_bench_sdae_r_prints_a_finite_ratio_per_estimator_and_nominal():
+    """benchmarks/bench_sdae_r.py (the README's mean R / sigma^2 figures) runs on a small case."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    script = Path(__file__).resolve().parents[1] / "benchmarks" / "bench_sdae_r.py"
+    out = subprocess.run([sys.executable, str(script), "--seeds", "1", "--samples", "30"], capture_output=True,
+                         text=True, timeout=120, check=True).stdout.splitlines()  # fmt: skip
+    assert len(out) == 5 and "prior_weight 1)" in out[1]
+    ratios = np.array([[float(v) for v in line.split()[-5:]] for line in out[1:]])
+    assert np.all(np.isfinite(ratios) & (ratios > 0))

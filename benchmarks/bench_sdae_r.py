@@ -1,0 +1,70 @@
+"""How close the SDAE's R comes to the true variance: mean R / sigma^2 of ``sdae`` and ``sdae-paper`` on white noise.
+
+Run: ``.venv/bin/python benchmarks/bench_sdae_r.py [--seeds 10] [--samples 300] [--prior-weight W]``
+
+Per seed, one clean constant-velocity path of ``--samples`` samples at 0.1 s (``training_data.clean_trajectories``)
+plus white noise of sigma; each estimator sees the measurements one by one (as the tracker feeds it) and the
+printed figure is the mean over seeds of mean(diag R) / sigma^2 over every sample after the first window. Two
+nominal sigmas: the true one, and 0.1 m for every sigma (3-5x off at the ends), where the prior at the nominal
+sigma (``SdaeR.prior_weight``) pulls R towards it. Seeded: the same numbers on every run.
+"""
+
+from __future__ import annotations
+
+import argparse
+
+import numpy as np
+
+from estimation.r_base import RContext
+from estimation.sdae_r import PaperSdaeR, SdaeR
+from estimation.training_data import clean_trajectories
+
+DT_S = 0.1  # sample period [s]
+SIGMAS_M = (0.02, 0.05, 0.1, 0.2, 0.3)  # true noise sigmas [m]
+FIXED_NOMINAL_M = 0.1  # the nominal sigma of the second block [m]
+SKIP_SAMPLES = 10  # samples before the first window is full (R = nominal there)
+
+
+def mean_r_ratio(estimator, sigma_m: float, nominal_m: float, seed: int, n_samples: int) -> float:
+    """Mean over the samples after the first window of mean(diag R) / sigma^2 for one noisy path."""
+    rng = np.random.default_rng(seed)
+    truth = clean_trajectories("constant-velocity", 1, n_samples, rng)[0]
+    z = truth + sigma_m * rng.standard_normal(truth.shape)
+    estimator.reset()
+    diag = [
+        np.diag(
+            estimator.estimate(RContext(t_s=k * DT_S, z=zk, z_pred=zk, hph=np.eye(2) * 0.01, nominal_sigma_m=nominal_m))
+        )
+        for k, zk in enumerate(z)
+    ]
+    return float(np.mean(np.array(diag)[SKIP_SAMPLES:])) / sigma_m**2
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Print one line per estimator and nominal sigma: mean R / sigma^2 at each sigma of SIGMAS_M."""
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--seeds", type=int, default=10, help="noisy paths per sigma (default 10)")
+    parser.add_argument("--samples", type=int, default=300, help="samples per path (default 300)")
+    parser.add_argument("--prior-weight", type=float, default=None, help="SdaeR.prior_weight (default: its default)")
+    args = parser.parse_args(argv)
+
+    sdae = SdaeR() if args.prior_weight is None else SdaeR(prior_weight=args.prior_weight)
+    rows = ((f"sdae (prior_weight {sdae.prior_weight:g})", sdae), ("sdae-paper", PaperSdaeR()))
+    print("mean R / sigma^2 at sigma [m] = " + ", ".join(f"{s:g}" for s in SIGMAS_M))
+    for nominal in ("true", FIXED_NOMINAL_M):
+        for label, estimator in rows:
+            ratios = [
+                np.mean(
+                    [
+                        mean_r_ratio(estimator, s, s if nominal == "true" else nominal, seed, args.samples)
+                        for seed in range(args.seeds)
+                    ]
+                )  # fmt: skip
+                for s in SIGMAS_M
+            ]
+            print(f"nominal {nominal!s:>4}: {label:26s} " + " ".join(f"{r:.2f}" for r in ratios))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
