@@ -20,7 +20,7 @@ from planning.geometry import StaticMap
 from sim.motion import MotionSchedule
 from sim.noise import RangeNoise
 from sim.scenario import Scenario
-from sim.world import build_mjcf, moving_body_name, ray_angles_body, ray_sensor_name
+from sim.world import build_mjcf, moving_body_name, ray_angles_body, ray_sensor_name, static_distance
 from sim.world import static_map as scenario_static_map
 
 
@@ -47,7 +47,17 @@ class NavigationPhysics(mujoco.Physics):
         self._schedule = schedule
         self._static_map = static_map
         self._robot_radius_m = self.robot_radius_m
-        self._root_qpos = model.jnt_qposadr[model.name2id("root", "joint")]
+        root = model.name2id("root", "joint")
+        self._root_qpos = int(model.jnt_qposadr[root])
+        self._root_dof = int(model.jnt_dofadr[root])
+        # the drive geometry and actuator indices, read once: by name they cost ~10 us per control tick
+        self._wheel_radius = self.wheel_radius_m
+        self._half_separation = 0.5 * self.wheel_separation_m
+        self._wheel_ctrl = (model.name2id("left_wheel", "actuator"), model.name2id("right_wheel", "actuator"))
+        # the obstacles' rows of mocap_pos as one slice when they are consecutive (a view: no fancy indexing)
+        ids = self._mocap_ids
+        consecutive = len(ids) > 0 and np.array_equal(ids, np.arange(ids[0], ids[0] + len(ids)))
+        self._mocap_rows = slice(int(ids[0]), int(ids[0]) + len(ids)) if consecutive else ids
         self.reset_clearance()
 
     # ----- robot ---------------------------------------------------------------------------------------------
@@ -73,10 +83,10 @@ class NavigationPhysics(mujoco.Physics):
 
     def robot_pose(self) -> np.ndarray:
         """Robot (x [m], y [m], heading [rad]) from the free joint ``root``."""
-        q = self.named.data.qpos["root"]
-        w, x, y, z = q[3:7]
+        a = self._root_qpos
+        px, py, _, w, x, y, z = self.data.qpos[a : a + 7].tolist()
         yaw = math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
-        return np.array([q[0], q[1], yaw])
+        return np.array([px, py, yaw])
 
     def set_robot_pose(self, x_m: float, y_m: float, heading_rad: float) -> None:
         """Place the robot at rest on the floor at (x, y) facing ``heading_rad``."""
@@ -87,14 +97,21 @@ class NavigationPhysics(mujoco.Physics):
 
     def robot_velocity(self) -> np.ndarray:
         """Robot forward speed [m/s] (along the heading) and turn rate [rad/s]."""
-        qv = self.named.data.qvel["root"]
-        th = self.robot_pose()[2]
-        return np.array([qv[0] * math.cos(th) + qv[1] * math.sin(th), qv[5]])
+        b = self._root_dof
+        vx, vy, _, _, _, wz = self.data.qvel[b : b + 6].tolist()
+        th = float(self.robot_pose()[2])
+        return np.array([vx * math.cos(th) + vy * math.sin(th), wz])
 
     def set_wheel_speeds(self, left_radps: float, right_radps: float) -> None:
         """Velocity set points of the wheel actuators [rad/s]."""
-        self.named.data.ctrl["left_wheel"] = left_radps
-        self.named.data.ctrl["right_wheel"] = right_radps
+        ctrl, (left, right) = self.data.ctrl, self._wheel_ctrl
+        ctrl[left] = left_radps
+        ctrl[right] = right_radps
+
+    def set_unicycle_command(self, v_mps: float, omega_radps: float) -> None:
+        """Wheel set points of a unicycle command: w_l,r = (v -/+ omega L / 2) / r_wheel [rad/s]."""
+        half, r = self._half_separation, self._wheel_radius
+        self.set_wheel_speeds((v_mps - omega_radps * half) / r, (v_mps + omega_radps * half) / r)
 
     # ----- sensors -------------------------------------------------------------------------------------------
     def rangefinder_ranges(self) -> tuple[np.ndarray, np.ndarray]:
@@ -123,13 +140,13 @@ class NavigationPhysics(mujoco.Physics):
     def place_obstacles(self, t_s: float) -> None:
         """Move every moving obstacle to its scheduled position at time ``t_s``."""
         if self._schedule is not None and len(self._mocap_ids):
-            self.data.mocap_pos[self._mocap_ids, :2] = self._schedule.positions(t_s)
+            self.data.mocap_pos[self._mocap_rows, :2] = self._schedule.positions(t_s)
 
     # ----- clearance -----------------------------------------------------------------------------------------
     def footprint_clearance(self) -> float:
         """Smallest gap between the robot footprint and any obstacle or wall right now [m] (< 0: overlap)."""
         x, y = self.data.qpos[self._root_qpos : self._root_qpos + 2]
-        gap = float(self._static_map.signed_distance(np.array([[x, y]]))[0])
+        gap = float(static_distance(self._static_map, np.array([[x, y]]))[0])
         for (ox, oy), r in zip(
             self.data.mocap_pos[self._mocap_ids, :2].tolist(), self._obstacle_radii_list, strict=True
         ):
@@ -162,7 +179,10 @@ class NavigationPhysics(mujoco.Physics):
         moving = self._schedule is not None and len(self._mocap_ids) > 0
         centres = self._schedule.positions_at(data.time + dt * np.arange(1, nstep + 1)) if moving else None
         robot_xy = np.empty((nstep, 2))
-        qpos, a, ids = data.qpos, self._root_qpos, self._mocap_ids
+        a = self._root_qpos
+        root_xy = data.qpos[a : a + 2]  # views into MjData: the loop copies in and out without indexing
+        obstacles_xy = data.mocap_pos[self._mocap_rows, :2] if moving else None
+        mj_step = _mujoco.mj_step
         sensor_bit = int(_mujoco.mjtDisableBit.mjDSBL_SENSOR)
         flags = model.opt.disableflags
         with self.check_invalid_state():
@@ -170,15 +190,21 @@ class NavigationPhysics(mujoco.Physics):
             # physics itself (36 rays x 50 steps per tick), so they are off in the loop and on for mj_forward.
             model.opt.disableflags = flags | sensor_bit
             try:
-                for k in range(nstep):
-                    if moving:
-                        data.mocap_pos[ids, :2] = centres[k]
-                    _mujoco.mj_step(model, data)
-                    robot_xy[k] = qpos[a : a + 2]
+                if moving and isinstance(self._mocap_rows, slice):
+                    for k in range(nstep):
+                        obstacles_xy[...] = centres[k]
+                        mj_step(model, data)
+                        robot_xy[k] = root_xy
+                else:
+                    for k in range(nstep):
+                        if moving:
+                            data.mocap_pos[self._mocap_rows, :2] = centres[k]
+                        mj_step(model, data)
+                        robot_xy[k] = root_xy
             finally:
                 model.opt.disableflags = flags
             _mujoco.mj_forward(model, data)
-        gaps = self._static_map.signed_distance(robot_xy)
+        gaps = static_distance(self._static_map, robot_xy)
         if moving:
             d = centres - robot_xy[:, None, :]
             gaps = np.minimum(gaps, np.min(np.hypot(d[..., 0], d[..., 1]) - self._obstacle_radii, axis=1))
@@ -249,10 +275,10 @@ class NavigationTask(control.Task):
     def before_step(self, action, physics: NavigationPhysics) -> None:
         """Unicycle command to wheel speeds: w_l,r = (v -/+ omega L / 2) / r_wheel."""
         r = self._scenario.robot
-        v = float(np.clip(action[0], -r.max_speed_mps, r.max_speed_mps))
-        w = float(np.clip(action[1], -r.max_turn_rate_radps, r.max_turn_rate_radps))
-        half = 0.5 * physics.wheel_separation_m
-        physics.set_wheel_speeds((v - w * half) / physics.wheel_radius_m, (v + w * half) / physics.wheel_radius_m)
+        # min/max on floats: np.clip's result (NaN passes through either way) at a tenth of its cost
+        v = min(max(float(action[0]), -r.max_speed_mps), r.max_speed_mps)
+        w = min(max(float(action[1]), -r.max_turn_rate_radps), r.max_turn_rate_radps)
+        physics.set_unicycle_command(v, w)
 
     def after_step(self, physics: NavigationPhysics) -> None:
         """Collect the clearance of the physics steps just taken."""
