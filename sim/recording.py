@@ -68,6 +68,7 @@ Reading back (rerun 0.41): ``rerun.chunk.RrdReader(path)`` lists the stores (``r
 
 from __future__ import annotations
 
+import math
 import os
 import shutil
 import subprocess
@@ -219,7 +220,11 @@ def covariance_ellipses(
     largest = semi_axes[:, -1]
     magnify = np.where((largest < min_semi_axis_m) & (largest > 0), min_semi_axis_m / np.maximum(largest, 1e-12), 1.0)
     axes = eigvecs * (semi_axes * magnify[:, None])[:, None, :]  # (K, 2, 2): columns = semi-axes
-    return means[:, None, :] + np.einsum("kij,nj->kni", axes, _UNIT_CIRCLE)
+    # L u for every vertex u, written out: einsum("kij,nj->kni") costs twice as much for two terms; adding onto
+    # 0.0 first sums in einsum's order (0 + a0 u0) + a1 u1, so the numbers are einsum's to the bit (-0.0 included)
+    u = _UNIT_CIRCLE[None, :, None, :]  # (1, N, 1, 2)
+    a = axes[:, None, :, :]  # (K, 1, 2, 2)
+    return means[:, None, :] + ((0.0 + a[..., 0] * u[..., 0]) + a[..., 1] * u[..., 1])
 
 
 def track_color(track_id: int) -> tuple[int, int, int]:
@@ -348,13 +353,19 @@ class _EntityColumns:
         strips = _strips_array(points, np.concatenate(self.strip_lengths), self.z_m)
         return rr.LineStrips3D.columns(strips=strips).partition(rows)
 
-    def send(self, stream: rr.RecordingStream, entity: str) -> None:
+    def send(self, stream: rr.RecordingStream, entity: str, indexes_cache: dict | None = None) -> None:
+        """Send the buffered rows; ``indexes_cache`` shares the time columns of entities with the same rows' times."""
         if not self.ticks:
             return
-        indexes = [
-            rr.TimeColumn("tick", sequence=np.asarray(self.ticks, dtype=np.int64)),
-            rr.TimeColumn("sim_time", duration=np.asarray(self.times_s, dtype=np.float64)),
-        ]
+        key = (tuple(self.ticks), tuple(self.times_s))
+        indexes = None if indexes_cache is None else indexes_cache.get(key)
+        if indexes is None:
+            indexes = [
+                rr.TimeColumn("tick", sequence=np.asarray(self.ticks, dtype=np.int64)),
+                rr.TimeColumn("sim_time", duration=np.asarray(self.times_s, dtype=np.float64)),
+            ]
+            if indexes_cache is not None:
+                indexes_cache[key] = indexes
         stream.send_columns(entity, indexes=indexes, columns=self._columns())
         self._reset()
 
@@ -523,10 +534,15 @@ class EpisodeRecorder:
         self._trail = _Trail(trail_points)
         self._tick = 0
         self._t_s = 0.0
+        self._time_tick: int | None = None  # index of the tick being (or last) logged
         self._static_done = False
         self._closed = False
         self._columns: dict[str, _EntityColumns] = {}
         self._styled: set[str] = set()
+        self._styled_tracks: set[int] = set()  # track ids whose five entity styles are logged
+        self._obstacle_paths: dict[str, str] = {}  # obstacle name -> its entity path (styles logged)
+        self._steps_cache: dict[tuple[bytes, float], list] = {}  # prediction_steps of this tick's horizons
+        self._stream_tick: int | None = None  # the tick whose time the stream is set to (direct logs only)
         self._track_xy: dict[int, np.ndarray] = {}  # last position of every live track
         self._track_born_s: dict[int, float] = {}
         self._prediction_ids: set[int] = set()
@@ -592,6 +608,18 @@ class EpisodeRecorder:
         for entity, (name, color) in SCALAR_SERIES.items():
             self._style(entity, lambda name=name, color=color: rr.SeriesLines(names=name, colors=color, widths=1.5))
 
+    def _log_now(self, entity: str, archetype: Any) -> None:
+        """Log ``archetype`` directly at the current tick (markers, clears): the stream's time is set first.
+
+        Setting the stream's time costs ~5 us, and most ticks log nothing directly, so it is set here, only when
+        it is not already the current tick's (the same times as setting it at the start of every tick).
+        """
+        if self._time_tick is not None and self._stream_tick != self._time_tick:
+            self._rec.set_time("tick", sequence=self._time_tick)
+            self._rec.set_time("sim_time", duration=self._t_s)
+            self._stream_tick = self._time_tick
+        self._rec.log(entity, archetype)
+
     def _style(self, entity: str, make_style: Callable[[], Any]) -> None:
         """Log the static style ``make_style()`` of ``entity`` the first time the entity is seen."""
         if entity not in self._styled:
@@ -622,7 +650,7 @@ class EpisodeRecorder:
 
     def _scalar(self, entity: str, value: float) -> None:
         v = float(value)
-        self._row(entity, "scalar").add(self._tick, self._t_s, v if np.isfinite(v) else np.nan)
+        self._row(entity, "scalar").add(self._tick, self._t_s, v if math.isfinite(v) else np.nan)
 
     def _text(self, entity: str, level: str, text: str, tick: int | None = None) -> None:
         # no static style for text logs: a static level would override every row's own level
@@ -630,8 +658,9 @@ class EpisodeRecorder:
 
     def flush(self) -> None:
         """Write every buffered row to the file (called every ``flush_every_ticks`` ticks and on close)."""
+        indexes: dict = {}  # most entities have a row at every tick: one pair of time columns serves them all
         for entity, buf in self._columns.items():
-            buf.send(self._rec, entity)
+            buf.send(self._rec, entity, indexes)
 
     # --- per tick -----------------------------------------------------------------------------------------
 
@@ -642,8 +671,8 @@ class EpisodeRecorder:
         if not self._static_done:
             self.log_static()
         self._t_s = float(rec.t_s)
-        self._rec.set_time("tick", sequence=self._tick)
-        self._rec.set_time("sim_time", duration=self._t_s)
+        self._time_tick = self._tick  # rows carry their own times; the stream's is set before a direct log
+        self._steps_cache.clear()
         self._log_robot(rec)
         self._log_scan(rec)
         self._log_obstacles(rec)
@@ -682,7 +711,7 @@ class EpisodeRecorder:
     def _mark(self, group: str, xy: np.ndarray, color: tuple[int, ...], radius_m: float, label: str = "") -> None:
         markers = self._markers.setdefault(group, _Markers(MAX_MARKERS))
         markers.add(xy, color, radius_m, label)
-        self._rec.log(f"world/events/{group}", markers.archetype())
+        self._log_now(f"world/events/{group}", markers.archetype())
 
     def _log_plan(self, rec: TickRecord) -> None:
         """Planned trajectory and avoided discs every tick; the global path only at the ticks where it changes."""
@@ -726,21 +755,26 @@ class EpisodeRecorder:
         names = set()
         for k, oid in enumerate(rec.obstacle_ids):
             name = rec.obstacle_names[k] if k < len(rec.obstacle_names) else str(int(oid))
-            base = f"world/obstacles/{rr.escape_entity_path_part(name)}"
+            base = self._obstacle_paths.get(name)
+            if base is None:
+                base = self._obstacle_paths[name] = f"world/obstacles/{rr.escape_entity_path_part(name)}"
+                self._style(f"{base}/truth", lambda: rr.LineStrips3D.from_fields(colors=_TRUTH_COLOR, radii=0.02))
+                self._style(f"{base}/label", lambda name=name: rr.Points3D.from_fields(
+                    colors=_TRUTH_COLOR, radii=0.01, labels=[name], show_labels=True))  # fmt: skip
             names.add(base)
             radius = float(rec.obstacle_radii_m[k])
             centre = np.asarray(rec.obstacle_xy_m[k], dtype=float)
-            self._style(f"{base}/truth", lambda: rr.LineStrips3D.from_fields(colors=_TRUTH_COLOR, radii=0.02))
-            self._style(f"{base}/label", lambda name=name: rr.Points3D.from_fields(
-                colors=_TRUTH_COLOR, radii=0.01, labels=[name], show_labels=True))  # fmt: skip
             self._strips(f"{base}/truth", [circle_strip(centre, radius)])
             # the viewer hangs a label below its point: anchored just south of the circle, it never covers it
             self._points(f"{base}/label", (centre - [0.0, radius + OBSTACLE_LABEL_OFFSET_M])[None, :])
         for gone in self._obstacle_names - names:
-            self._rec.log(gone, rr.Clear(recursive=True))
+            self._log_now(gone, rr.Clear(recursive=True))
         self._obstacle_names = names
 
     def _style_track(self, tid: int) -> None:
+        if tid in self._styled_tracks:
+            return
+        self._styled_tracks.add(tid)
         base, color = f"world/tracks/{tid}", track_color(tid)
         self._style(f"{base}/estimate", lambda: rr.Points3D.from_fields(
             colors=color, radii=0.05, labels=[f"track {tid}"], show_labels=False))  # fmt: skip
@@ -756,7 +790,7 @@ class EpisodeRecorder:
         paths = []  # (track id, predicted means, number of ellipses)
         for path in predictions:
             means = _xy(path.means_m)
-            steps = prediction_steps(path.times_s, self._t_s)
+            steps = self._prediction_steps(path.times_s)
             centres.append(means[steps])
             covs.append(np.asarray(path.covariances)[steps])
             paths.append((int(path.track_id), means, len(steps)))
@@ -779,6 +813,15 @@ class EpisodeRecorder:
         self._track_lifecycle(positions)
         self._clear_stale_predictions(set(positions), {tid for tid, _, _ in paths})
 
+    def _prediction_steps(self, times_s: np.ndarray) -> list:
+        """:func:`prediction_steps` at this tick, once per distinct horizon (the tracks of a tick share theirs)."""
+        times = np.asarray(times_s, dtype=float)
+        key = (times.tobytes(), self._t_s)
+        steps = self._steps_cache.get(key)
+        if steps is None:
+            steps = self._steps_cache[key] = prediction_steps(times, self._t_s)
+        return list(steps)
+
     def _track_lifecycle(self, positions: dict[int, np.ndarray]) -> None:
         """Text-log entries and map markers for tracks born and deleted at this tick; clear the deleted ones."""
         for tid in sorted(set(positions) - set(self._track_xy)):
@@ -791,13 +834,13 @@ class EpisodeRecorder:
             life_s = self._t_s - self._track_born_s.pop(tid, self._t_s)
             self._text("events/tracks", "INFO", f"track {tid} deleted at ({x:.2f}, {y:.2f}) m after {life_s:.1f} s")
             self._mark("tracks", self._track_xy[tid], _DELETED_COLOR, 0.07)
-            self._rec.log(f"world/tracks/{tid}", rr.Clear(recursive=True))
+            self._log_now(f"world/tracks/{tid}", rr.Clear(recursive=True))
         self._track_xy = {tid: xy.copy() for tid, xy in positions.items()}
 
     def _clear_stale_predictions(self, track_ids: set[int], predicted_ids: set[int]) -> None:
         """Clear the predictions of live tracks that no longer have one."""
         for stale in (self._prediction_ids - predicted_ids) & track_ids:
-            self._rec.log(f"world/tracks/{stale}/prediction", rr.Clear(recursive=True))
+            self._log_now(f"world/tracks/{stale}/prediction", rr.Clear(recursive=True))
         self._prediction_ids = predicted_ids
 
     def _log_tracking_errors(self, rec: TickRecord) -> None:

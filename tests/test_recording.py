@@ -466,3 +466,37 @@ def test_view_opens_several_recordings_side_by_side(tmp_path, capsys, monkeypatc
     out = capsys.readouterr().out
     assert "sdae | mpc | rec-test | seed 3" in out and "ekf-fixed | mpc | rec-test | seed 3" in out
     assert f"rerun {paths[0]} {paths[1]}" in out
+
+
+def test_ellipses_equal_the_einsum_form_bit_for_bit():
+    """The written-out L u of covariance_ellipses is einsum's sum, signed zeros included."""
+    rng = np.random.default_rng(5)
+    means = rng.normal(size=(60, 2))
+    means[::4] = -0.0
+    a = rng.normal(size=(60, 2, 2))
+    covs = a @ a.swapaxes(1, 2)
+    covs[::3] = np.diag([0.04, 0.01])  # eigenvectors with exact (signed) zeros
+    covs[1::7] = 0.0
+    for min_axis in (0.0, MIN_ELLIPSE_SEMI_AXIS_M):
+        got = covariance_ellipses(means, covs, min_semi_axis_m=min_axis)
+        sym = 0.5 * (covs + covs.swapaxes(1, 2))
+        vals, vecs = np.linalg.eigh(sym)
+        semi = CHI2_95_2D_RADIUS * np.sqrt(np.clip(vals, 0.0, None))
+        big = semi[:, -1]
+        mag = np.where((big < min_axis) & (big > 0), min_axis / np.maximum(big, 1e-12), 1.0)
+        unit = circle_strip(np.zeros(2), 1.0)
+        expected = means[:, None, :] + np.einsum("kij,nj->kni", vecs * (semi * mag[:, None])[:, None, :], unit)
+        np.testing.assert_array_equal(got.view(np.int64), expected.view(np.int64))
+
+
+def test_clears_carry_the_tick_they_were_logged_at(recorded):
+    """Direct logs (a recursive Clear of a deleted track) are stamped with their tick on both timelines."""
+    path = recorded[0]
+    for chunk in RrdReader(path).stream():
+        if chunk.entity_path == "/world/tracks/2" and not chunk.is_static:
+            batch = chunk.to_record_batch()
+            assert batch.column("tick").to_pylist() == [TRACK_2_LAST_TICK + 1]
+            ns = batch.column("sim_time").cast("int64").to_pylist()
+            assert ns == [round((TRACK_2_LAST_TICK + 1) * 0.1 * 1e9)]
+            return
+    raise AssertionError("no clear of track 2")
