@@ -98,7 +98,8 @@ def _clusters(points: np.ndarray, gap_m: float, apart: np.ndarray | None = None)
     if len(points) == 0:
         return []
     apart = np.zeros(len(points), dtype=bool) if apart is None else apart
-    steps = np.linalg.norm(np.diff(points, axis=0), axis=1)
+    d = points[1:] - points[:-1]
+    steps = np.sqrt(d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1])  # np.linalg.norm(np.diff(points), axis=1), written out
     breaks = np.flatnonzero((steps > gap_m) | apart[:-1]) + 1
     groups = np.split(np.arange(len(points)), breaks)
     if len(groups) > 1 and np.linalg.norm(points[0] - points[-1]) <= gap_m and not apart[-1]:
@@ -125,9 +126,12 @@ def _seen_between(rays: np.ndarray, ranges: np.ndarray, returned: np.ndarray, ma
         return np.zeros(0, dtype=bool)
     far = np.where(returned, ranges, -np.inf)
     far[rays] = -np.inf  # the kept rays themselves are not between
-    # rotated so that the first kept ray is ray 0: segment i runs from kept ray i up to the next (the last wraps)
-    farthest = np.maximum.reduceat(np.roll(far, -rays[0]), rays - rays[0])
-    return farthest > np.maximum(ranges[rays], ranges[np.roll(rays, -1)]) + margin_m
+    # rotated so that the first kept ray is ray 0: segment i runs from kept ray i up to the next (the last wraps);
+    # the rotations are written as two slices (np.roll's result, at a third of its cost)
+    first = int(rays[0])
+    farthest = np.maximum.reduceat(np.concatenate([far[first:], far[:first]]), rays - first)
+    following = np.concatenate([rays[1:], rays[:1]])
+    return farthest > np.maximum(ranges[rays], ranges[following]) + margin_m
 
 
 def _pushed_mean(points: np.ndarray, origin: np.ndarray, radius_m: float) -> np.ndarray:
@@ -165,13 +169,29 @@ def _fit_known_radius(clusters: list[np.ndarray], origin: np.ndarray, radius_m: 
     norm = np.hypot(away[:, 0], away[:, 1])
     start = np.where(norm[:, None] > 0.0, mean + radius_m * away / np.where(norm > 0.0, norm, 1.0)[:, None], mean)
     c = start.copy()
-    active = counts > 1
+    multi = np.flatnonzero(counts > 1)  # a single hit's centre is its start; the others iterate, stacked
+    if multi.size:
+        c[multi] = _gauss_newton(pts[multi], mask[multi], start[multi], radius_m)
+    to_center = np.hypot(*(c - origin).T)
+    plausible = np.all(np.isfinite(c), axis=1) & (to_center > norm) & (to_center > radius_m) & (radius_m <= max_r)
+    return np.where(plausible[:, None] | (counts[:, None] == 1), c, start)
+
+
+def _gauss_newton(pts: np.ndarray, mask: np.ndarray, start: np.ndarray, radius_m: float) -> np.ndarray:
+    """Centres (C, 2) by Gauss-Newton on |p_i - c| = r for padded clusters pts (C, K, 2), mask (C, K), from ``start``.
+
+    Each cluster stops on its own (a step under 1e-8 m, or a singular J^T J); while every cluster still iterates
+    (the usual case) the arrays are used as they are, without gathering the active rows.
+    """
+    c = start.copy()
+    active = np.ones(len(c), dtype=bool)
     for _ in range(GN_MAX_ITERS):
         idx = np.flatnonzero(active)
         if len(idx) == 0:
             break
-        m = mask[idx]
-        diff = pts[idx] - c[idx, None, :]
+        every = len(idx) == len(c)
+        m = mask if every else mask[idx]
+        diff = (pts - c[:, None, :]) if every else (pts[idx] - c[idx, None, :])
         dist = np.maximum(np.hypot(diff[..., 0], diff[..., 1]), 1e-12)
         res = np.where(m, dist - radius_m, 0.0)
         jac = np.where(m[..., None], -diff / dist[..., None], 0.0)
@@ -182,11 +202,12 @@ def _fit_known_radius(clusters: list[np.ndarray], origin: np.ndarray, radius_m: 
         safe = np.where(solvable, det, 1.0)
         step = np.stack([jtj[:, 1, 1] * rhs[:, 0] - jtj[:, 0, 1] * rhs[:, 1],
                          jtj[:, 0, 0] * rhs[:, 1] - jtj[:, 1, 0] * rhs[:, 0]], axis=1) / safe[:, None]  # fmt: skip
-        c[idx[solvable]] += step[solvable]
+        if every and solvable.all():
+            c += step
+        else:
+            c[idx[solvable]] += step[solvable]
         active[idx[~solvable | (np.sum(step * step, axis=1) < GN_STEP_TOL_M2)]] = False
-    to_center = np.hypot(*(c - origin).T)
-    plausible = np.all(np.isfinite(c), axis=1) & (to_center > norm) & (to_center > radius_m) & (radius_m <= max_r)
-    return np.where(plausible[:, None] | (counts[:, None] == 1), c, start)
+    return c
 
 
 def _fit_free_radius(points: np.ndarray, origin: np.ndarray, max_r: float) -> tuple[np.ndarray, float]:

@@ -239,11 +239,11 @@ def prediction_steps(times_s: np.ndarray, t_s: float, ahead_s: Sequence[float] =
         return []
     steps = []
     half_step = 0.5 * (times[1] - times[0]) if times.size > 1 else 0.0
-    for dt in ahead_s:
-        target = t_s + dt
+    targets = t_s + np.asarray(ahead_s, dtype=float)
+    nearest = np.argmin(np.abs(times[None, :] - targets[:, None]), axis=1).tolist()  # one argmin for all
+    for target, k in zip(targets.tolist(), nearest, strict=True):
         if target > times[-1] + half_step:
             continue
-        k = int(np.argmin(np.abs(times - target)))
         if k not in steps:
             steps.append(k)
     return steps
@@ -287,6 +287,11 @@ class _Trail:
 # Columnar buffers: per-tick rows of one entity, sent with one ``send_columns`` call per flush
 # ---------------------------------------------------------------------------------------------------------
 
+#: descriptors of the components the buffered rows fill (archetype, component name and type)
+_SCALARS = rr.Scalars.descriptor_scalars()
+_TEXT, _TEXT_LEVEL = rr.TextLog.descriptor_text(), rr.TextLog.descriptor_level()
+_POSITIONS = rr.Points3D.descriptor_positions()
+_STRIPS = rr.LineStrips3D.descriptor_strips()
 #: arrow type of the ``LineStrips3D:strips`` component (list of non-null fixed-size-3 float32 lists)
 _STRIPS_TYPE = pa.list_(pa.field("item", pa.list_(pa.field("item", pa.float32(), nullable=False), 3), nullable=False))
 
@@ -340,18 +345,29 @@ class _EntityColumns:
         if self.kind == "strips":
             self.strip_lengths.append(np.empty(0, dtype=np.int64) if lengths is None else lengths)
 
-    def _columns(self) -> Any:
+    def _columns(self) -> list[rr.ComponentColumn]:
+        """The rows as the component columns ``rr.<Archetype>.columns(...).partition(rows)`` makes, built directly.
+
+        Each column is its archetype's descriptor over the component batch of all rows, cut into the rows: the same
+        descriptors and arrow arrays as the archetypes' ``columns`` (a test compares them), for a third of the cost
+        (those build an archetype instance and run its converters first).
+        """
         if self.kind == "scalar":
-            return rr.Scalars.columns(scalars=np.asarray(self.values, dtype=np.float64))
+            values = np.asarray(self.values, dtype=np.float64)
+            return [rr.ComponentColumn(_SCALARS, rr.components.ScalarBatch(values))]
         if self.kind == "text":
-            return rr.TextLog.columns(level=[lv for lv, _ in self.texts], text=[tx for _, tx in self.texts])
+            return [
+                rr.ComponentColumn(_TEXT, rr.components.TextBatch([tx for _, tx in self.texts])),
+                rr.ComponentColumn(_TEXT_LEVEL, rr.components.TextLogLevelBatch([lv for lv, _ in self.texts])),
+            ]
         points = np.concatenate(self.points) if self.points else np.empty((0, 2))
         if self.kind == "points":
             rows = [len(p) for p in self.points]
-            return rr.Points3D.columns(positions=_with_z(points, self.z_m)).partition(rows)
+            positions = rr.components.Position3DBatch(_with_z(points, self.z_m))
+            return [rr.ComponentColumn(_POSITIONS, positions, lengths=rows)]
         rows = [len(n) for n in self.strip_lengths]
         strips = _strips_array(points, np.concatenate(self.strip_lengths), self.z_m)
-        return rr.LineStrips3D.columns(strips=strips).partition(rows)
+        return [rr.ComponentColumn(_STRIPS, rr.components.LineStrip3DBatch(strips), lengths=rows)]
 
     def send(self, stream: rr.RecordingStream, entity: str, indexes_cache: dict | None = None) -> None:
         """Send the buffered rows; ``indexes_cache`` shares the time columns of entities with the same rows' times."""
@@ -639,6 +655,11 @@ class EpisodeRecorder:
         points, lengths = _as_strips(strips)  # np.concatenate copies, so views of caller arrays are safe
         self._row(entity, "strips").add(self._tick, self._t_s, points, lengths)
 
+    def _strip_block(self, entity: str, block: np.ndarray) -> None:
+        """(S, V, 2) strips of V points each (a single strip: S = 1): the row ``_strips(entity, list(block))`` adds."""
+        lengths = np.full(len(block), block.shape[1], dtype=np.int64)
+        self._row(entity, "strips").add(self._tick, self._t_s, np.array(block, dtype=float).reshape(-1, 2), lengths)
+
     def _segments(self, entity: str, segments: np.ndarray) -> None:
         """(S, 2, 2) two-point strips."""
         lengths = np.full(len(segments), 2, dtype=np.int64)
@@ -764,7 +785,7 @@ class EpisodeRecorder:
             names.add(base)
             radius = float(rec.obstacle_radii_m[k])
             centre = np.asarray(rec.obstacle_xy_m[k], dtype=float)
-            self._strips(f"{base}/truth", [circle_strip(centre, radius)])
+            self._strip_block(f"{base}/truth", circle_strip(centre, radius)[None])
             # the viewer hangs a label below its point: anchored just south of the circle, it never covers it
             self._points(f"{base}/label", (centre - [0.0, radius + OBSTACLE_LABEL_OFFSET_M])[None, :])
         for gone in self._obstacle_names - names:
@@ -801,14 +822,14 @@ class EpisodeRecorder:
         for k, (tid, position) in enumerate(positions.items()):
             self._style_track(tid)
             self._points(f"world/tracks/{tid}/estimate", position[None, :])
-            self._strips(f"world/tracks/{tid}/covariance", [ellipses[k]])
+            self._strip_block(f"world/tracks/{tid}/covariance", ellipses[k : k + 1])
         offset = len(positions)
         for tid, means, n_ellipses in paths:
             self._style_track(tid)
             # the predicted line starts at the current estimate, so a one-step horizon still draws a segment
             line = np.vstack([positions[tid], means]) if tid in positions else means
             self._strips(f"world/tracks/{tid}/prediction", [line] if len(line) >= 2 else [])
-            self._strips(f"world/tracks/{tid}/prediction/ellipses", list(ellipses[offset : offset + n_ellipses]))
+            self._strip_block(f"world/tracks/{tid}/prediction/ellipses", ellipses[offset : offset + n_ellipses])
             offset += n_ellipses
         self._track_lifecycle(positions)
         self._clear_stale_predictions(set(positions), {tid for tid, _, _ in paths})

@@ -192,3 +192,51 @@ def test_a_cluster_wider_than_one_obstacle_is_split_at_its_widest_gaps() -> None
     assert len(found) == 3
     for c in centres:
         assert min(np.linalg.norm(found.centers_m - c, axis=1)) < 0.1
+
+
+def test_stacked_fit_gives_each_cluster_the_numbers_of_its_own_fit() -> None:
+    """Fitting the clusters of a scan together (some done early, single hits not iterated) is fitting each alone."""
+    from sim.detection import _fit_known_radius
+
+    rng = np.random.default_rng(7)
+    origin = np.array([0.5, -0.2])
+    for _ in range(200):
+        clusters = []
+        for _ in range(int(rng.integers(1, 6))):
+            k = int(rng.choice([1, 2, 3, 5, 8, 30]))
+            centre = origin + rng.uniform(0.6, 5.0) * np.array([1.0, 0.0]) @ _rotation(rng.uniform(0, 2 * np.pi))
+            bearing = np.arctan2(*(origin - centre)[::-1]) + rng.uniform(-1.0, 1.0, k)
+            points = centre + 0.3 * np.stack([np.cos(bearing), np.sin(bearing)], axis=1)
+            clusters.append(points + rng.normal(0.0, 0.01, points.shape))
+        together = _fit_known_radius(clusters, origin, 0.3, 2.0)
+        alone = np.array([_fit_known_radius([c], origin, 0.3, 2.0)[0] for c in clusters])
+        np.testing.assert_array_equal(together, alone)
+
+
+def _rotation(angle: float) -> np.ndarray:
+    c, s = np.cos(angle), np.sin(angle)
+    return np.array([[c, s], [-s, c]])
+
+
+def test_seen_between_and_clusters_match_their_plain_definitions() -> None:
+    """The ring rotations (slices) and the step lengths (written out) give np.roll's and np.linalg.norm's results."""
+    from sim.detection import _clusters, _seen_between
+
+    rng = np.random.default_rng(11)
+    for _ in range(300):
+        num_rays = int(rng.choice([8, 36, 360]))
+        rays = np.sort(rng.choice(num_rays, int(rng.integers(1, num_rays + 1)), replace=False))
+        ranges, returned = rng.uniform(0.1, 5.0, num_rays), rng.random(num_rays) < 0.8
+        far = np.where(returned, ranges, -np.inf)
+        far[rays] = -np.inf
+        farthest = np.maximum.reduceat(np.roll(far, -rays[0]), rays - rays[0])
+        expected = farthest > np.maximum(ranges[rays], ranges[np.roll(rays, -1)]) + 0.3
+        np.testing.assert_array_equal(_seen_between(rays, ranges, returned, 0.3), expected)
+        points = rng.normal(size=(len(rays), 2)) * 0.5
+        apart = rng.random(len(rays)) < 0.1
+        breaks = np.flatnonzero((np.linalg.norm(np.diff(points, axis=0), axis=1) > 0.6) | apart[:-1]) + 1
+        expected = np.split(np.arange(len(points)), breaks)
+        if len(expected) > 1 and np.linalg.norm(points[0] - points[-1]) <= 0.6 and not apart[-1]:
+            expected[0] = np.concatenate([expected.pop(), expected[0]])
+        got = _clusters(points, 0.6, apart)
+        assert [g.tolist() for g in got] == [g.tolist() for g in expected]

@@ -500,3 +500,42 @@ def test_clears_carry_the_tick_they_were_logged_at(recorded):
             assert ns == [round((TRACK_2_LAST_TICK + 1) * 0.1 * 1e9)]
             return
     raise AssertionError("no clear of track 2")
+
+
+@pytest.mark.parametrize("kind", ["scalar", "text", "points", "strips"])
+def test_buffered_columns_equal_the_archetypes_columns(kind):
+    """The directly built component columns are those of ``rr.<Archetype>.columns(...).partition(rows)``."""
+    import rerun as rr
+
+    from sim.recording import _EntityColumns, _strips_array, _with_z
+
+    buf = _EntityColumns(kind, z_m=0.02)
+    rng = np.random.default_rng(2)
+    rows = []
+    for tick in range(5):
+        if kind == "scalar":
+            row = (float(rng.normal()),)
+        elif kind == "text":
+            row = (("INFO", f"entry {tick}"),)
+        elif kind == "points":
+            row = (rng.normal(size=(tick % 3, 2)),)
+        else:
+            lengths = np.array([2, 3][: tick % 3], dtype=np.int64)
+            row = (rng.normal(size=(int(lengths.sum()), 2)), lengths)
+        rows.append(row)
+        buf.add(tick, 0.1 * tick, *row)
+    if kind == "scalar":
+        expected = rr.Scalars.columns(scalars=np.array([r[0] for r in rows]))
+    elif kind == "text":
+        expected = rr.TextLog.columns(level=[r[0][0] for r in rows], text=[r[0][1] for r in rows])
+    elif kind == "points":
+        points = np.concatenate([r[0] for r in rows])
+        expected = rr.Points3D.columns(positions=_with_z(points, 0.02)).partition([len(r[0]) for r in rows])
+    else:
+        strips = _strips_array(np.concatenate([r[0] for r in rows]), np.concatenate([r[1] for r in rows]), 0.02)
+        expected = rr.LineStrips3D.columns(strips=strips).partition([len(r[1]) for r in rows])
+    got = buf._columns()
+    assert len(got) == len(expected)
+    for a, b in zip(got, expected, strict=True):
+        assert a.descriptor == b.descriptor
+        assert a.as_arrow_array().equals(b.as_arrow_array())
