@@ -41,31 +41,24 @@ class FactoryRegistry(Generic[T]):
         return build_with_settings(self.kind, name, factory, settings)
 
 
-#: what a value of each simple field annotation must be (bool is not a number here)
-_SIMPLE_TYPES = {"float": (int, float), "int": (int,), "bool": (bool,), "str": (str,)}
-
-
-def check_setting_types(kind: str, name: str, cls: type, settings: dict[str, Any]) -> None:
-    """Settings naming fields of the dataclass ``cls`` have the field's simple type (float, int, bool, str)."""
-    annotations = {f.name: str(f.type) for f in dataclasses.fields(cls)}
+def check_finite_settings(kind: str, name: str, settings: dict[str, Any]) -> None:
+    """Number settings are finite (their types are checked by the settings dataclasses: estimation.field_types)."""
     for key, value in settings.items():
-        allowed = _SIMPLE_TYPES.get(annotations.get(key, ""))
-        if allowed is None:
-            continue
-        if (isinstance(value, bool) and bool not in allowed) or not isinstance(value, allowed):
-            raise ValueError(f"{kind} {name!r}: setting {key!r}: expected a {annotations[key]}, got {value!r}")
         if isinstance(value, float) and not math.isfinite(value):
             raise ValueError(f"{kind} {name!r}: setting {key!r}: expected a finite number, got {value!r}")
 
 
 def build_with_settings(kind: str, name: str, factory: Callable[..., T], settings: dict[str, Any]) -> T:
-    """``factory(**settings)``; an unknown key, a wrong type or a value it refuses is a ``ValueError`` naming it."""
+    """``factory(**settings)``; an unknown key, a wrong type or a value it refuses is a ``ValueError`` naming it.
+
+    Settings dataclasses check their fields' types themselves (:func:`estimation.field_types.check_field_types`).
+    """
     try:
         inspect.signature(factory).bind(**settings)
     except TypeError as exc:
         raise ValueError(f"{kind} {name!r}: {exc}") from None
     if dataclasses.is_dataclass(factory):
-        check_setting_types(kind, name, factory, settings)
+        check_finite_settings(kind, name, settings)
     try:
         return factory(**settings)
     except TypeError as exc:  # a setting of the wrong type met an operation (e.g. "x" >= 1)

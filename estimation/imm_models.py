@@ -15,6 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from estimation import models
+from estimation.field_types import check_field_types
 
 MODES = ("cv", "ct", "stationary")  # the models, in the order of the mode probabilities
 STATE_DIM = 5  # [x, y, vx, vy, omega]
@@ -55,6 +56,10 @@ class ImmSettings:
     initial_mode_probabilities: tuple[float, float, float] = (0.6, 0.2, 0.2)
     init_speed_sigma_mps: float = 1.5
     init_yaw_rate_sigma_radps: float = 0.5
+
+    def __post_init__(self) -> None:
+        """Refuse a setting of the wrong type, naming it."""
+        check_field_types(self, "IMM settings")
 
 
 # --------------------------------------------------------------------------------------------------------------

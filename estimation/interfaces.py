@@ -13,6 +13,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from estimation.field_types import check_field_types
+
 
 @dataclass(frozen=True)
 class ObstacleTruth:
@@ -153,6 +155,10 @@ class GroundTruthEstimator(ObstacleEstimator):
 
     position_var_m2: float = 0.0
     name: str = field(default="ground-truth", init=False)
+
+    def __post_init__(self) -> None:
+        """Refuse a setting of the wrong type, naming it."""
+        check_field_types(self, f"{self.name} settings")
 
     def reset(self) -> None:
         """Nothing to forget: the truth has no memory."""

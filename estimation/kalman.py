@@ -21,6 +21,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from estimation import models
+from estimation.field_types import check_field_types
 from estimation.imm_models import ImmSettings
 from estimation.r_estimators import DEFAULT_FLOOR_M2, clip_to_floor, clip_to_floor_batch
 
@@ -100,6 +101,7 @@ class TrackerSettings:
     robust_student_dof: float = 4.0
 
     def __post_init__(self):
+        check_field_types(self, "tracker settings")  # the [estimator.imm_settings] tables too
         models.check_model(self.motion_model, models.TRACKER_MODELS)
         for name in ("imm_settings", "imm_prediction_settings"):
             if isinstance(getattr(self, name), dict):

@@ -29,6 +29,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
+from estimation.field_types import check_field_types
 from estimation.interfaces import (
     EstimatorInput,
     GroundTruthEstimator,
@@ -192,7 +193,8 @@ class RawCvEstimator(ObstacleEstimator):
     _next_id: int = field(default=0, init=False, repr=False)
 
     def __post_init__(self) -> None:
-        """Check the settings."""
+        """Check the settings (types first)."""
+        check_field_types(self, f"{self.name} settings")
         if not self.gate_m > 0.0:
             raise ValueError(f"gate_m must be > 0, got {self.gate_m}")
         if self.max_misses < 0:

@@ -55,6 +55,7 @@ from typing import Any
 
 import numpy as np
 
+from estimation.field_types import check_field_types
 from estimation.interfaces import PredictedPath
 from estimation.models import wrap_angle
 from planning.geometry import StaticMap
@@ -238,6 +239,10 @@ class PotentialFieldPlanner(_ProblemHolder, Planner):
     escape_gain_mps2: float = 1.5
     horizon_steps: int = 2
     name: str = field(default="apf", init=False)
+
+    def __post_init__(self) -> None:
+        """Refuse a setting of the wrong type, naming it."""
+        check_field_types(self, f"{self.name} settings")
 
     def reset(self, problem: PlanningProblem) -> None:
         """Keep the problem, build the static map, seed the escape's random generator."""

@@ -39,6 +39,7 @@ import numpy as np
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import dijkstra
 
+from estimation.field_types import check_field_types
 from estimation.interfaces import PredictedPath
 from estimation.models import wrap_angle
 from planning.apf import obstacle_states
@@ -242,6 +243,10 @@ class DecisionPlanner(_ProblemHolder, Planner):
     sigma_inflation: float = 2.0
     horizon_steps: int = 25
     name: str = field(default="decision", init=False)
+
+    def __post_init__(self) -> None:
+        """Refuse a setting of the wrong type, naming it."""
+        check_field_types(self, f"{self.name} settings")
 
     def reset(self, problem: PlanningProblem) -> None:
         """Plan the static route once (``ValueError`` if there is none) and start at its beginning."""

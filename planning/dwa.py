@@ -31,6 +31,7 @@ from typing import Any
 
 import numpy as np
 
+from estimation.field_types import check_field_types
 from estimation.interfaces import PredictedPath
 from planning.hybrid_astar import VelocityLimits, goal_distance_field
 from planning.interfaces import (
@@ -187,6 +188,10 @@ class DwaPlanner(_ProblemHolder, Planner):
     prediction_growth_mps: float = 0.15
     window_from_command: bool = True
     name: str = field(default="dwa", init=False)
+
+    def __post_init__(self) -> None:
+        """Refuse a setting of the wrong type, naming it."""
+        check_field_types(self, f"{self.name} settings")
 
     @property
     def horizon_steps(self) -> int:

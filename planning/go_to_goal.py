@@ -6,6 +6,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from estimation.field_types import check_field_types
 from estimation.interfaces import PredictedPath
 from estimation.models import wrap_angle
 from planning.interfaces import (
@@ -31,6 +32,10 @@ class GoToGoalPlanner(_ProblemHolder, Planner):
     heading_gain: float = 2.0
     slow_radius_m: float = 1.0
     name: str = field(default="go-to-goal", init=False)
+
+    def __post_init__(self) -> None:
+        """Refuse a setting of the wrong type, naming it."""
+        check_field_types(self, f"{self.name} settings")
 
     def reset(self, problem: PlanningProblem) -> None:
         """Remember the goal and the limits."""

@@ -41,6 +41,7 @@ from scipy.ndimage import distance_transform_edt
 from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import dijkstra
 
+from estimation.field_types import check_field_types
 from estimation.interfaces import PredictedPath
 from estimation.models import wrap_angle
 from planning.geometry import StaticMap
@@ -639,6 +640,10 @@ class HybridAStarPlanner(_ProblemHolder, Planner):
     replan_drift_m: float = 0.2
     horizon_steps: int = 10
     name: str = field(default="hybrid-astar", init=False)
+
+    def __post_init__(self) -> None:
+        """Refuse a setting of the wrong type, naming it."""
+        check_field_types(self, f"{self.name} settings")
 
     def reset(self, problem: PlanningProblem) -> None:
         """Build the primitives, the static clearance table and the distance-to-goal heuristic."""

@@ -170,7 +170,10 @@ class MpcSettings:
     shield: ShieldSettings | bool = True
 
     def __post_init__(self) -> None:
-        """Reject settings that cannot work, naming the field."""
+        """Reject settings of the wrong type or that cannot work, naming the field."""
+        from estimation.field_types import check_field_types
+
+        check_field_types(self, "MPC settings")  # [planner.roadmap] / [planner.shield] tables too
         checks = {
             "horizon_steps": self.horizon_steps >= 2,
             "step_s": self.step_s is None or self.step_s > 0,

@@ -20,6 +20,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import pyrvo
 
+from estimation.field_types import check_field_types
 from estimation.interfaces import PredictedPath
 from planning.apf import obstacle_states, unicycle_command
 from planning.decision import project_on_path, static_route
@@ -106,6 +107,10 @@ class OrcaPlanner(_ProblemHolder, Planner):
     heading_gain_ps: float = 6.0
     horizon_steps: int = 2
     name: str = field(default="orca", init=False)
+
+    def __post_init__(self) -> None:
+        """Refuse a setting of the wrong type, naming it."""
+        check_field_types(self, f"{self.name} settings")
 
     def reset(self, problem: PlanningProblem) -> None:
         """Plan the static route and turn the static geometry into RVO2 polygons (once per episode)."""

@@ -30,6 +30,7 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import dijkstra
 from scipy.spatial import cKDTree
 
+from estimation.field_types import check_field_types
 from estimation.interfaces import PredictedPath
 from estimation.models import wrap_angle
 from planning.geometry import StaticMap, arc_lengths, point_at_arc_length, polyline_length, resample_polyline
@@ -91,7 +92,8 @@ class RoadmapSettings:
     near_obstacle_sigma_m: float = 0.5
 
     def __post_init__(self) -> None:
-        """Check the ranges; an error names the field."""
+        """Check the types and the ranges; an error names the field."""
+        check_field_types(self, "roadmap settings")
         checks = {
             "num_samples": self.num_samples >= 0,
             "k_neighbors": self.k_neighbors >= 1,
@@ -687,7 +689,8 @@ class PrmPlanner(_ProblemHolder, Planner):
     name: str = field(default="prm", init=False)
 
     def __post_init__(self) -> None:
-        """Accept the roadmap settings as a dict (a scenario file's ``[planner.roadmap]`` table)."""
+        """Check the settings' types; accept the roadmap settings as a dict (a ``[planner.roadmap]`` table)."""
+        check_field_types(self, f"{self.name} settings")
         if isinstance(self.roadmap, dict):
             self.roadmap = RoadmapSettings(**self.roadmap)
         self._graph: Roadmap | None = None

@@ -22,6 +22,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from estimation.field_types import check_field_types
 from estimation.interfaces import PredictedPath
 from planning.geometry import StaticMap
 
@@ -48,7 +49,8 @@ class ShieldSettings:
     override_lead_s: float = 0.3
 
     def __post_init__(self) -> None:
-        """Reject settings that cannot work, naming the field."""
+        """Reject settings of the wrong type or that cannot work, naming the field."""
+        check_field_types(self, "shield settings")
         checks = {
             "horizon_s": self.horizon_s > 0,
             "clearance_m": self.clearance_m >= 0,

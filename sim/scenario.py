@@ -718,8 +718,8 @@ def validate_motion_files(s: Scenario) -> None:
 def validate_component_settings(table: ComponentSpec, known_names: list[str], w: str, path: str) -> None:
     """A ``[planner]`` / ``[estimator]`` table: a registered name, and settings of plain finite values.
 
-    Whether each setting is one the component takes, of the right type, is checked when it is built (the
-    factory registry names the setting); here a value that no component could use is refused with its field.
+    Whether each setting is one the component takes, of the right type, is checked when it is built (the factory
+    registry and the settings dataclass name the setting); here a value that no component could use is refused.
     """
     _check(table.name in known_names, w, f"{path}.name", f"one of {', '.join(known_names)}", table.name)
     for key, value in table.settings.items():
