@@ -13,14 +13,18 @@ the global path while keeping clear of the static map and of every relevant pred
           lo <= p_k <= hi                               arena walls, as bounds on the positions
           n_ik . p_k + c_k >= b_ik                      static shapes (linearised at the previous plan)
           |p_k - o_jk| + m_k + s_k >= r_jk             predicted obstacle j at stage k
-          0 <= m_k <= min_j (r_jk - r_core_j), s_k, c_k >= 0     one slack of each kind per stage
+          0 <= m_k <= safety margin, s_k, c_k >= 0     one slack of each kind per stage
 
-Two tiers protect a moving obstacle: giving up its margin (the safety margin and the uncertainty inflation, slack
-m_k) is cheap next to entering its core radius r_core = r_obstacle + r_robot (slack s_k), so when a crowd makes the
-inflated discs infeasible, the plan squeezes through the margins and keeps off the obstacles themselves. Walls are
-bounds on the positions (cheaper for the solver than constraint rows), the arena inset by the robot radius and the
-safety margin, widened to the robot's own position when it is already closer to a wall (the problem stays
-feasible).
+Two tiers protect a moving obstacle: giving up its safety margin (slack m_k) is cheap next to giving up its
+uncertainty inflation or entering its core radius r_core = r_obstacle + r_robot (slack s_k), so when a crowd makes
+the inflated discs infeasible, the plan squeezes through the safety margins first. The inflation is priced as the
+core on purpose: with the inflation in the cheap tier, selection seeds 1000-1319 (``sdae``) had 17 collisions in
+320 episodes against 4-8; the covariance is what buys the robot room against an obstacle that turns. One slack of
+each kind per stage serves every obstacle (a slack per obstacle and stage, which stops one obstacle's squeeze from
+giving up the others' margins too, measured the same within the noise, 314 reached and 5 collisions against 311
+and 8 on those seeds, at a 45 % higher p99 solve time with 8 obstacles). Walls are bounds on the positions
+(cheaper for the solver than constraint rows), the arena inset by the robot radius and the safety margin, widened
+to the robot's own position when it is already closer to a wall (the problem stays feasible).
 
 r_k are points on the global path ahead of the robot, spaced by v_ref dt, and psi_k the path's direction there
 (without it, a robot facing away from a freshly re-planned path backs along it instead of turning round). r_jk is
@@ -28,7 +32,8 @@ the chance-constrained radius r_obstacle + r_robot + margin + z_(1-delta) sqrt(l
 obstacle's predicted position covariance Sigma_jk, projected on the worst direction, with risk delta per
 constraint (default 5 %: z = 1.645), capped at ``max_inflation_m`` (a CV prediction's covariance grows as T^3 and
 would otherwise wall the robot in). The cap, 1 m, was chosen on selection seeds 1000-1079 of ``random_mixed`` with
-the ``sdae`` predictor: success 81 % at 0.4 m, 89 % at 1 m (the two-tier slack below lets a large margin give way).
+the ``sdae`` predictor: success 81 % at 0.4 m, 89 % at 1 m (1.5 m on 1000-1319: 307 of 320 reached against 311,
+with 8 timeouts).
 Static shapes are convex, so the tangent half-plane at the previous plan's point is a conservative, linear stand-in
 for the non-convex "outside the box" constraint.
 
@@ -84,7 +89,8 @@ FAR_AWAY_M = 1.0e3  # where unused obstacle slots are parked [m]
 WALL_SLACK_M = 0.01  # a robot already closer to a wall than the inset may stay this much nearer still [m]
 PATH_SPACING_M = 0.05  # resolution of the global path the reference is read from [m]
 SOFTENED_M = 0.01  # a slack above this is reported as a softened constraint [m]
-SLACK_KINDS = ("obstacle margins", "obstacle cores", "static")  # what each slack row softens, for the event log
+# what each slack row softens, for the event log: the safety margins; the inflation or the core radius; static
+SLACK_KINDS = ("obstacle safety margins", "obstacle inflated discs", "static")
 FEASIBLE_TOL = 1e-4  # an early-stopped iterate within this of every bound and constraint is used [m, rad, m/s]
 SUCCESS = ("Solve_Succeeded", "Solved_To_Acceptable_Level")  # IPOPT return statuses taken as solved
 # FATROP (generic mode) failed every solve of this OCP and SQP (sqpmethod + qrqp) failed ~7 % of them with a
@@ -111,8 +117,9 @@ class MpcSettings:
         w_omega: weight of the turn rate [s^2/rad^2].
         w_dv: weight of the change of v between steps [s^2/m^2].
         w_domega: weight of the change of omega between steps [s^2/rad^2].
-        w_margin_slack: weight of giving up a moving obstacle's margin (linear and quadratic) [1/m, 1/m^2].
-        w_slack: weight of entering a moving obstacle's core radius (linear and quadratic) [1/m, 1/m^2].
+        w_margin_slack: weight of giving up a moving obstacle's safety margin (linear and quadratic) [1/m, 1/m^2].
+        w_slack: weight of giving up a moving obstacle's uncertainty inflation or entering its core radius
+            (linear and quadratic) [1/m, 1/m^2].
         w_static_slack: weight of the static constraint slack [1/m, 1/m^2]: higher, so that a robot squeezed by
             a moving obstacle does not give way into a wall or a block (a static obstacle never moves away).
         safety_margin_m: clearance kept beyond the robot's and the obstacle's radii [m].
@@ -232,8 +239,7 @@ class _Ocp:
 
     Decision vector w = [X (3 x N+1), U (2 x N), S (3 x N: margin, core, static slacks)] (column-major);
     parameters p = [x0 (3), u_prev (2), ref (2 x N), psi (N),
-    obstacles (3 x n_obs x N: x, y, r), static (3 x n_static x N: nx, ny, b)]. The margin slack's upper bounds
-    are set per solve (``ubx``).
+    obstacles (3 x n_obs x N: x, y, r), static (3 x n_static x N: nx, ny, b)].
     """
 
     def __init__(self, layout: _Layout, dt_s: float, limits: dict[str, float], s: MpcSettings) -> None:
@@ -243,7 +249,7 @@ class _Ocp:
         # ----- decision variables ------------------------------------------------------------------------
         x = ca.SX.sym("x", 3, n + 1)
         u = ca.SX.sym("u", 2, n)
-        slack = ca.SX.sym("s", 3, n)  # rows: moving-obstacle margin, moving-obstacle core, static
+        slack = ca.SX.sym("s", 3, n)  # rows: moving-obstacle safety margin, moving-obstacle inflation and core, static
         # ----- parameters --------------------------------------------------------------------------------
         x0 = ca.SX.sym("x0", 3)
         u_prev = ca.SX.sym("u_prev", 2)
@@ -303,13 +309,14 @@ class _Ocp:
         self.n_w = w.numel()
         self.n_x = 3 * (n + 1)
         self.n_u = 2 * n
-        # bounds on w: inputs and slacks (the margin slack's upper bound is set per solve)
+        # bounds on w: inputs and slacks; the margin slack gives up at most the safety margin
         self.lbw = np.full(self.n_w, -np.inf)
         self.ubw = np.full(self.n_w, np.inf)
         ui = slice(self.n_x, self.n_x + self.n_u)
         self.lbw[ui] = np.tile([-s.reverse_speed_mps, -limits["w_max"]], n)
         self.ubw[ui] = np.tile([limits["v_max"], limits["w_max"]], n)
         self.lbw[self.n_x + self.n_u :] = 0.0
+        self.ubw[self.n_x + self.n_u :: 3] = s.safety_margin_m
 
     def split(self, w: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """States (N+1, 3), inputs (N, 2), slacks (N, 3: margin, core, static) of a decision vector."""
@@ -558,14 +565,14 @@ class MpcPlanner(_ProblemHolder, Planner):
         x0 = self._initial_state(robot)
         ref, psi = self._reference(xy, x0[2])
         guess = self._warm_start(x0, ref)
-        obs_params, discs, margins = self._obstacle_params(guess[0], predictions)
+        obs_params, discs = self._obstacle_params(guess[0], predictions)
         duals = self._select_problem(len(obs_params) // (3 * self.settings.horizon_steps))
         stat_params = self._static_params(guess[0])
-        guess = (guess[0], guess[1], self._feasible_slacks(guess[0], obs_params, stat_params, margins))
+        guess = (guess[0], guess[1], self._feasible_slacks(guess[0], obs_params, stat_params))
         p = np.concatenate([x0, self._u_last, ref.ravel(), psi, obs_params, stat_params])
-        sol = self._solve(guess, p, margins, x0, duals)
+        sol = self._solve(guess, p, x0, duals)
         if (not sol.ok and not sol.late) or (sol.ok and self._enters_a_core(sol.w)):
-            sol = self._try_escape(sol, x0, ref, p, margins, (obs_params, stat_params), predictions, events)
+            sol = self._try_escape(sol, x0, ref, p, (obs_params, stat_params), predictions, events)
         self._duals = (sol.lam_g, sol.lam_x) if sol.ok else None  # no dual warm start after a failed solve
         base = {"replanned": replanned, "global_path_m": self._path, "obstacle_discs_m": discs}
         if not sol.ok:
@@ -634,11 +641,10 @@ class MpcPlanner(_ProblemHolder, Planner):
         return xs, np.zeros((n, 2)), np.zeros((n, 3))
 
     def _obstacle_params(self, xs_guess: np.ndarray, predictions: list[PredictedPath]):
-        """Obstacle slots for the most relevant predictions, their discs and the margin-slack bounds.
+        """Obstacle slots for the most relevant predictions and their discs.
 
         Returns the slots (3 x n_slots x N, column-major; n_slots is the smallest problem size that holds the
-        chosen obstacles), the chosen discs (M N, 3) and, per stage, the smallest margin (N,) of the chosen
-        obstacles.
+        chosen obstacles) and the chosen discs (M N, 3).
         """
         s, pb, n = self.settings, self.problem, self.settings.horizon_steps
         reach = pb.max_speed_mps * self._dt * np.arange(1, n + 1)
@@ -653,21 +659,19 @@ class MpcPlanner(_ProblemHolder, Planner):
             gap_plan = float(np.min(np.hypot(*(mu - xs_guess[1:, :2]).T) - radius))
             gap_reach = float(np.min(np.hypot(*(mu - xs_guess[0, :2]).T) - radius - reach))
             if gap_reach < s.relevance_m:
-                scored.append((gap_plan, mu, radius, margin))
+                scored.append((gap_plan, mu, radius))
         scored.sort(key=lambda item: item[0])
         chosen = scored[: s.max_obstacles]
         slots = np.zeros((min(m for m in self._ocps if m >= len(chosen)), n, 3))
         slots[..., :2] = FAR_AWAY_M
-        margins = np.full(n, s.safety_margin_m)
-        for j, (_, mu, radius, margin) in enumerate(chosen):
+        for j, (_, mu, radius) in enumerate(chosen):
             slots[j, :, :2], slots[j, :, 2] = mu, radius
-            margins = np.minimum(margins, margin)
         self._stats["max_obstacles_in_problem"] = max(self._stats["max_obstacles_in_problem"], len(chosen))
         discs = slots[: len(chosen)].reshape(-1, 3) if chosen else None
         # (slot, stage, [x, y, r]) is the column-major order of the 3 x (n_obs N) block
-        return slots.ravel(), discs, margins
+        return slots.ravel(), discs
 
-    def _feasible_slacks(self, xs: np.ndarray, obs_params: np.ndarray, stat_params: np.ndarray, margins: np.ndarray):
+    def _feasible_slacks(self, xs: np.ndarray, obs_params: np.ndarray, stat_params: np.ndarray) -> np.ndarray:
         """Slacks (N, 3) that make the guessed states satisfy every moving-obstacle and static constraint.
 
         The shifted plan of the last tick meets this tick's obstacles wherever they moved into it; starting the
@@ -678,7 +682,7 @@ class MpcPlanner(_ProblemHolder, Planner):
         obs = obs_params.reshape(-1, n, 3)
         need = np.max(obs[..., 2] - np.hypot(*(pts[None] - obs[..., :2]).transpose(2, 0, 1)), axis=0)
         need = np.maximum(need, 0.0)
-        margin = np.minimum(need, margins)
+        margin = np.minimum(need, self.settings.safety_margin_m)
         stat = stat_params.reshape(-1, n, 3)
         planes = stat[..., 2] - np.einsum("ikj,kj->ik", stat[..., :2], pts)
         static = np.maximum(planes.max(axis=0), 0.0)
@@ -706,7 +710,7 @@ class MpcPlanner(_ProblemHolder, Planner):
         """The plan gives up more than ``SOFTENED_M`` of a moving obstacle's core radius somewhere."""
         return bool(self._ocp.split(w)[2][:, 1].max() > SOFTENED_M)
 
-    def _try_escape(self, sol: _Solution, x0, ref, p, margins, params, predictions, events: list[str]) -> _Solution:
+    def _try_escape(self, sol: _Solution, x0, ref, p, params, predictions, events: list[str]) -> _Solution:
         """Solve again from the sampled command that stays clear longest; keep whichever usable plan costs less.
 
         The obstacle constraints are non-convex: a warm start on the wrong side of an obstacle converges to a plan
@@ -718,9 +722,9 @@ class MpcPlanner(_ProblemHolder, Planner):
         n = self.settings.horizon_steps
         states, inputs = self._shield.escape_rollouts(x0, self._u_last, predictions, n, self._dt, ref[-1])
         xs = np.vstack([x0, states[0]])
-        guess = (xs, inputs[0], self._feasible_slacks(xs, *params, margins))
+        guess = (xs, inputs[0], self._feasible_slacks(xs, *params))
         self._stats["escape_solves"] += 1
-        other = self._solve(guess, p, margins, x0, None)
+        other = self._solve(guess, p, x0, None)
         if other.ok and other.cost < sol.cost:  # a failed solve costs inf
             self._stats["escapes"] += 1
             instead = f"instead of {sol.cost:.3g}" if sol.ok else f"the warm start's solve failed: {sol.why}"
@@ -728,11 +732,10 @@ class MpcPlanner(_ProblemHolder, Planner):
             return other
         return sol
 
-    def _solve(self, guess, p: np.ndarray, margins: np.ndarray, x0: np.ndarray, duals) -> _Solution:
+    def _solve(self, guess, p: np.ndarray, x0: np.ndarray, duals) -> _Solution:
         """Solve from ``guess`` (and the ``duals`` if given): the solution, whether usable, and why if not."""
         ocp = self._ocp
         lbw, ubw = ocp.lbw.copy(), ocp.ubw.copy()
-        ubw[ocp.n_x + ocp.n_u :: 3] = margins  # the margin slack gives up at most the smallest margin of the stage
         # walls: positions of stages 1..N inside the inset arena, or no closer to a wall than the robot is now
         x_lo, x_hi, y_lo, y_hi = self._arena
         lbw[3 : ocp.n_x : 3], ubw[3 : ocp.n_x : 3] = min(x_lo, x0[0] - WALL_SLACK_M), max(x_hi, x0[0] + WALL_SLACK_M)
