@@ -30,6 +30,7 @@ SCENARIO1 = REPO / "scenarios" / "paper_scenario1.toml"
 RT_BAR = 20.0  # scenario 1 with recording must run at least this many times faster than real time
 TICK_RATIO_BAR = 2.5  # a tick without the planner costs at most this many times its raw mj_step calls
 RECORDING_BAR_MS = 0.5  # recording adds at most this much per tick [ms]
+RAW_READINGS = 5  # readings of the raw-physics reference of the tick ratio
 
 
 def raw_steps_per_second(n: int = 20000) -> float:
@@ -95,9 +96,10 @@ def with_rays_and_obstacles(base, num_rays: int, num_obstacles: int):
 
 def tick_ratio(base, stages_off: dict, stages_on: dict) -> None:
     """The tick's cost beside its raw physics (ratios: these machines vary 2x in speed within a session)."""
-    raw = raw_tick_ms(base)
+    # the median of several readings, as the episodes' stage costs are: one reading moves the ratio by 0.5x
+    raw = statistics.median(raw_tick_ms(base) for _ in range(RAW_READINGS))
     non_planner = sum(v for k, v in stages_off.items() if k != "planner")
-    print(f"  one tick's raw mj_step calls (sensors off):       {raw:7.3f} ms")
+    print(f"  one tick's raw mj_step calls (sensors off):       {raw:7.3f} ms (median of {RAW_READINGS} readings)")
     print(
         f"  tick without the planner, recording off:          {non_planner:7.3f} ms = {non_planner / raw:4.2f}x raw "
         f"physics (bar <= {TICK_RATIO_BAR}x: {'meets' if non_planner / raw <= TICK_RATIO_BAR else 'MISSES'})"

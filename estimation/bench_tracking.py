@@ -1254,6 +1254,12 @@ def bar_drift(table: ResultTable, settings: BenchmarkSettings) -> BarVerdict:
     return BarVerdict("drift: sdae RMSE below sage-husa, innovation, vb", ok and bool(parts), "; ".join(parts))
 
 
+def _worst_four(cells: list[str]) -> str:
+    """The four cells with the largest ratio (each text ends in its ratio), worst first, with "..." if more."""
+    worst = sorted(cells, key=lambda t: -float(t.split()[-1]))
+    return ", ".join(worst[:4]) + (", ..." if len(worst) > 4 else "")
+
+
 def bar_hindsight(table: ResultTable, tolerance: float = 0.05, fixed_slack: float = 0.02) -> BarVerdict:
     """Bar (issue 7): sdae within ``tolerance`` of hindsight in every cell, never ``fixed_slack`` worse than fixed."""
     over, behind = [], []
@@ -1267,9 +1273,9 @@ def bar_hindsight(table: ResultTable, tolerance: float = 0.05, fixed_slack: floa
     name = (f"sdae RMSE within {100 * tolerance:.0f}% of hindsight in every cell and never more than "
             f"{100 * fixed_slack:.0f}% above fixed")  # fmt: skip
     detail = (f"{len(over)}/{len(table.cells)} cells above hindsight +{100 * tolerance:.0f}%"
-              + (f" (worst: {', '.join(sorted(over, key=lambda t: -float(t.split()[-1]))[:4])})" if over else "")
+              + (f" (worst: {_worst_four(over)})" if over else "")
               + f"; {len(behind)} cells above fixed +{100 * fixed_slack:.0f}%"
-              + (f" ({', '.join(behind[:4])})" if behind else ""))  # fmt: skip
+              + (f" (worst: {_worst_four(behind)})" if behind else ""))  # fmt: skip
     return BarVerdict(name, not over and not behind and bool(table.cells), detail)
 
 

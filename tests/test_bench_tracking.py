@@ -175,3 +175,10 @@ def test_eth_ucy_at_04_s_reads_only_the_files_recorded_at_04_s(tmp_path):
     with pytest.raises(FileNotFoundError, match="set SDAENAV_DATA to the folder that holds eth_ucy/"):
         bt.eth_ucy_tracks(bt.BenchmarkSettings(eth_dir=tmp_path))
     assert bt.eth_ucy_tracks(bt.BenchmarkSettings(eth_dir=tmp_path, eth_tracks=0)) == []
+
+
+def test_a_bar_names_the_worst_cells_first_and_says_when_there_are_more():
+    """The bar's detail lists the four largest ratios, worst first, and an ellipsis for the rest."""
+    cells = [f"exp cell{k} {r:.3f}" for k, r in enumerate([1.03, 1.20, 1.05, 1.151, 1.04])]
+    assert bt._worst_four(cells) == "exp cell1 1.200, exp cell3 1.151, exp cell2 1.050, exp cell4 1.040, ..."
+    assert bt._worst_four(cells[:2]) == "exp cell1 1.200, exp cell0 1.030"
