@@ -190,7 +190,7 @@ def _parser() -> argparse.ArgumentParser:
     bench.add_argument("--episodes", type=int, default=None, metavar="N",
                        help="planning: random scenarios, episode seeds 0..N-1 (default 100)")  # fmt: skip
     bench.add_argument("--workers", type=int, default=None, metavar="N",
-                       help="planning: worker processes (default: min(2, CPUs))")  # fmt: skip
+                       help="worker processes (default: min(2, CPUs))")  # fmt: skip
     bench.add_argument("--planners", default=None, metavar="A,B",
                        help="planning: planners to run (default: every registered one)")  # fmt: skip
     bench.add_argument("--predictors", default=None, metavar="A,B",
@@ -356,17 +356,19 @@ def cmd_bench_planning(args: argparse.Namespace) -> int:
 
 def cmd_bench(args: argparse.Namespace) -> int:
     """``sdaenav bench tracking|planning``: the paper's tables beside stronger peers, with the bar verdicts."""
-    from estimation.bench_tracking import run_tracking_benchmark
+    from estimation.bench_tracking import BenchmarkSettings, run_tracking_benchmark
 
     if args.what == "planning":
         return cmd_bench_planning(args)
-    for flag in ("episodes", "workers", "planners", "predictors"):
+    for flag in ("episodes", "planners", "predictors"):
         if getattr(args, flag) is not None:
             raise CliError(f"--{flag}: only for bench planning")
     check_count(args.seeds, "--seeds", 2, 10_000)  # at least 2 seeds for an interval
+    workers = {} if args.workers is None else {"workers": check_count(args.workers, "--workers", 1, 64)}
+    settings = BenchmarkSettings.quick(**workers) if args.quick else BenchmarkSettings(**workers)
     args.out = output_dir(args.out or Path("out/bench_tracking"))
     os.environ.setdefault("SDAENAV_DATA", str(Path(__file__).resolve().parents[2] / "shared" / "data"))  # ETH/UCY
-    report = run_tracking_benchmark(args.out, quick=args.quick, seeds=args.seeds, progress=True)
+    report = run_tracking_benchmark(args.out, seeds=args.seeds, progress=True, settings=settings)
     for bar in report.bars:
         print(bar.line())
     if report.missing_rows:

@@ -179,6 +179,7 @@ FLAGS = [
     ("bench-out-is-a-file", ["bench", "tracking", "--out", "{tmp}/file.txt"], "--out"),
     ("bench-episodes-zero", ["bench", "planning", "--episodes", "0"], "--episodes"),
     ("bench-workers-huge", ["bench", "planning", "--workers", "1000"], "--workers"),
+    ("bench-tracking-workers-zero", ["bench", "tracking", "--workers", "0", "--out", "{tmp}/b"], "--workers"),
     ("bench-unknown-planner", ["bench", "planning", "--planners", "teleport"], "--planners"),
     ("view-not-a-recording", ["view", "{tmp}/file.txt"], "file.txt"),
     ("view-missing", ["view", "{tmp}/none.rrd"], "none.rrd"),

@@ -116,7 +116,7 @@ def test_a_bad_checkpoint_is_one_line_and_exit_2(tmp_path, capsys, command):
 
 def test_bench_tracking_runs_a_small_case(tmp_path, capsys):
     out = tmp_path / "bench"
-    assert main(["bench", "tracking", "--quick", "--seeds", "2", "--out", str(out)]) == 0
+    assert main(["bench", "tracking", "--quick", "--seeds", "2", "--workers", "1", "--out", str(out)]) == 0
     text = capsys.readouterr().out
     assert text.count("PASS") + text.count("FAIL") == 3  # one verdict per bar
     for name in ("tables.md", "results.csv", "fig9c_sdae_vs_dae.png", "fig10_adam_vs_sgd.png", "fig12_uncertainty.png",
