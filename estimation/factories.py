@@ -8,6 +8,8 @@ import math
 from collections.abc import Callable
 from typing import Any, Generic, TypeVar
 
+from estimation.field_types import check_argument_types
+
 T = TypeVar("T")
 
 
@@ -51,7 +53,9 @@ def check_finite_settings(kind: str, name: str, settings: dict[str, Any]) -> Non
 def build_with_settings(kind: str, name: str, factory: Callable[..., T], settings: dict[str, Any]) -> T:
     """``factory(**settings)``; an unknown key, a wrong type or a value it refuses is a ``ValueError`` naming it.
 
-    Settings dataclasses check their fields' types themselves (:func:`estimation.field_types.check_field_types`).
+    Settings dataclasses check their fields' types themselves (:func:`estimation.field_types.check_field_types`);
+    another factory's arguments are checked against its annotations here (:func:`~estimation.field_types.
+    check_argument_types`).
     """
     try:
         inspect.signature(factory).bind(**settings)
@@ -59,6 +63,8 @@ def build_with_settings(kind: str, name: str, factory: Callable[..., T], setting
         raise ValueError(f"{kind} {name!r}: {exc}") from None
     if dataclasses.is_dataclass(factory):
         check_finite_settings(kind, name, settings)
+    else:  # a class or function (the R estimators): its arguments' annotations; dataclasses check themselves
+        check_argument_types(factory, settings, f"{kind} {name!r} settings")
     try:
         return factory(**settings)
     except TypeError as exc:  # a setting of the wrong type met an operation (e.g. "x" >= 1)

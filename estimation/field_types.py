@@ -59,6 +59,32 @@ def check_field_types(settings: Any, what: str) -> None:
             raise ValueError(f"invalid {what}: {path} = {_short(value)} is not {expected}")
 
 
+def check_argument_types(factory: Any, arguments: dict[str, Any], what: str) -> None:
+    """The keyword ``arguments`` of a factory that is not a dataclass hold values of their annotated types.
+
+    The factory is a class (its ``__init__`` is read) or a function. Arguments without an annotation, or with one
+    this module cannot check, pass, and so do all of them when the factory's annotations do not resolve (a name
+    imported only under ``TYPE_CHECKING``).
+
+    Raises:
+        ValueError: ``invalid {what}: {argument} = {value!r} is not {expected}`` for the first that does not.
+    """
+    try:
+        hints = typing.get_type_hints(factory.__init__ if isinstance(factory, type) else factory)
+    except (NameError, TypeError):  # annotations that do not resolve: nothing to check against
+        return
+    for key, value in arguments.items():
+        if key not in hints:
+            continue
+        try:
+            bad = _mismatch(value, hints[key], key)
+        except TypeError:  # an annotation _mismatch does not know
+            continue
+        if bad is not None:
+            path, value, expected = bad
+            raise ValueError(f"invalid {what}: {path} = {_short(value)} is not {expected}")
+
+
 @functools.cache
 def _type_hints(cls: type) -> dict[str, Any]:
     """The resolved annotations of ``cls`` (strings under ``from __future__ import annotations``)."""

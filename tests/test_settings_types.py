@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 import re
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Literal
 
@@ -181,3 +182,25 @@ def test_the_cli_refuses_a_wrong_type_in_one_line_before_the_episode(tmp_path, c
     err = capsys.readouterr().err.strip().splitlines()
     assert err == [f"sdaenav: error: {path}: {message}"]
     assert not (out / "episode.json").exists()
+
+
+@pytest.mark.parametrize("r_name", ["sage-husa", "innovation", "vb"])
+def test_an_r_estimator_setting_of_the_wrong_type_is_refused_naming_it(r_name):
+    """R estimators are classes, not dataclasses: their constructors' annotations are checked at build time."""
+    with pytest.raises(ValueError, match=rf"invalid R estimator '{r_name}' settings: floor_m2 = 'x' is not a number"):
+        make_estimator(r_name, r_settings={"floor_m2": "x"})
+    make_estimator(r_name, r_settings={"floor_m2": 1e-6})  # the right type passes
+
+
+def test_argument_check_reads_the_factory_annotations():
+    """An argument without an annotation passes; annotated ones (a number, a callable) are checked."""
+    from estimation.field_types import check_argument_types
+
+    def factory(plain, hook: Callable[[int], int], scale: float = 1.0):
+        return plain, hook, scale
+
+    check_argument_types(factory, {"plain": "anything", "hook": abs, "scale": 2}, "f")
+    with pytest.raises(ValueError, match="scale = 'big' is not a number"):
+        check_argument_types(factory, {"scale": "big"}, "f")
+    with pytest.raises(ValueError, match="hook = 'not callable' is not a"):
+        check_argument_types(factory, {"hook": "not callable"}, "f")
