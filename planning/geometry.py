@@ -128,10 +128,21 @@ class StaticMap:
     def signed_distance(self, points_m: np.ndarray) -> np.ndarray:
         """(K,) signed distance from each point (K, 2) to the nearest static surface [m]; negative inside.
 
-        Beyond a wall counts as inside it; with no geometry at all the distance is infinite.
+        Beyond a wall counts as inside it; with no geometry at all the distance is infinite. The minimum of
+        :meth:`shape_distances` without building the gradients (the episode asks for this twice per control tick);
+        a minimum is exact in any order, so the numbers are the same.
         """
-        d, _ = self.shape_distances(points_m)
-        return d.min(axis=1) if d.shape[1] else np.full(len(d), np.inf)
+        p = np.asarray(points_m, dtype=float).reshape(-1, 2)
+        out = np.full(len(p), np.inf)
+        if self.bounds_m is not None:
+            x_lo, x_hi, y_lo, y_hi = self.bounds_m
+            x, y = p[:, 0], p[:, 1]
+            out = np.minimum(np.minimum(x - x_lo, x_hi - x), np.minimum(y - y_lo, y_hi - y))
+        for c in self.circles:
+            out = np.minimum(out, circle_distances(p, c)[0])
+        for b in self.boxes:
+            out = np.minimum(out, box_distances(p, b)[0])
+        return out
 
     def points_free(self, points_m: np.ndarray, clearance_m: float) -> np.ndarray:
         """(K,) True where a point is at least ``clearance_m`` from every static surface (and inside the walls)."""

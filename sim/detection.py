@@ -32,7 +32,6 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from planning.geometry import StaticMap
-from sim.world import static_distance
 
 GN_MAX_ITERS = 20  # Gauss-Newton iterations of the known-radius fit
 GN_STEP_TOL_M2 = 1e-16  # stop when a step moves the centre less than 1e-8 m (squared) [m^2]
@@ -243,7 +242,7 @@ def detect_obstacles(
     hits = np.asarray(hit, dtype=bool) & np.isfinite(ranges) & (ranges > 0)
     rays = np.flatnonzero(hits)
     ends = origin[None, :] + ranges[rays, None] * np.stack([np.cos(angles[rays]), np.sin(angles[rays])], axis=1)
-    keep = static_distance(static_map, ends) >= settings.static_tolerance_m
+    keep = static_map.signed_distance(ends) >= settings.static_tolerance_m
     rays, ends = rays[keep], ends[keep]
     apart = _seen_between(rays, ranges, hits, settings.see_through_m) if np.isfinite(settings.see_through_m) else None
 

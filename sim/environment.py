@@ -20,7 +20,7 @@ from planning.geometry import StaticMap
 from sim.motion import MotionSchedule
 from sim.noise import RangeNoise
 from sim.scenario import Scenario
-from sim.world import build_mjcf, moving_body_name, ray_angles_body, ray_sensor_name, static_distance
+from sim.world import build_mjcf, moving_body_name, ray_angles_body, ray_sensor_name
 from sim.world import static_map as scenario_static_map
 
 
@@ -146,7 +146,7 @@ class NavigationPhysics(mujoco.Physics):
     def footprint_clearance(self) -> float:
         """Smallest gap between the robot footprint and any obstacle or wall right now [m] (< 0: overlap)."""
         x, y = self.data.qpos[self._root_qpos : self._root_qpos + 2]
-        gap = float(static_distance(self._static_map, np.array([[x, y]]))[0])
+        gap = float(self._static_map.signed_distance(np.array([[x, y]]))[0])
         for (ox, oy), r in zip(
             self.data.mocap_pos[self._mocap_ids, :2].tolist(), self._obstacle_radii_list, strict=True
         ):
@@ -204,7 +204,7 @@ class NavigationPhysics(mujoco.Physics):
             finally:
                 model.opt.disableflags = flags
             _mujoco.mj_forward(model, data)
-        gaps = static_distance(self._static_map, robot_xy)
+        gaps = self._static_map.signed_distance(robot_xy)
         if moving:
             d = centres - robot_xy[:, None, :]
             gaps = np.minimum(gaps, np.min(np.hypot(d[..., 0], d[..., 1]) - self._obstacle_radii, axis=1))

@@ -10,10 +10,9 @@ from __future__ import annotations
 import math
 from pathlib import Path
 
-import numpy as np
 from dm_control import mjcf
 
-from planning.geometry import StaticBox, StaticCircle, StaticMap, box_distances, circle_distances
+from planning.geometry import StaticBox, StaticCircle, StaticMap
 from sim.scenario import Scenario
 
 MODELS_DIR = Path(__file__).resolve().parents[1] / "models"
@@ -128,26 +127,3 @@ def static_shapes(scenario: Scenario) -> tuple[tuple[StaticCircle, ...], tuple[S
     circles = tuple(StaticCircle(o.center, o.radius_m) for o in obstacles if o.shape == "cylinder")
     boxes = tuple(StaticBox(o.center, o.size, o.yaw_rad) for o in obstacles if o.shape == "box")
     return circles, boxes
-
-
-def static_distance(static_map: StaticMap, points_m: np.ndarray) -> np.ndarray:
-    """(K,) ``static_map.signed_distance(points_m)`` without the gradients: the same numbers at a fraction of the cost.
-
-    ``StaticMap.signed_distance`` builds every shape's gradient and stacks them (~35 us for a walls-only map);
-    the episode asks for distances only, twice per control tick (the robot's path, the ray end points). The
-    minimum over shapes is exact whatever its order, so the result equals ``signed_distance``'s.
-    """
-    p = np.asarray(points_m, dtype=float).reshape(-1, 2)
-    dists = []
-    if static_map.bounds_m is not None:
-        x_lo, x_hi, y_lo, y_hi = static_map.bounds_m
-        x, y = p[:, 0], p[:, 1]
-        dists.append(np.minimum(np.minimum(x - x_lo, x_hi - x), np.minimum(y - y_lo, y_hi - y)))
-    dists += [circle_distances(p, c)[0] for c in static_map.circles]
-    dists += [box_distances(p, b)[0] for b in static_map.boxes]
-    if not dists:
-        return np.full(len(p), np.inf)
-    out = dists[0]
-    for d in dists[1:]:
-        out = np.minimum(out, d)
-    return out

@@ -91,3 +91,22 @@ def test_rk4_matches_the_exact_arc_in_numpy_and_casadi():
     # a full circle at v = 1, omega = 1 comes back to the start
     end = rollout(x, np.array([1.0, 1.0]), 2 * np.pi / 100, 100)[-1]
     np.testing.assert_allclose(end[:2], x[:2], atol=1e-9)
+
+
+@pytest.mark.parametrize(
+    "static_map",
+    [
+        StaticMap((-2.0, 14.0, -2.0, 12.0)),
+        StaticMap((0.0, 10.0, 0.0, 8.0), circles=(StaticCircle((3.0, 4.0), 0.5), StaticCircle((7.0, 1.0), 1.2))),
+        StaticMap(None, boxes=(StaticBox((5.0, 5.0), (1.0, 0.4), 0.3),), circles=(StaticCircle((2.0, 2.0), 0.3),)),
+        StaticMap(None),
+    ],
+    ids=["walls", "walls+circles", "box+circle", "empty"],
+)
+def test_signed_distance_equals_the_minimum_over_the_shape_distances(static_map):
+    """The map's distance (no gradients) is the minimum of :meth:`StaticMap.shape_distances` to the bit."""
+    points = np.random.default_rng(3).uniform(-4.0, 16.0, size=(500, 2))
+    points[:4] = [[-2.0, 0.0], [5.0, 5.0], [3.0, 4.5], [14.0, 12.0]]  # on a wall, inside a box, on a circle, a corner
+    d, _ = static_map.shape_distances(points)
+    expected = d.min(axis=1) if d.shape[1] else np.full(len(points), np.inf)
+    np.testing.assert_array_equal(static_map.signed_distance(points), expected)

@@ -1,4 +1,4 @@
-"""The fast paths of a control tick give the numbers of the plain ones: physics loop, pose reads, static distance."""
+"""The fast paths of a control tick give the numbers of the plain ones: physics loop and pose reads."""
 
 import math
 
@@ -7,10 +7,8 @@ import numpy as np
 import pytest
 from conftest import SCENARIO_DIR
 
-from planning.geometry import StaticBox, StaticCircle, StaticMap
 from sim.environment import make_environment
 from sim.scenario import load_scenario, scenario_from_dict
-from sim.world import static_distance
 
 
 def _crossing_scenario(speed_mps: float):
@@ -28,24 +26,6 @@ def _crossing_scenario(speed_mps: float):
         ],  # fmt: skip
     }
     return scenario_from_dict(data, "crossing")
-
-
-@pytest.mark.parametrize(
-    "static_map",
-    [
-        StaticMap((-2.0, 14.0, -2.0, 12.0)),
-        StaticMap((0.0, 10.0, 0.0, 8.0), circles=(StaticCircle((3.0, 4.0), 0.5), StaticCircle((7.0, 1.0), 1.2))),
-        StaticMap(None, boxes=(StaticBox((5.0, 5.0), (1.0, 0.4), 0.3),), circles=(StaticCircle((2.0, 2.0), 0.3),)),
-        StaticMap(None),
-    ],
-    ids=["walls", "walls+circles", "box+circle", "empty"],
-)
-def test_static_distance_equals_the_maps_signed_distance(static_map):
-    points = np.random.default_rng(3).uniform(-4.0, 16.0, size=(500, 2))
-    points[:4] = [[-2.0, 0.0], [5.0, 5.0], [3.0, 4.5], [14.0, 12.0]]  # on a wall, inside a box, on a circle, a corner
-    expected = static_map.signed_distance(points)
-    got = static_distance(static_map, points)
-    np.testing.assert_array_equal(got, expected)
 
 
 def _plain_tick(model, data, centres, rows, nstep):
