@@ -22,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-from estimation.bench_tracking import DATA_DIR_ENV, BenchmarkSettings, r_estimator_factory, run_tracking_benchmark
+from estimation.bench_tracking import DATA_DIR_ENV, r_estimator_factory, run_tracking_benchmark
 from estimation.interfaces import EstimatorInput
 from estimation.r_estimators import R_ESTIMATORS
 from estimation.tracker import EkfTracker, TrackerSettings, make_tracker
@@ -102,9 +102,9 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
 
     os.environ.setdefault(DATA_DIR_ENV, str(REPO.parent / "shared" / "data"))  # the ETH/UCY copy beside the repo
-    overrides = {} if args.workers is None else {"workers": args.workers}
-    settings = BenchmarkSettings.quick(**overrides) if args.quick else BenchmarkSettings(**overrides)
-    report = run_tracking_benchmark(args.out, seeds=args.seeds, progress=not args.no_progress, settings=settings)
+    report = run_tracking_benchmark(
+        args.out, quick=args.quick, seeds=args.seeds, progress=not args.no_progress, workers=args.workers
+    )
     print(report.tables_md)
     cpu = report.cell_cpu_seconds
     print(f"benchmark: {report.elapsed_s:.0f} s wall, {sum(cpu.values()):.0f} s CPU in cells;",

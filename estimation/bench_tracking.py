@@ -1632,6 +1632,7 @@ def run_tracking_benchmark(
     seeds: int | None = None,
     progress: bool = True,
     settings: BenchmarkSettings | None = None,
+    workers: int | None = None,
 ) -> BenchmarkReport:
     """Run the tracking benchmark and write ``tables.md``, ``results.csv`` and the figures into ``out_dir``.
 
@@ -1640,12 +1641,15 @@ def run_tracking_benchmark(
         quick: the small version (:meth:`BenchmarkSettings.quick`).
         seeds: seeds per cell, overriding the settings.
         progress: show a progress bar over cells.
-        settings: full settings (``quick`` and ``seeds`` still apply on top).
+        settings: full settings (``quick``, ``seeds`` and ``workers`` still apply on top).
+        workers: worker processes, overriding the settings.
     """
     t0 = time.perf_counter()
     settings = settings or (BenchmarkSettings.quick() if quick else BenchmarkSettings())
     if seeds is not None:
         settings = replace(settings, seeds=int(seeds))
+    if workers is not None:
+        settings = replace(settings, workers=int(workers))
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     rows, missing = available_rows()

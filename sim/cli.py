@@ -356,7 +356,7 @@ def cmd_bench_planning(args: argparse.Namespace) -> int:
 
 def cmd_bench(args: argparse.Namespace) -> int:
     """``sdaenav bench tracking|planning``: the paper's tables beside stronger peers, with the bar verdicts."""
-    from estimation.bench_tracking import BenchmarkSettings, run_tracking_benchmark
+    from estimation.bench_tracking import run_tracking_benchmark
 
     if args.what == "planning":
         return cmd_bench_planning(args)
@@ -364,11 +364,10 @@ def cmd_bench(args: argparse.Namespace) -> int:
         if getattr(args, flag) is not None:
             raise CliError(f"--{flag}: only for bench planning")
     check_count(args.seeds, "--seeds", 2, 10_000)  # at least 2 seeds for an interval
-    workers = {} if args.workers is None else {"workers": check_count(args.workers, "--workers", 1, 64)}
-    settings = BenchmarkSettings.quick(**workers) if args.quick else BenchmarkSettings(**workers)
+    check_count(args.workers, "--workers", 1, 64)
     args.out = output_dir(args.out or Path("out/bench_tracking"))
     os.environ.setdefault("SDAENAV_DATA", str(Path(__file__).resolve().parents[2] / "shared" / "data"))  # ETH/UCY
-    report = run_tracking_benchmark(args.out, seeds=args.seeds, progress=True, settings=settings)
+    report = run_tracking_benchmark(args.out, quick=args.quick, seeds=args.seeds, progress=True, workers=args.workers)
     for bar in report.bars:
         print(bar.line())
     if report.missing_rows:
