@@ -206,18 +206,25 @@ def _cv_f_q(dt_s: float, accel_psd_m2ps3: float) -> tuple[np.ndarray, np.ndarray
     return f, q
 
 
-def _cv_f_q_batch(dts, accel_psd_m2ps3: float) -> tuple[np.ndarray, np.ndarray]:
+def _cv_f_q_batch(dts, accel_psd_m2ps3) -> tuple[np.ndarray, np.ndarray]:
     """F and Q of the CV model for a batch of dts (N,), shared when the dts are equal, else stacked.
 
     One read-only (4, 4) pair when every dt is the same (the usual case: every track was last predicted at the
     previous tick), else (N, 4, 4) arrays built from one cached pair (:func:`_cv_f_q`) per distinct dt.
+    ``accel_psd_m2ps3`` is one PSD, or one per row (N,) (adaptive q): then Q = q_i Q(dt_i, 1), (N, 4, 4).
     """
     dts = np.asarray(dts, dtype=float)
+    per_row = np.ndim(accel_psd_m2ps3) > 0
+    psd = 1.0 if per_row else accel_psd_m2ps3
     if (dts == dts[0]).all():
-        return _cv_f_q(float(dts[0]), accel_psd_m2ps3)
-    distinct, inverse = np.unique(dts, return_inverse=True)
-    pairs = [_cv_f_q(dt, accel_psd_m2ps3) for dt in distinct.tolist()]
-    return np.array([f for f, _ in pairs])[inverse], np.array([q for _, q in pairs])[inverse]
+        f, q = _cv_f_q(float(dts[0]), psd)
+    else:
+        distinct, inverse = np.unique(dts, return_inverse=True)
+        pairs = [_cv_f_q(dt, psd) for dt in distinct.tolist()]
+        f, q = np.array([f for f, _ in pairs])[inverse], np.array([q for _, q in pairs])[inverse]
+    if per_row:
+        q = np.asarray(accel_psd_m2ps3, dtype=float)[:, None, None] * q
+    return f, q
 
 
 _ADJ_SIGN = np.array([[1.0, -1.0], [-1.0, 1.0]])
@@ -341,10 +348,9 @@ def predict_filters(filters: list[KalmanTrackFilter], t_s: float) -> None:
         dts = [t - flt.t_s for flt in group]
         x = np.array([flt.kf.x for flt in group])  # (N, n, 1)
         if group[0].model == "cv":
-            adapted = s.adaptive_q != "off"  # then each filter's own q: Q = q_i Q(dt, 1)
-            F, Q = _cv_f_q_batch(dts, 1.0 if adapted else s.accel_psd_m2ps3)  # filterpy's names
-            if adapted:
-                Q = np.array([flt.q_psd for flt in group])[:, None, None] * Q  # noqa: N806
+            # each filter's own q when it adapts: Q = q_i Q(dt, 1)
+            psd = np.array([flt.q_psd for flt in group]) if s.adaptive_q != "off" else s.accel_psd_m2ps3
+            F, Q = _cv_f_q_batch(dts, psd)  # filterpy's names
             Fs = [F] * len(group) if F.ndim == 2 else list(F)  # a shared F is read-only, shared by the group
             Qs = [Q] * len(group) if Q.ndim == 2 else list(Q)
             x = F @ x

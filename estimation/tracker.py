@@ -284,11 +284,9 @@ class EkfTracker(ObstacleEstimator):
         any_uni = bool(uni.any())
         cv = slots[~uni] if any_uni else slots
         if cv.size:
-            adapted = s.adaptive_q != "off"  # then each track's own q: Q = q_i Q(dt, 1)
+            psd = self._q_psd[cv] if s.adaptive_q != "off" else s.accel_psd_m2ps3  # each track's own q, adapted
             dts = (t - self._t[cv]).tolist()
-            F, Q = _cv_f_q_batch(dts, 1.0 if adapted else s.accel_psd_m2ps3)  # noqa: N806 - filterpy's names
-            if adapted:
-                Q = self._q_psd[cv, None, None] * Q  # noqa: N806
+            F, Q = _cv_f_q_batch(dts, psd)  # noqa: N806 - filterpy's names
             self.x[cv, :4] = F @ self.x[cv, :4]
             self.P[cv, :4, :4] = F @ self.P[cv, :4, :4] @ F.swapaxes(-1, -2) + Q
         if any_uni:

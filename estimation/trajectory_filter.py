@@ -269,10 +269,7 @@ def _cv_predict(x: np.ndarray, p: np.ndarray, dt_s: np.ndarray, q_psd) -> tuple[
     every number is the per-track filter's. ``q_psd`` is one PSD or one per row (U,): then Q = q_u Q(dt, 1), whose
     entries q_u * (dt^3 / 3) etc. are the products :func:`estimation.models.cv_process_noise` forms.
     """
-    per_row = np.ndim(q_psd) > 0
-    f, q = _cv_f_q_batch(dt_s, 1.0 if per_row else q_psd)
-    if per_row:
-        q = np.asarray(q_psd, dtype=float)[:, None, None] * q
+    f, q = _cv_f_q_batch(dt_s, q_psd)
     return (f @ x[:, :, None])[:, :, 0], f @ p @ f.swapaxes(-1, -2) + q
 
 
