@@ -55,8 +55,7 @@ def check_field_types(settings: Any, what: str) -> None:
     hints = _type_hints(type(settings))
     for f in dataclasses.fields(settings):
         if f.init and (bad := _mismatch(getattr(settings, f.name), hints[f.name], f.name)) is not None:
-            path, value, expected = bad
-            raise ValueError(f"invalid {what}: {path} = {_short(value)} is not {expected}")
+            raise _refusal(what, bad)
 
 
 def check_argument_types(factory: Any, arguments: dict[str, Any], what: str) -> None:
@@ -81,8 +80,13 @@ def check_argument_types(factory: Any, arguments: dict[str, Any], what: str) -> 
         except TypeError:  # an annotation _mismatch does not know
             continue
         if bad is not None:
-            path, value, expected = bad
-            raise ValueError(f"invalid {what}: {path} = {_short(value)} is not {expected}")
+            raise _refusal(what, bad)
+
+
+def _refusal(what: str, bad: Mismatch) -> ValueError:
+    """The error for a mismatch: ``invalid {what}: {path} = {value!r} is not {expected}``."""
+    path, value, expected = bad
+    return ValueError(f"invalid {what}: {path} = {_short(value)} is not {expected}")
 
 
 @functools.cache
