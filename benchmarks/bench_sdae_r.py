@@ -12,6 +12,7 @@ sigma (``SdaeR.prior_weight``) pulls R towards it. Seeded: the same numbers on e
 from __future__ import annotations
 
 import argparse
+import sys
 
 import numpy as np
 
@@ -47,8 +48,24 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--samples", type=int, default=300, help="samples per path (default 300)")
     parser.add_argument("--prior-weight", type=float, default=None, help="SdaeR.prior_weight (default: its default)")
     args = parser.parse_args(argv)
+    if args.seeds < 1:
+        parser.error(f"--seeds: at least 1, got {args.seeds}")
+    if args.samples <= SKIP_SAMPLES:
+        parser.error(f"--samples: more than the first window ({SKIP_SAMPLES}), got {args.samples}")
+    try:
+        sdae = SdaeR() if args.prior_weight is None else SdaeR(prior_weight=args.prior_weight)
+    except ValueError as exc:
+        parser.error(f"--prior-weight: {exc}")
+    try:
+        _print_ratios(sdae, args.seeds, args.samples)
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return 130
+    return 0
 
-    sdae = SdaeR() if args.prior_weight is None else SdaeR(prior_weight=args.prior_weight)
+
+def _print_ratios(sdae: SdaeR, seeds: int, samples: int) -> None:
+    """The table: one line per nominal sigma and estimator."""
     rows = ((f"sdae (prior_weight {sdae.prior_weight:g})", sdae), ("sdae-paper", PaperSdaeR()))
     print("mean R / sigma^2 at sigma [m] = " + ", ".join(f"{s:g}" for s in SIGMAS_M))
     for nominal in ("true", FIXED_NOMINAL_M):
@@ -56,14 +73,13 @@ def main(argv: list[str] | None = None) -> int:
             ratios = [
                 np.mean(
                     [
-                        mean_r_ratio(estimator, s, s if nominal == "true" else nominal, seed, args.samples)
-                        for seed in range(args.seeds)
+                        mean_r_ratio(estimator, s, s if nominal == "true" else nominal, seed, samples)
+                        for seed in range(seeds)
                     ]
                 )  # fmt: skip
                 for s in SIGMAS_M
             ]
             print(f"nominal {nominal!s:>4}: {label:26s} " + " ".join(f"{r:.2f}" for r in ratios))
-    return 0
 
 
 if __name__ == "__main__":

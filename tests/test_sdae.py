@@ -305,3 +305,19 @@ def test_bench_sdae_r_prints_a_finite_ratio_per_estimator_and_nominal():
     assert len(out) == 5 and "prior_weight 1)" in out[1]
     ratios = np.array([[float(v) for v in line.split()[-5:]] for line in out[1:]])
     assert np.all(np.isfinite(ratios) & (ratios > 0))
+
+
+@pytest.mark.parametrize(
+    "argv,needle",
+    [(["--seeds", "0"], "--seeds"), (["--samples", "5"], "--samples"), (["--prior-weight", "-1"], "--prior-weight")],
+)
+def test_bench_sdae_r_refuses_bad_input_in_one_line(argv, needle):
+    """No seeds, too short a path or a negative prior weight is a usage error, not a table of NaN or a traceback."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    script = Path(__file__).resolve().parents[1] / "benchmarks" / "bench_sdae_r.py"
+    run = subprocess.run([sys.executable, str(script), *argv], capture_output=True, text=True, timeout=120)
+    assert run.returncode == 2 and run.stdout == ""
+    assert needle in run.stderr.strip().splitlines()[-1] and "Traceback" not in run.stderr
