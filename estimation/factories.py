@@ -61,10 +61,9 @@ def build_with_settings(kind: str, name: str, factory: Callable[..., T], setting
         inspect.signature(factory).bind(**settings)
     except TypeError as exc:
         raise ValueError(f"{kind} {name!r}: {exc}") from None
-    if dataclasses.is_dataclass(factory):
-        check_finite_settings(kind, name, settings)
-    else:  # a class or function (the R estimators): its arguments' annotations; dataclasses check themselves
-        check_argument_types(factory, settings, f"{kind} {name!r} settings")
+    if not dataclasses.is_dataclass(factory):  # a class or function (the R estimators): its annotations
+        check_argument_types(factory, settings, f"{kind} {name!r} settings")  # dataclasses check themselves
+    check_finite_settings(kind, name, settings)
     try:
         return factory(**settings)
     except TypeError as exc:  # a setting of the wrong type met an operation (e.g. "x" >= 1)

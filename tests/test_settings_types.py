@@ -192,6 +192,15 @@ def test_an_r_estimator_setting_of_the_wrong_type_is_refused_naming_it(r_name):
     make_estimator(r_name, r_settings={"floor_m2": 1e-6})  # the right type passes
 
 
+@pytest.mark.parametrize("r_name", ["sage-husa", "sdae"])
+@pytest.mark.parametrize("value", [float("nan"), float("inf")])
+def test_an_r_estimator_setting_that_is_not_finite_is_refused_naming_it(r_name, value):
+    """A NaN or infinite number passes a type check; the R estimators' settings refuse it as the dataclasses' do."""
+    key = "floor_m2" if r_name == "sage-husa" else "prior_weight"
+    with pytest.raises(ValueError, match=rf"R estimator '{r_name}': setting '{key}': expected a finite number"):
+        make_estimator(r_name, r_settings={key: value})
+
+
 def test_argument_check_reads_the_factory_annotations():
     """An argument without an annotation passes; annotated ones (a number, a callable) are checked."""
     from estimation.field_types import check_argument_types
