@@ -152,10 +152,10 @@ def _plausible(center: np.ndarray, radius_m: float, points: np.ndarray, origin: 
 def _fit_known_radius(clusters: list[np.ndarray], origin: np.ndarray, radius_m: float, max_r: float) -> np.ndarray:
     """Centres (C, 2): least squares of |p_i - c| = r per cluster, from its pushed mean (kept if implausible).
 
-    Gauss-Newton written out by hand and run on every cluster of the scan at once (padded to the largest, each
-    cluster stopping on its own): scipy.optimize.least_squares solves the same problem but costs ~0.3 ms per call
-    in set-up, and one Python loop per cluster cost most of the detection's time; a 2-unknown problem converges
-    in a few steps. A single hit gives c = p + r u (u the ray direction: away from the sensor).
+    The starts and the plausibility test run on every cluster of the scan at once (padded to the largest); the
+    Gauss-Newton iterations are written out per cluster in floats (:func:`_gauss_newton`): scipy's least_squares
+    solves the same problem but costs ~0.3 ms per call in set-up, and a 2-unknown problem converges in a few
+    steps. A single hit gives c = p + r u (u the ray direction: away from the sensor).
     """
     k_max = max(len(p) for p in clusters)
     pts = np.zeros((len(clusters), k_max, 2))
@@ -168,45 +168,43 @@ def _fit_known_radius(clusters: list[np.ndarray], origin: np.ndarray, radius_m: 
     norm = np.hypot(away[:, 0], away[:, 1])
     start = np.where(norm[:, None] > 0.0, mean + radius_m * away / np.where(norm > 0.0, norm, 1.0)[:, None], mean)
     c = start.copy()
-    multi = np.flatnonzero(counts > 1)  # a single hit's centre is its start; the others iterate, stacked
-    if multi.size:
-        c[multi] = _gauss_newton(pts[multi], mask[multi], start[multi], radius_m)
+    for i in np.flatnonzero(counts > 1).tolist():  # a single hit's centre is its start; the others iterate
+        c[i] = _gauss_newton(clusters[i].tolist(), *start[i].tolist(), radius_m)
     to_center = np.hypot(*(c - origin).T)
     plausible = np.all(np.isfinite(c), axis=1) & (to_center > norm) & (to_center > radius_m) & (radius_m <= max_r)
     return np.where(plausible[:, None] | (counts[:, None] == 1), c, start)
 
 
-def _gauss_newton(pts: np.ndarray, mask: np.ndarray, start: np.ndarray, radius_m: float) -> np.ndarray:
-    """Centres (C, 2) by Gauss-Newton on |p_i - c| = r for padded clusters pts (C, K, 2), mask (C, K), from ``start``.
+def _gauss_newton(points: list[list[float]], cx: float, cy: float, radius_m: float) -> tuple[float, float]:
+    """Centre (cx, cy) by Gauss-Newton on |p_i - c| = r for one cluster's points [[x, y], ...], from (cx, cy).
 
-    Each cluster stops on its own (a step under 1e-8 m, or a singular J^T J); while every cluster still iterates
-    (the usual case) the arrays are used as they are, without gathering the active rows.
+    Stops after a step under 1e-8 m or at a singular J^T J. Written in Python floats: a cluster holds a handful of
+    points, where each numpy call of a stacked iteration cost more than the arithmetic (this was half the
+    detection's time). The operations are numpy's, term for term: r_i = max(hypot(p_i - c), 1e-12) - r with
+    abs(complex(dx, dy)), which is C's hypot as np.hypot is (math.hypot rounds differently), J^T J and J^T r summed
+    in point order from 0.0 as np.einsum sums them, and the 2x2 solve by Cramer's rule.
     """
-    c = start.copy()
-    active = np.ones(len(c), dtype=bool)
     for _ in range(GN_MAX_ITERS):
-        idx = np.flatnonzero(active)
-        if len(idx) == 0:
+        a00 = a01 = a11 = b0 = b1 = 0.0  # J^T J and J^T res
+        for px, py in points:
+            dx, dy = px - cx, py - cy
+            dist = max(abs(complex(dx, dy)), 1e-12)
+            jx, jy = -dx / dist, -dy / dist
+            res = dist - radius_m
+            a00 += jx * jx
+            a01 += jx * jy
+            a11 += jy * jy
+            b0 += jx * res
+            b1 += jy * res
+        det = a00 * a11 - a01 * a01
+        if not abs(det) >= 1e-12:  # singular (or NaN): keep the centre reached
             break
-        every = len(idx) == len(c)
-        m = mask if every else mask[idx]
-        diff = (pts - c[:, None, :]) if every else (pts[idx] - c[idx, None, :])
-        dist = np.maximum(np.hypot(diff[..., 0], diff[..., 1]), 1e-12)
-        res = np.where(m, dist - radius_m, 0.0)
-        jac = np.where(m[..., None], -diff / dist[..., None], 0.0)
-        jtj = np.einsum("cki,ckj->cij", jac, jac)
-        rhs = -np.einsum("cki,ck->ci", jac, res)
-        det = jtj[:, 0, 0] * jtj[:, 1, 1] - jtj[:, 0, 1] * jtj[:, 1, 0]
-        solvable = np.abs(det) >= 1e-12
-        safe = np.where(solvable, det, 1.0)
-        step = np.stack([jtj[:, 1, 1] * rhs[:, 0] - jtj[:, 0, 1] * rhs[:, 1],
-                         jtj[:, 0, 0] * rhs[:, 1] - jtj[:, 1, 0] * rhs[:, 0]], axis=1) / safe[:, None]  # fmt: skip
-        if every and solvable.all():
-            c += step
-        else:
-            c[idx[solvable]] += step[solvable]
-        active[idx[~solvable | (np.sum(step * step, axis=1) < GN_STEP_TOL_M2)]] = False
-    return c
+        step_x = (a11 * -b0 - a01 * -b1) / det
+        step_y = (a00 * -b1 - a01 * -b0) / det
+        cx, cy = cx + step_x, cy + step_y
+        if step_x * step_x + step_y * step_y < GN_STEP_TOL_M2:
+            break
+    return cx, cy
 
 
 def _fit_free_radius(points: np.ndarray, origin: np.ndarray, max_r: float) -> tuple[np.ndarray, float]:
