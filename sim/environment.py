@@ -191,10 +191,12 @@ class NavigationPhysics(mujoco.Physics):
             model.opt.disableflags = flags | sensor_bit
             try:
                 if moving and isinstance(self._mocap_rows, slice):
-                    for k in range(nstep):
-                        obstacles_xy[...] = centres[k]
+                    # the rows as lists of views, made once: indexing centres[k] and robot_xy[k] in the loop cost
+                    # as much as the copies themselves (about half the loop's Python time)
+                    for centres_k, robot_xy_k in zip(list(centres), list(robot_xy), strict=True):
+                        obstacles_xy[...] = centres_k
                         mj_step(model, data)
-                        robot_xy[k] = root_xy
+                        robot_xy_k[...] = root_xy
                 else:
                     for k in range(nstep):
                         if moving:
