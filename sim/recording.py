@@ -526,7 +526,7 @@ class EpisodeRecorder:
         estimator: str = "",
         planner: str = "",
         trail_points: int = 600,
-        flush_every_ticks: int = 50,
+        flush_every_ticks: int = 100,
     ) -> None:
         """Open ``path`` for writing.
 
@@ -538,7 +538,10 @@ class EpisodeRecorder:
             estimator: the estimator's name (part of the recording's id and name).
             planner: the planner's name (part of the recording's id and name).
             trail_points: past robot positions kept in ``world/robot/path`` (bounds per-tick cost and file size).
-            flush_every_ticks: buffered ticks are written to the file this often (and on close).
+            flush_every_ticks: buffered ticks are written to the file this often (and on close). Besides its rows'
+                encoding a flush costs about 0.1 ms per entity (one ``send_columns`` each, ~50 entities): every 50
+                ticks that was about a tenth of the recording's cost per tick, every 100 (10 s of a 0.1 s tick)
+                half as much; a killed process loses at most that many ticks of the recording.
         """
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
