@@ -68,6 +68,7 @@ Reading back (rerun 0.41): ``rerun.chunk.RrdReader(path)`` lists the stores (``r
 
 from __future__ import annotations
 
+import functools
 import math
 import os
 import shutil
@@ -386,10 +387,24 @@ class _EntityColumns:
         self._reset()
 
 
+@functools.lru_cache(maxsize=256)
+def _uniform_lengths(num_strips: int, vertices: int) -> np.ndarray:
+    """Read-only (S,) lengths of S strips of V vertices each, shared by the rows that have them (cached).
+
+    A row's lengths are only read (concatenated at the flush), and about ten rows a tick have such lengths: building
+    each with np.full cost more than the rest of adding the row.
+    """
+    lengths = np.full(num_strips, vertices, dtype=np.int64)
+    lengths.setflags(write=False)
+    return lengths
+
+
 def _as_strips(strips: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
-    """Concatenated points and lengths of a list of (n_i, 2) polylines."""
+    """Concatenated points (a copy) and lengths of a list of (n_i, 2) polylines."""
     if not strips:
         return np.empty((0, 2)), np.empty(0, dtype=np.int64)
+    if len(strips) == 1:  # most rows hold one strip: np.concatenate's copy and a shared lengths array
+        return np.array(strips[0]), _uniform_lengths(1, len(strips[0]))
     return np.concatenate(strips), np.array([len(s) for s in strips], dtype=np.int64)
 
 
@@ -660,12 +675,12 @@ class EpisodeRecorder:
 
     def _strip_block(self, entity: str, block: np.ndarray) -> None:
         """(S, V, 2) strips of V points each (a single strip: S = 1): the row ``_strips(entity, list(block))`` adds."""
-        lengths = np.full(len(block), block.shape[1], dtype=np.int64)
+        lengths = _uniform_lengths(len(block), block.shape[1])
         self._row(entity, "strips").add(self._tick, self._t_s, np.array(block, dtype=float).reshape(-1, 2), lengths)
 
     def _segments(self, entity: str, segments: np.ndarray) -> None:
         """(S, 2, 2) two-point strips."""
-        lengths = np.full(len(segments), 2, dtype=np.int64)
+        lengths = _uniform_lengths(len(segments), 2)
         self._row(entity, "strips").add(self._tick, self._t_s, segments.reshape(-1, 2), lengths)
 
     def _points(self, entity: str, points: np.ndarray) -> None:
@@ -777,6 +792,13 @@ class EpisodeRecorder:
 
     def _log_obstacles(self, rec: TickRecord) -> None:
         names = set()
+        # every obstacle's circle and label point in one expression each (the same arithmetic as circle_strip per
+        # obstacle: centre + r u, and centre - (0, r + offset))
+        xy = np.asarray(rec.obstacle_xy_m, dtype=float).reshape(-1, 2)
+        radii = np.asarray(rec.obstacle_radii_m, dtype=float).reshape(-1)
+        circles = xy[:, None, :] + radii[:, None, None] * _UNIT_CIRCLE[None]  # (N, CIRCLE_VERTICES, 2)
+        # the viewer hangs a label below its point: anchored just south of the circle, it never covers it
+        labels = xy - np.stack([np.zeros(len(radii)), radii + OBSTACLE_LABEL_OFFSET_M], axis=1)
         for k, oid in enumerate(rec.obstacle_ids):
             name = rec.obstacle_names[k] if k < len(rec.obstacle_names) else str(int(oid))
             base = self._obstacle_paths.get(name)
@@ -786,11 +808,8 @@ class EpisodeRecorder:
                 self._style(f"{base}/label", lambda name=name: rr.Points3D.from_fields(
                     colors=_TRUTH_COLOR, radii=0.01, labels=[name], show_labels=True))  # fmt: skip
             names.add(base)
-            radius = float(rec.obstacle_radii_m[k])
-            centre = np.asarray(rec.obstacle_xy_m[k], dtype=float)
-            self._strip_block(f"{base}/truth", circle_strip(centre, radius)[None])
-            # the viewer hangs a label below its point: anchored just south of the circle, it never covers it
-            self._points(f"{base}/label", (centre - [0.0, radius + OBSTACLE_LABEL_OFFSET_M])[None, :])
+            self._strip_block(f"{base}/truth", circles[k : k + 1])
+            self._points(f"{base}/label", labels[k : k + 1])
         for gone in self._obstacle_names - names:
             self._log_now(gone, rr.Clear(recursive=True))
         self._obstacle_names = names
