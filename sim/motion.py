@@ -730,6 +730,8 @@ class MotionSchedule:
         u = np.maximum(times * self._inv_dt, 0.0)
         k = u.astype(int)
         inside = k < self._last_row
+        if inside.all():  # the usual case (every physics step of a tick): the same blend without the masks
+            return self._pos[k] + (u - k)[:, None, None] * self._dpos[k]
         out = np.empty((len(times), len(self.motions), 2))
         ki = k[inside]
         out[inside] = self._pos[ki] + (u[inside] - ki)[:, None, None] * self._dpos[ki]
