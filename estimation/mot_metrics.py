@@ -98,8 +98,10 @@ def match_frame(
         if j is not None and dist_m[i, j] <= gate_m:
             kept.append((i, j))
             del col_of[int(track_ids[j])]  # a track continues at most one obstacle
-    free_rows = np.setdiff1d(np.arange(len(truth_ids)), [i for i, _ in kept])
-    free_cols = np.setdiff1d(np.arange(len(track_ids)), [j for _, j in kept])
+    # the indices left, in order (np.setdiff1d's result; it costs ~40 us per call on these few-element arrays)
+    kept_rows, kept_cols = {i for i, _ in kept}, {j for _, j in kept}
+    free_rows = np.array([i for i in range(len(truth_ids)) if i not in kept_rows], dtype=int)
+    free_cols = np.array([j for j in range(len(track_ids)) if j not in kept_cols], dtype=int)
     fresh = gated_assignment(dist_m[np.ix_(free_rows, free_cols)], gate_m)
     return kept + [(int(free_rows[r]), int(free_cols[c])) for r, c in fresh]
 
