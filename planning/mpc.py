@@ -23,8 +23,9 @@ core on purpose: with the inflation in the cheap tier, selection seeds 1000-1319
 each kind per stage serves every obstacle (a slack per obstacle and stage, which stops one obstacle's squeeze from
 giving up the others' margins too, measured the same within the noise, 314 reached and 5 collisions against 311
 and 8 on those seeds, at a 45 % higher p99 solve time with 8 obstacles). Walls are bounds on the positions
-(cheaper for the solver than constraint rows), the arena inset by the robot radius and the safety margin, widened
-to the robot's own position when it is already closer to a wall (the problem stays feasible).
+(cheaper for the solver than constraint rows), the arena inset by the robot radius and the static margin, widened
+to the robot's own position when it is already closer to a wall (the problem stays feasible). The static margin
+(walls, blocks) is a setting of its own: a margin that suits moving obstacles can close a gap between blocks.
 
 r_k are points on the global path ahead of the robot, spaced by v_ref dt, and psi_k the path's direction there
 (without it, a robot facing away from a freshly re-planned path backs along it instead of turning round). r_jk is
@@ -122,7 +123,9 @@ class MpcSettings:
             (linear and quadratic) [1/m, 1/m^2].
         w_static_slack: weight of the static constraint slack [1/m, 1/m^2]: higher, so that a robot squeezed by
             a moving obstacle does not give way into a wall or a block (a static obstacle never moves away).
-        safety_margin_m: clearance kept beyond the robot's and the obstacle's radii [m].
+        safety_margin_m: clearance kept beyond the robot's and a moving obstacle's radii [m] (the cheap slack tier).
+        static_margin_m: clearance kept beyond the robot's radius from walls and static shapes [m] (separate from
+            ``safety_margin_m``: a margin that suits moving obstacles can close a gap between blocks).
         risk: delta, the allowed probability of violating one obstacle constraint (chance constraint).
         max_inflation_m: cap on the uncertainty inflation of an obstacle radius [m].
         max_obstacles: moving obstacles in the problem (the nearest to the previous plan).
@@ -160,6 +163,7 @@ class MpcSettings:
     w_slack: float = 1.0e5
     w_static_slack: float = 1.0e5
     safety_margin_m: float = 0.15
+    static_margin_m: float = 0.15
     risk: float = 0.05
     max_inflation_m: float = 1.0
     max_obstacles: int = 8
@@ -190,6 +194,8 @@ class MpcSettings:
             "ref_speed_fraction": 0 < self.ref_speed_fraction <= 1,
             "risk": 0 < self.risk < 0.5,
             "max_inflation_m": self.max_inflation_m >= 0,
+            "safety_margin_m": self.safety_margin_m >= 0,
+            "static_margin_m": self.static_margin_m >= 0,
             "max_obstacles": self.max_obstacles >= 1,
             "max_static": self.max_static >= 0,
             "solver": self.solver in SOLVERS,
@@ -479,7 +485,7 @@ class MpcPlanner(_ProblemHolder, Planner):
         )  # fmt: skip
         self._shapes = StaticMap(None, problem.static_circles, problem.static_boxes)
         x_lo, x_hi, y_lo, y_hi = problem.arena_m
-        inset = problem.robot_radius_m + s.safety_margin_m
+        inset = problem.robot_radius_m + s.static_margin_m
         self._arena = np.array([x_lo + inset, x_hi - inset, y_lo + inset, y_hi - inset])
         clearance = problem.robot_radius_m + s.roadmap.margin_m
         rng = np.random.default_rng(np.random.SeedSequence(problem.seed, spawn_key=(7,)))
@@ -698,7 +704,7 @@ class MpcPlanner(_ProblemHolder, Planner):
         pts = xs_guess[1:, :2]
         d, grad = self._shapes.shape_distances(pts)
         nearest = np.argsort(d, axis=1)[:, :ns]
-        clearance = self.problem.robot_radius_m + self.settings.safety_margin_m
+        clearance = self.problem.robot_radius_m + self.settings.static_margin_m
         for k in range(n):
             for i, shape in enumerate(nearest[k]):
                 normal = grad[k, shape]

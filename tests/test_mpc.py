@@ -194,3 +194,24 @@ def test_a_step_longer_than_the_control_period_sees_the_obstacle_where_it_will_b
     discs = cmd.obstacle_discs_m.reshape(-1, 20, 3)[0]
     expected = start + vel * 0.2 * np.arange(1, 21)[:, None]
     np.testing.assert_allclose(discs[:, :2], expected, atol=1e-9)
+
+
+def test_the_static_margin_is_separate_from_the_moving_obstacles_margin():
+    """A wide margin for moving obstacles does not close a gap between blocks that the static margin leaves open.
+
+    The only way to the goal is a 0.9 m gap: 0.185 m of room on each side of the robot. With a 0.6 m margin for
+    moving obstacles and a 0.1 m static margin the robot drives through without softening a static constraint;
+    with the 0.6 m margin for the blocks too, it stops in front of the gap (the static slack is too dear).
+    """
+    half_gap, hy = 0.45, 1.9  # boxes from y = +-0.45 m to the walls at +-4 m
+    boxes = (StaticBox((4.0, half_gap + hy), (0.3, hy)), StaticBox((4.0, -half_gap - hy), (0.3, hy)))
+    pb = PlanningProblem(start_m=(0.0, 0.0), goal_m=(8.0, 0.0), goal_tolerance_m=0.3, arena_m=ARENA,
+                         static_boxes=boxes)  # fmt: skip
+    narrow = MpcPlanner(MpcSettings(safety_margin_m=0.6, static_margin_m=0.1))
+    result = run_kinematic(narrow, pb, duration_s=30.0)
+    assert result.status == "reached"
+    assert narrow.statistics()["max_static_slack_m"] < 0.01
+    assert np.min(pb.static_map().signed_distance(result.poses[:, :2])) > pb.robot_radius_m + 0.05
+    wide = MpcPlanner(MpcSettings(safety_margin_m=0.6, static_margin_m=0.6))
+    blocked = run_kinematic(wide, pb, duration_s=20.0)  # 0.6 m asked, 0.185 m there
+    assert blocked.status == "timeout" and blocked.poses[-1, 0] < 4.0 - 0.3
