@@ -195,6 +195,11 @@ def circle_strip(center: np.ndarray, radius_m: float) -> np.ndarray:
     return np.asarray(center, dtype=float)[None, :] + radius_m * _UNIT_CIRCLE
 
 
+def circle_strips(centers: np.ndarray, radii: np.ndarray) -> np.ndarray:
+    """(N, CIRCLE_VERTICES, 2) closed polylines of circles, centres (N, 2) and radii (N,), as circle_strip draws one."""
+    return centers[:, None, :] + radii[:, None, None] * _UNIT_CIRCLE[None]
+
+
 def box_strip(center: tuple[float, float], half_extents: tuple[float, float], yaw_rad: float) -> np.ndarray:
     """(5, 2) closed outline of a box with half extents ``half_extents`` rotated by ``yaw_rad`` about its centre."""
     hx, hy = half_extents
@@ -758,8 +763,7 @@ class EpisodeRecorder:
         self._strips("world/plan", plan)
         discs = np.asarray(rec.obstacle_discs_m if rec.obstacle_discs_m is not None else np.empty((0, 3)), dtype=float)
         discs = discs.reshape(-1, 3)
-        outlines = discs[:, None, :2] + discs[:, 2, None, None] * _UNIT_CIRCLE[None]  # (M, CIRCLE_VERTICES, 2)
-        self._strips("world/plan/obstacle_discs", list(outlines))
+        self._strips("world/plan/obstacle_discs", list(circle_strips(discs[:, :2], discs[:, 2])))
         # a command without a global path (a fallback, a wait) leaves the last one on screen
         if rec.global_path_m is None or len(rec.global_path_m) < 2:
             return
@@ -792,11 +796,10 @@ class EpisodeRecorder:
 
     def _log_obstacles(self, rec: TickRecord) -> None:
         names = set()
-        # every obstacle's circle and label point in one expression each (the same arithmetic as circle_strip per
-        # obstacle: centre + r u, and centre - (0, r + offset))
+        # every obstacle's circle and label point in one expression each
         xy = np.asarray(rec.obstacle_xy_m, dtype=float).reshape(-1, 2)
         radii = np.asarray(rec.obstacle_radii_m, dtype=float).reshape(-1)
-        circles = xy[:, None, :] + radii[:, None, None] * _UNIT_CIRCLE[None]  # (N, CIRCLE_VERTICES, 2)
+        circles = circle_strips(xy, radii)
         # the viewer hangs a label below its point: anchored just south of the circle, it never covers it
         labels = xy - np.stack([np.zeros(len(radii)), radii + OBSTACLE_LABEL_OFFSET_M], axis=1)
         for k, oid in enumerate(rec.obstacle_ids):
