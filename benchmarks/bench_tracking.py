@@ -1,11 +1,12 @@
 """Tracking benchmark (the paper's Tables 2-3 with honest peers), tracker tick cost and SDAE training time.
 
 Run: ``.venv/bin/python benchmarks/bench_tracking.py [--quick] [--out DIR] [--no-train]`` (or ``sdaenav bench
-tracking``); the ETH/UCY files are read from ``$SDAENAV_DATA/eth_ucy`` (default ``../shared/data`` beside the
-repository). Writes ``tables.md``, ``results.csv`` and the figures into ``--out`` (default ``out/bench_tracking``)
-and prints the tables and the PASS/FAIL line of every bar (the paper's, then issue 7's against the hindsight
-limit), the CPU time per experiment and per row (from the sweep's ``results.csv``: the ``hindsight`` row's search
-is the one to watch). Asserts nothing: the bars are measured and reported.
+tracking``); the ETH/UCY files are read from ``DIR/eth_ucy`` of ``--data-dir DIR`` or ``$SDAENAV_DATA/eth_ucy``
+(``make`` sets it to ``../shared/data`` beside the repository). Writes ``tables.md``, ``results.csv`` and the figures
+into ``--out`` (default ``out/bench_tracking``) and prints the tables and the PASS/FAIL line of every bar (the
+paper's, then issue 7's against the hindsight limit), the CPU time per experiment and per row (from the sweep's
+``results.csv``: the ``hindsight`` row's search is the one to watch). Asserts nothing: the bars are measured and
+reported.
 
 Timing: one :class:`estimation.tracker.EkfTracker` tick with 8 confirmed tracks, for the ``fixed`` and ``sdae``
 R estimators (median over 500 ticks after 50 warm-up ticks; the bar is < 1 ms per tick for ``sdae``), and the
@@ -22,10 +23,13 @@ from pathlib import Path
 
 import numpy as np
 
-from estimation.bench_tracking import DATA_DIR_ENV, r_estimator_factory, run_tracking_benchmark
 from estimation.interfaces import EstimatorInput
 from estimation.r_estimators import R_ESTIMATORS
 from estimation.tracker import EkfTracker, TrackerSettings, make_tracker
+from sim.checkout import benchmark_module
+
+harness = benchmark_module("tracking_harness")  # run as a script, this folder is not importable as a package
+DATA_DIR_ENV = harness.DATA_DIR_ENV
 
 REPO = Path(__file__).resolve().parents[1]
 TICK_BAR_US = 1000.0  # one sdae tracker tick with 8 tracks must take less than this [us]
@@ -41,7 +45,7 @@ def tracker_for(name: str) -> tuple[EkfTracker, str]:
         pass
     if name in R_ESTIMATORS:
         return make_tracker(name), ""
-    factory = r_estimator_factory(name)  # KeyError when nowhere to be found
+    factory = harness.r_estimator_factory(name)  # KeyError when nowhere to be found
     return EkfTracker(TrackerSettings(), factory), f" ({name!r} not registered: built from estimation.sdae_r)"
 
 
@@ -99,10 +103,13 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--workers", type=int, default=None, help="worker processes (default min(2, CPUs))")
     parser.add_argument("--no-train", action="store_true", help="skip timing the SDAE training")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    parser.add_argument("--data-dir", type=Path, default=None,
+                        help=f"folder holding eth_ucy/ (default: ${DATA_DIR_ENV})")  # fmt: skip
     args = parser.parse_args(argv)
 
-    os.environ.setdefault(DATA_DIR_ENV, str(REPO.parent / "shared" / "data"))  # the ETH/UCY copy beside the repo
-    report = run_tracking_benchmark(
+    if args.data_dir is not None:
+        os.environ[DATA_DIR_ENV] = str(args.data_dir.resolve())  # the harness and its sweep workers read it
+    report = harness.run_tracking_benchmark(
         args.out, quick=args.quick, seeds=args.seeds, progress=not args.no_progress, workers=args.workers
     )
     print(report.tables_md)

@@ -198,6 +198,9 @@ def _parser() -> argparse.ArgumentParser:
                        "sdae, fixed, raw-cv)")  # fmt: skip
     bench.add_argument("--out", type=Path, default=None, metavar="DIR",
                        help="output folder (default: out/bench_tracking, or bench_out/planning)")  # fmt: skip
+    bench.add_argument("--data-dir", type=Path, default=None, metavar="DIR",
+                       help="tracking: the folder holding eth_ucy/ (default: $SDAENAV_DATA; `make` sets it to "
+                       "../shared/data)")  # fmt: skip
     bench.set_defaults(handler=cmd_bench)
     from sim.sweep import add_sweep_parser  # sweep, sweep report, sweep compare (their code is in sim/sweep.py)
 
@@ -356,9 +359,11 @@ def cmd_bench_planning(args: argparse.Namespace) -> int:
 
 def cmd_bench(args: argparse.Namespace) -> int:
     """``sdaenav bench tracking|planning``: the paper's tables beside stronger peers, with the bar verdicts."""
-    from estimation.bench_tracking import run_tracking_benchmark
+    from sim.checkout import benchmark_module
 
     if args.what == "planning":
+        if args.data_dir is not None:
+            raise CliError("--data-dir: only for bench tracking (the planning benchmark reads no data files)")
         return cmd_bench_planning(args)
     for flag in ("episodes", "planners", "predictors"):
         if getattr(args, flag) is not None:
@@ -366,8 +371,13 @@ def cmd_bench(args: argparse.Namespace) -> int:
     check_count(args.seeds, "--seeds", 2, 10_000)  # at least 2 seeds for an interval
     check_count(args.workers, "--workers", 1, 64)
     args.out = output_dir(args.out or Path("out/bench_tracking"))
-    os.environ.setdefault("SDAENAV_DATA", str(Path(__file__).resolve().parents[2] / "shared" / "data"))  # ETH/UCY
-    report = run_tracking_benchmark(args.out, quick=args.quick, seeds=args.seeds, progress=True, workers=args.workers)
+    if args.data_dir is not None:
+        if not args.data_dir.is_dir():
+            raise CliError(f"--data-dir: {args.data_dir} is not a folder (it should hold eth_ucy/)")
+        os.environ["SDAENAV_DATA"] = str(args.data_dir.resolve())  # read by the harness and by its sweep workers
+    harness = benchmark_module("tracking_harness")
+    report = harness.run_tracking_benchmark(args.out, quick=args.quick, seeds=args.seeds, progress=True,
+                                            workers=args.workers)  # fmt: skip
     for bar in report.bars:
         print(bar.line())
     if report.missing_rows:

@@ -16,7 +16,7 @@ Episode settings (``kind = "episode"``):
 * any other key is a scenario field by its dotted TOML path: ``duration_s``, ``noise.sigma_m``,
   ``robot.max_speed_mps``, ``generator.num_obstacles``, ``planner.horizon_steps``, ``estimator.r_settings``, ...
 
-Tracking settings (``kind = "tracking"``), the tracking benchmark's run (``estimation.bench_tracking``):
+Tracking settings (``kind = "tracking"``), the tracking benchmark's run (``benchmarks.tracking_harness``):
 ``experiment`` (``matched``, ``wrong-nominal``, ``drift``, ``consistency``, ``eth-ucy``, ``maneuver``,
 ``eth-ucy-0.4``), ``motion``, ``noise``
 (a kind), ``sigma_m``, ``nominal_m`` (default: ``nominal_factor``, default 1, times ``sigma_m``), ``estimator``
@@ -42,6 +42,8 @@ import traceback
 from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
+
+from sim.checkout import benchmark_module
 
 ERROR_TEXT_CHARS = 500  # error text kept in a failed row [characters]
 BUDGET_REPEAT_S = 1.0  # after the budget, the alarm fires again this often until the unit gives up [s]
@@ -207,7 +209,7 @@ def episode_paths(ticks) -> dict[str, Any]:
 
 TRACKING_KEYS = ("experiment", "motion", "noise", "sigma_m", "nominal_m", "nominal_factor", "estimator", "seed",
                  "record")  # fmt: skip
-#: fields of ``estimation.bench_tracking.BenchmarkSettings`` a tracking unit may set (``tracker.<field>`` too)
+#: fields of ``benchmarks.tracking_harness.BenchmarkSettings`` a tracking unit may set (``tracker.<field>`` too)
 TRACKING_BENCH_FIELDS = (
     "duration_s", "dt_s", "base_seed", "eth_dir", "eth_tracks", "eth_min_samples", "pf_particles", "drift_sigma_m",
     "drift_nominal_m", "matched_accel_psd_m2ps3", "matched_speed_sigma_mps", "eth_native_period_s",
@@ -219,7 +221,7 @@ def tracking_bench_settings(settings: dict[str, Any]):
     """The ``BenchmarkSettings`` of a tracking unit: the defaults with the unit's benchmark and tracker fields."""
     from dataclasses import fields, replace
 
-    from estimation import bench_tracking as bt
+    bt = benchmark_module("tracking_harness")
 
     tracker_names = {f.name for f in fields(bt.TrackerSettings)}
     changes: dict[str, Any] = {}
@@ -242,7 +244,7 @@ def tracking_bench_settings(settings: dict[str, Any]):
 
 def _tracking_setup(settings: dict[str, Any]):
     """The benchmark settings, cell, row index and estimator row of a tracking unit."""
-    from estimation import bench_tracking as bt
+    bt = benchmark_module("tracking_harness")
 
     bench = tracking_bench_settings(settings)
     experiment, motion = settings["experiment"], settings["motion"]
@@ -269,7 +271,7 @@ def check_tracking_settings(settings: dict[str, Any]) -> None:
     unknown = sorted(set(settings.get("record", ())) - {"trace"})
     if unknown:
         raise UnitError(f"record: unknown {unknown[0]!r}; a tracking unit records only 'trace'")
-    from estimation import bench_tracking as bt
+    bt = benchmark_module("tracking_harness")
 
     bench, cell, _, _ = _tracking_setup(settings)
     if cell.experiment in bt.ETH_EXPERIMENTS and not any(Path(bench.eth_dir or "").glob("*.txt")):
@@ -286,7 +288,7 @@ def _eth_ucy_tracks(bench, experiment: str = "eth-ucy"):
 @functools.lru_cache(maxsize=4)
 def _eth_ucy_tracks_cached(eth_dir: Path, eth_tracks: int, eth_min_samples: int, base_seed: int, period_s: float,
                            experiment: str):  # fmt: skip
-    from estimation import bench_tracking as bt
+    bt = benchmark_module("tracking_harness")
 
     settings = bt.BenchmarkSettings(eth_dir=eth_dir, eth_tracks=eth_tracks, eth_min_samples=eth_min_samples,
                                     base_seed=base_seed, eth_native_period_s=period_s, workers=1)  # fmt: skip
@@ -296,7 +298,7 @@ def _eth_ucy_tracks_cached(eth_dir: Path, eth_tracks: int, eth_min_samples: int,
 @functools.lru_cache(maxsize=8)
 def _simulated_truth(bench, experiment: str, motion: str, seed: int):
     """The benchmark's clean trajectory, made once for the rows of a seed that one worker runs in a row."""
-    from estimation import bench_tracking as bt
+    bt = benchmark_module("tracking_harness")
 
     return bt.simulated_truth(bench, bt.Cell(experiment, motion, "white", 0.0, 0.0, (seed,)), seed)
 
@@ -304,7 +306,7 @@ def _simulated_truth(bench, experiment: str, motion: str, seed: int):
 @functools.lru_cache(maxsize=8)
 def _unit_noise(bench, experiment: str, motion: str, noise: str, seed: int, n_steps: int):
     """The benchmark's unit-variance noise of a seed and kind (shared by every row and sigma level)."""
-    from estimation import bench_tracking as bt
+    bt = benchmark_module("tracking_harness")
 
     return bt.unit_noise(bench, bt.Cell(experiment, motion, noise, 0.0, 0.0, (seed,)), seed, n_steps)
 
@@ -313,7 +315,7 @@ def run_tracking_unit(settings: dict[str, Any]) -> dict[str, Any]:
     """One filter over one noisy series: the tracking benchmark's data and row, for one seed (or track)."""
     import numpy as np
 
-    from estimation import bench_tracking as bt
+    bt = benchmark_module("tracking_harness")
 
     bench, cell, row_index, row = _tracking_setup(settings)
     seed = cell.seeds[0]
@@ -436,7 +438,7 @@ def load_heavy_modules(network: bool = True, episodes: bool = True) -> None:
     if episodes:
         import sim.episode  # noqa: F401  (MuJoCo, dm_control, the estimators' and planners' registries)
     else:
-        import estimation.bench_tracking  # noqa: F401
+        benchmark_module("tracking_harness")
     from estimation.registry import estimator_names, make_estimator
 
     if network and "sdae" in estimator_names():

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from estimation.bench_tracking import cv_white_acceleration_trajectory
+from benchmarks.tracking_harness import cv_white_acceleration_trajectory
 from estimation.interfaces import EstimatorInput
 from estimation.kalman import (
     KalmanTrackFilter,

@@ -16,7 +16,7 @@ import math
 import numpy as np
 import pytest
 
-from estimation import bench_tracking as bt
+from benchmarks import tracking_harness as bt
 from estimation.metrics import chi2_average_bounds
 from estimation.r_estimators import R_ESTIMATORS
 
@@ -172,7 +172,7 @@ def test_eth_ucy_at_04_s_reads_only_the_files_recorded_at_04_s(tmp_path):
     assert len(tracks) == 30 and "biwi_eth.txt" not in {name for name, _, _ in tracks}
     assert all(np.allclose(np.diff(t), 0.4) for _, t, _ in tracks)
     assert "biwi_eth.txt" in {p.name for p in bt.eth_ucy_files(short)}
-    with pytest.raises(FileNotFoundError, match="set SDAENAV_DATA to the folder that holds eth_ucy/"):
+    with pytest.raises(FileNotFoundError, match=r"set SDAENAV_DATA \(or --data-dir\) to the folder holding eth_ucy/"):
         bt.eth_ucy_tracks(bt.BenchmarkSettings(eth_dir=tmp_path))
     assert bt.eth_ucy_tracks(bt.BenchmarkSettings(eth_dir=tmp_path, eth_tracks=0)) == []
 

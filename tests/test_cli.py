@@ -125,6 +125,29 @@ def test_bench_tracking_runs_a_small_case(tmp_path, capsys):
     assert "Table 2" in (out / "tables.md").read_text()
 
 
+def test_bench_tracking_data_dir_is_checked_and_names_where_the_tracks_come_from(tmp_path, capsys, monkeypatch):
+    monkeypatch.delenv("SDAENAV_DATA", raising=False)  # the command sets it again from --data-dir
+    assert main(["bench", "tracking", "--data-dir", str(tmp_path / "nowhere"), "--out", str(tmp_path / "o")]) == 2
+    assert "--data-dir" in capsys.readouterr().err
+    (tmp_path / "eth_ucy").mkdir()  # a folder, but no track files in it: one line saying where to get them
+    assert main(["bench", "tracking", "--quick", "--data-dir", str(tmp_path), "--out", str(tmp_path / "o")]) != 0
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "no ETH/UCY track files" in err[0] and str(tmp_path / "eth_ucy") in err[0]
+    assert main(["bench", "planning", "--data-dir", str(tmp_path), "--out", str(tmp_path / "p")]) == 2
+    assert "only for bench tracking" in capsys.readouterr().err
+
+
+def test_the_benchmark_harness_is_not_in_the_installed_packages():
+    from importlib.util import find_spec
+
+    from sim.checkout import CHECKOUT, benchmark_module
+
+    assert find_spec("estimation.bench_tracking") is None
+    assert benchmark_module("tracking_harness").__file__ == str(CHECKOUT / "benchmarks" / "tracking_harness.py")
+    with pytest.raises(RuntimeError, match="run from a checkout"):
+        benchmark_module("no_such_harness")
+
+
 def test_run_with_two_estimators_writes_one_episode_each_for_side_by_side_viewing(tmp_path, capsys):
     out = tmp_path / "pair"
     code = main(["run", "paper_scenario3", "--seed", "1", "--duration", "1", "--out", str(out),

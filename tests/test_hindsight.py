@@ -12,8 +12,8 @@ import numpy as np
 import pytest
 from scipy import optimize
 
+from benchmarks.tracking_harness import cv_white_acceleration_trajectory
 from estimation import models
-from estimation.bench_tracking import cv_white_acceleration_trajectory
 from estimation.hindsight import (
     HindsightSettings,
     cv_filter_rmse,

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from estimation import bench_tracking as bt
+from benchmarks import tracking_harness as bt
 from estimation.interfaces import EstimatorInput
 from estimation.kalman import (
     _H_I,

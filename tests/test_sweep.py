@@ -16,7 +16,7 @@ import pyarrow.parquet as pq
 import pytest
 from conftest import REPO
 
-from estimation import bench_tracking as bt
+from benchmarks import tracking_harness as bt
 from sim import sweep, sweep_stats, sweep_units
 from sim.cli import main
 

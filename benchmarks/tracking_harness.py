@@ -69,7 +69,7 @@ from estimation.r_base import MeasurementNoiseEstimator
 from estimation.r_estimators import R_ESTIMATORS
 from estimation.tracker import TrackerSettings, filter_trajectory
 
-DATA_DIR_ENV = "SDAENAV_DATA"  # folder holding eth_ucy/ (the entry points default it to ../shared/data)
+DATA_DIR_ENV = "SDAENAV_DATA"  # folder holding eth_ucy/ (`make` sets it to ../shared/data; the CLI has --data-dir)
 ETH_UCY_SOURCE = "the Trajectron++ repository, experiments/pedestrians/raw/raw/all_data"  # where to get the files
 NEES_DECORRELATION_STEPS = 10  # NEES of the CV filter decorrelates over ~4-7 ticks (measured): ANEES bounds use T / 10
 PREDICTION_HORIZONS_S = (1.0, 2.0)  # horizons of the ADE/FDE metrics [s]
@@ -554,8 +554,8 @@ def eth_ucy_files(settings: BenchmarkSettings, frame_period_s: float | None = No
         files = [f for f in files if abs(eth_ucy_frame_period_s(f) - frame_period_s) < 1e-9]
     if not files:
         where = f"in {folder}" if folder is not None else f"({DATA_DIR_ENV} is unset)"
-        raise FileNotFoundError(f"no ETH/UCY track files (*.txt) {where}: set {DATA_DIR_ENV} to the folder that holds "
-                                f"eth_ucy/ (the text files 'frame ped x y' from {ETH_UCY_SOURCE})")  # fmt: skip
+        raise FileNotFoundError(f"no ETH/UCY track files (*.txt) {where}: set {DATA_DIR_ENV} (or --data-dir) to "
+                                f"the folder holding eth_ucy/ (files 'frame ped x y': {ETH_UCY_SOURCE})")  # fmt: skip
     return files
 
 
