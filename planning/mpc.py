@@ -26,9 +26,6 @@ and 8 on those seeds, at a 45 % higher p99 solve time with 8 obstacles). Walls a
 (cheaper for the solver than constraint rows), the arena inset by the robot radius and the static margin, widened
 to the robot's own position when it is already closer to a wall (the problem stays feasible). The static margin
 (walls, blocks) is a setting of its own: a margin that suits moving obstacles can close a gap between blocks.
-Both are 0.25 m: on selection seeds 1000-1319 and fresh seeds 3000-3299 (620 episodes, ``sdae``), 0.15 m for both
-had 19 collisions and 599 reached, 0.25 m for both 10 and 603 (paired: 13 collisions gone, 4 new); 0.25 m for
-moving obstacles with 0.15 m static, 15 and 600. The narrow passage leaves the robot 0.285 m a side at 0.25 m.
 
 r_k are points on the global path ahead of the robot, spaced by v_ref dt, and psi_k the path's direction there
 (without it, a robot facing away from a freshly re-planned path backs along it instead of turning round). r_jk is
@@ -165,8 +162,8 @@ class MpcSettings:
     w_margin_slack: float = 1.0e3
     w_slack: float = 1.0e5
     w_static_slack: float = 1.0e5
-    safety_margin_m: float = 0.25
-    static_margin_m: float = 0.25
+    safety_margin_m: float = 0.15
+    static_margin_m: float = 0.15
     risk: float = 0.05
     max_inflation_m: float = 1.0
     max_obstacles: int = 8
