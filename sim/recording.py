@@ -326,7 +326,11 @@ class _EntityColumns:
     """
 
     def __init__(self, kind: str, z_m: float = 0.0) -> None:
-        self.kind = kind  # "strips" | "points" | "scalar" | "text"
+        # "strips" | "points" | "scalar" | "text", or strips drawn at the flush from their parameters:
+        # "ellipses" (rows of covariance ellipses: means (K, 2), covariances (K, 2, 2)) and "circles" (centres
+        # (K, 2), radii (K,)). One batched covariance_ellipses / circle_strips per entity and flush instead of
+        # one per tick: the same numbers (each ellipse and circle is computed on its own, whatever the batch).
+        self.kind = kind
         self.z_m = z_m
         self._reset()
 
@@ -337,6 +341,7 @@ class _EntityColumns:
         self.strip_lengths: list[np.ndarray] = []  # per row: (S,) strip lengths (strips only)
         self.values: list[float] = []  # scalars only
         self.texts: list[tuple[str, str]] = []  # text only: (level, text)
+        self.params: list[np.ndarray] = []  # ellipses: covariances (K, 2, 2); circles: radii (K,)
 
     def add(self, tick: int, t_s: float, points: Any, lengths: np.ndarray | None = None) -> None:
         self.ticks.append(tick)
@@ -347,6 +352,9 @@ class _EntityColumns:
         if self.kind == "text":
             self.texts.append(points)
             return
+        if self.kind in ("ellipses", "circles"):
+            points, params = points
+            self.params.append(params)
         self.points.append(points)
         if self.kind == "strips":
             self.strip_lengths.append(np.empty(0, dtype=np.int64) if lengths is None else lengths)
@@ -371,6 +379,16 @@ class _EntityColumns:
             rows = [len(p) for p in self.points]
             positions = rr.components.Position3DBatch(_with_z(points, self.z_m))
             return [rr.ComponentColumn(_POSITIONS, positions, lengths=rows)]
+        if self.kind in ("ellipses", "circles"):
+            rows = [len(p) for p in self.points]
+            if self.kind == "ellipses":
+                covs = np.concatenate(self.params) if self.params else np.empty((0, 2, 2))
+                shapes = covariance_ellipses(points, covs, min_semi_axis_m=MIN_ELLIPSE_SEMI_AXIS_M)
+            else:
+                shapes = circle_strips(points, np.concatenate(self.params) if self.params else np.empty(0))
+            lengths = np.full(len(shapes), CIRCLE_VERTICES, dtype=np.int64)
+            strips = _strips_array(shapes.reshape(-1, 2), lengths, self.z_m)
+            return [rr.ComponentColumn(_STRIPS, rr.components.LineStrip3DBatch(strips), lengths=rows)]
         rows = [len(n) for n in self.strip_lengths]
         strips = _strips_array(points, np.concatenate(self.strip_lengths), self.z_m)
         return [rr.ComponentColumn(_STRIPS, rr.components.LineStrip3DBatch(strips), lengths=rows)]
@@ -670,7 +688,7 @@ class EpisodeRecorder:
     def _row(self, entity: str, kind: str) -> _EntityColumns:
         buf = self._columns.get(entity)
         if buf is None:
-            z = _layer_z(entity) if kind in ("strips", "points") else 0.0
+            z = _layer_z(entity) if kind in ("strips", "points", "ellipses", "circles") else 0.0
             buf = self._columns[entity] = _EntityColumns(kind, z)
         return buf
 
@@ -682,6 +700,19 @@ class EpisodeRecorder:
         """(S, V, 2) strips of V points each (a single strip: S = 1): the row ``_strips(entity, list(block))`` adds."""
         lengths = _uniform_lengths(len(block), block.shape[1])
         self._row(entity, "strips").add(self._tick, self._t_s, np.array(block, dtype=float).reshape(-1, 2), lengths)
+
+    def _ellipses(self, entity: str, means: np.ndarray, covariances: np.ndarray) -> None:
+        """Covariance ellipses (95 %, at least MIN_ELLIPSE_SEMI_AXIS_M) of means (K, 2) and covariances (K, 2, 2).
+
+        Drawn at the flush (:class:`_EntityColumns` kind ``ellipses``); copies, as the buffer outlives the tick.
+        """
+        row = self._row(entity, "ellipses")
+        row.add(self._tick, self._t_s, (np.array(means, dtype=float), np.array(covariances, dtype=float)))
+
+    def _circles(self, entity: str, centres: np.ndarray, radii: np.ndarray) -> None:
+        """Circles of centres (K, 2) and radii (K,), drawn at the flush (kind ``circles``); copies."""
+        self._row(entity, "circles").add(self._tick, self._t_s, (np.array(centres, dtype=float),
+                                                                 np.array(radii, dtype=float)))  # fmt: skip
 
     def _segments(self, entity: str, segments: np.ndarray) -> None:
         """(S, 2, 2) two-point strips."""
@@ -763,7 +794,7 @@ class EpisodeRecorder:
         self._strips("world/plan", plan)
         discs = np.asarray(rec.obstacle_discs_m if rec.obstacle_discs_m is not None else np.empty((0, 3)), dtype=float)
         discs = discs.reshape(-1, 3)
-        self._strips("world/plan/obstacle_discs", list(circle_strips(discs[:, :2], discs[:, 2])))
+        self._circles("world/plan/obstacle_discs", discs[:, :2], discs[:, 2])
         # a command without a global path (a fallback, a wait) leaves the last one on screen
         if rec.global_path_m is None or len(rec.global_path_m) < 2:
             return
@@ -799,7 +830,6 @@ class EpisodeRecorder:
         # every obstacle's circle and label point in one expression each
         xy = np.asarray(rec.obstacle_xy_m, dtype=float).reshape(-1, 2)
         radii = np.asarray(rec.obstacle_radii_m, dtype=float).reshape(-1)
-        circles = circle_strips(xy, radii)
         # the viewer hangs a label below its point: anchored just south of the circle, it never covers it
         labels = xy - np.stack([np.zeros(len(radii)), radii + OBSTACLE_LABEL_OFFSET_M], axis=1)
         for k, oid in enumerate(rec.obstacle_ids):
@@ -811,7 +841,7 @@ class EpisodeRecorder:
                 self._style(f"{base}/label", lambda name=name: rr.Points3D.from_fields(
                     colors=_TRUTH_COLOR, radii=0.01, labels=[name], show_labels=True))  # fmt: skip
             names.add(base)
-            self._strip_block(f"{base}/truth", circles[k : k + 1])
+            self._circles(f"{base}/truth", xy[k : k + 1], radii[k : k + 1])
             self._points(f"{base}/label", labels[k : k + 1])
         for gone in self._obstacle_names - names:
             self._log_now(gone, rr.Clear(recursive=True))
@@ -831,33 +861,27 @@ class EpisodeRecorder:
 
     def _log_tracks(self, tracks: list[TrackEstimate], predictions: list[PredictedPath]) -> None:
         positions = {int(tr.track_id): np.asarray(tr.position_m, dtype=float)[:2] for tr in tracks}
-        centres = [np.array(list(positions.values())).reshape(-1, 2)]
-        covs = [np.array([np.asarray(tr.covariance)[:2, :2] for tr in tracks]).reshape(-1, 2, 2)]
-        paths = []  # (track id, predicted means, number of ellipses)
+        # the ellipses are drawn at the flush, all of an entity's rows at once (kind "ellipses")
+        for tr in tracks:
+            tid = int(tr.track_id)
+            self._style_track(tid)
+            position = positions[tid][None, :]
+            self._points(f"world/tracks/{tid}/estimate", position)
+            self._ellipses(f"world/tracks/{tid}/covariance", position, np.asarray(tr.covariance)[None, :2, :2])
+        predicted = set()
         for path in predictions:
+            tid = int(path.track_id)
+            predicted.add(tid)
+            self._style_track(tid)
             means = _xy(path.means_m)
             steps = self._prediction_steps(path.times_s)
-            centres.append(means[steps])
-            covs.append(np.asarray(path.covariances)[steps])
-            paths.append((int(path.track_id), means, len(steps)))
-        # every ellipse of the tick in one eigen-decomposition: track covariances first, then prediction steps
-        ellipses = covariance_ellipses(
-            np.concatenate(centres), np.concatenate(covs), min_semi_axis_m=MIN_ELLIPSE_SEMI_AXIS_M
-        )
-        for k, (tid, position) in enumerate(positions.items()):
-            self._style_track(tid)
-            self._points(f"world/tracks/{tid}/estimate", position[None, :])
-            self._strip_block(f"world/tracks/{tid}/covariance", ellipses[k : k + 1])
-        offset = len(positions)
-        for tid, means, n_ellipses in paths:
-            self._style_track(tid)
             # the predicted line starts at the current estimate, so a one-step horizon still draws a segment
             line = np.vstack([positions[tid], means]) if tid in positions else means
             self._strips(f"world/tracks/{tid}/prediction", [line] if len(line) >= 2 else [])
-            self._strip_block(f"world/tracks/{tid}/prediction/ellipses", ellipses[offset : offset + n_ellipses])
-            offset += n_ellipses
+            self._ellipses(f"world/tracks/{tid}/prediction/ellipses", means[steps],
+                           np.asarray(path.covariances)[steps])  # fmt: skip
         self._track_lifecycle(positions)
-        self._clear_stale_predictions(set(positions), {tid for tid, _, _ in paths})
+        self._clear_stale_predictions(set(positions), predicted)
 
     def _prediction_steps(self, times_s: np.ndarray) -> list:
         """:func:`prediction_steps` at this tick, once per distinct horizon (the tracks of a tick share theirs)."""

@@ -539,3 +539,35 @@ def test_buffered_columns_equal_the_archetypes_columns(kind):
     for a, b in zip(got, expected, strict=True):
         assert a.descriptor == b.descriptor
         assert a.as_arrow_array().equals(b.as_arrow_array())
+
+
+@pytest.mark.parametrize("kind", ["ellipses", "circles"])
+def test_shapes_drawn_at_the_flush_equal_the_strips_drawn_per_tick(kind):
+    """Ellipses and circles buffered as parameters give, bit for bit, the strips of the same shapes drawn each tick."""
+    from sim.recording import (
+        MIN_ELLIPSE_SEMI_AXIS_M,
+        _EntityColumns,
+        _uniform_lengths,
+        circle_strips,
+        covariance_ellipses,
+    )
+
+    deferred, drawn = _EntityColumns(kind, z_m=0.02), _EntityColumns("strips", z_m=0.02)
+    rng = np.random.default_rng(5)
+    for tick in range(6):
+        k = tick % 3  # rows of 0, 1 and 2 shapes
+        centres = rng.normal(size=(k, 2))
+        if kind == "ellipses":
+            a = rng.normal(scale=0.3, size=(k, 2, 2))
+            params = a @ a.swapaxes(1, 2) + 1e-4 * np.eye(2)
+            if k:
+                params[0] *= 1e-4  # one below the minimum drawn size
+            shapes = covariance_ellipses(centres, params, min_semi_axis_m=MIN_ELLIPSE_SEMI_AXIS_M)
+        else:
+            params = rng.uniform(0.2, 0.5, size=k)
+            shapes = circle_strips(centres, params)
+        deferred.add(tick, 0.1 * tick, (centres, params))
+        drawn.add(tick, 0.1 * tick, shapes.reshape(-1, 2), _uniform_lengths(k, shapes.shape[1]))
+    for a, b in zip(deferred._columns(), drawn._columns(), strict=True):
+        assert a.descriptor == b.descriptor
+        assert a.as_arrow_array().equals(b.as_arrow_array())
