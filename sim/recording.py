@@ -564,7 +564,7 @@ class EpisodeRecorder:
         estimator: str = "",
         planner: str = "",
         trail_points: int = 600,
-        flush_every_ticks: int = 100,
+        flush_every_ticks: int = 250,
     ) -> None:
         """Open ``path`` for writing.
 
@@ -577,9 +577,10 @@ class EpisodeRecorder:
             planner: the planner's name (part of the recording's id and name).
             trail_points: past robot positions kept in ``world/robot/path`` (bounds per-tick cost and file size).
             flush_every_ticks: buffered ticks are written to the file this often (and on close). Besides its rows'
-                encoding a flush costs about 0.1 ms per entity (one ``send_columns`` each, ~50 entities): every 50
-                ticks that was about a tenth of the recording's cost per tick, every 100 (10 s of a 0.1 s tick)
-                half as much; a killed process loses at most that many ticks of the recording.
+                encoding a flush costs about 0.1 ms per entity (one ``send_columns`` each, ~50 entities, ~7 ms in
+                all): every 100 ticks that was 0.07 ms a tick, a seventh of the recording's cost, every 250 (25 s
+                of a 0.1 s tick) 0.03 ms. A killed process loses at most that many ticks of the recording: at the
+                recording's 30-40x real time, the last 0.6-0.8 s of the run's wall time.
         """
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
