@@ -87,7 +87,9 @@ class ScanRecord:
 
     def endpoints(self) -> np.ndarray:
         """(R, 2) world-frame end point of every ray (at max range for misses)."""
-        d = np.stack([np.cos(self.angles_rad), np.sin(self.angles_rad)], axis=1)
+        d = np.empty((len(self.angles_rad), 2))  # filled in place: np.stack's Python costs more than the maths
+        d[:, 0] = np.cos(self.angles_rad)
+        d[:, 1] = np.sin(self.angles_rad)
         return self.origin_m[None, :] + self.ranges_m[:, None] * d
 
 
