@@ -86,6 +86,43 @@ def episode(scenario, record: bool, repeats: int, estimator: str | None = None, 
     return {"rtf": statistics.median(rtf), "stages": med, "ticks": res.metrics["ticks"]}
 
 
+def recorder_replay_ms(scenario, replays: int = 15) -> tuple[float, float]:
+    """The recorder alone: (min, median) wall time per tick [ms] of re-recording one episode's ticks ``replays`` times.
+
+    The episode's ``TickRecord`` s are captured once (go-to-goal, seed 1), then logged to a fresh recorder per
+    replay, ``close`` included: what recording adds to a tick, without the episode's other stages around it (the
+    stage figure above moves with everything else the machine does).
+    """
+    import copy
+
+    from sim import recording
+
+    ticks = []
+    log_tick = recording.EpisodeRecorder.log_tick
+
+    def capture(recorder, rec):  # the benchmark's own hook: the episode builds its recorder itself
+        ticks.append(copy.deepcopy(rec))
+        log_tick(recorder, rec)
+
+    with tempfile.TemporaryDirectory() as tmp:
+        recording.EpisodeRecorder.log_tick = capture
+        try:
+            run_episode(scenario, EpisodeSettings(seed=1, out_dir=Path(tmp), record=True, planner="go-to-goal",
+                                                  end_on_collision=False))  # fmt: skip
+        finally:
+            recording.EpisodeRecorder.log_tick = log_tick
+        times = []
+        for _ in range(replays):
+            recorder = recording.EpisodeRecorder(Path(tmp) / "replay.rrd", scenario, 0.2)
+            recorder.log_static()
+            t = time.perf_counter()
+            for rec in ticks:
+                recorder.log_tick(rec)
+            recorder.close()
+            times.append(1e3 * (time.perf_counter() - t) / len(ticks))
+    return min(times), statistics.median(times)
+
+
 def with_rays_and_obstacles(base, num_rays: int, num_obstacles: int):
     """Scenario 1's arena with ``num_rays`` rays and ``num_obstacles`` generated crossing obstacles."""
     s = replace(base, sensor=replace(base.sensor, num_rays=num_rays), moving_obstacles=(),
@@ -105,8 +142,13 @@ def tick_ratio(base, stages_off: dict, stages_on: dict) -> None:
         f"physics (bar <= {TICK_RATIO_BAR}x: {'meets' if non_planner / raw <= TICK_RATIO_BAR else 'MISSES'})"
     )
     rec = stages_on.get("recording", 0.0)
-    print(f"  recording per tick:                               {rec:7.3f} ms (bar <= {RECORDING_BAR_MS} ms: "
+    print(f"  recording per tick (episode stage):               {rec:7.3f} ms (bar <= {RECORDING_BAR_MS} ms: "
           f"{'meets' if rec <= RECORDING_BAR_MS else 'MISSES'})")  # fmt: skip
+    best, median = recorder_replay_ms(base)
+    print(
+        f"  recorder alone, replaying the episode's ticks:    {median:7.3f} ms median, {best:.3f} ms min of 15 "
+        f"(bar <= {RECORDING_BAR_MS} ms: {'meets' if median <= RECORDING_BAR_MS else 'MISSES'} on the median)"
+    )
 
 
 def main() -> None:
