@@ -701,11 +701,6 @@ class EpisodeRecorder:
         points, lengths = _as_strips(strips)  # np.concatenate copies, so views of caller arrays are safe
         self._row(entity, "strips").add(self._tick, self._t_s, points, lengths)
 
-    def _strip_block(self, entity: str, block: np.ndarray) -> None:
-        """(S, V, 2) strips of V points each (a single strip: S = 1): the row ``_strips(entity, list(block))`` adds."""
-        lengths = _uniform_lengths(len(block), block.shape[1])
-        self._row(entity, "strips").add(self._tick, self._t_s, np.array(block, dtype=float).reshape(-1, 2), lengths)
-
     def _ellipses(self, entity: str, means: np.ndarray, covariances: np.ndarray) -> None:
         """Covariance ellipses (95 %, at least MIN_ELLIPSE_SEMI_AXIS_M) of means (K, 2) and covariances (K, 2, 2).
 
@@ -833,7 +828,7 @@ class EpisodeRecorder:
 
     def _log_obstacles(self, rec: TickRecord) -> None:
         names = set()
-        # every obstacle's circle and label point in one expression each
+        # every obstacle's label point in one expression (its circle is drawn at the flush)
         xy = np.asarray(rec.obstacle_xy_m, dtype=float).reshape(-1, 2)
         radii = np.asarray(rec.obstacle_radii_m, dtype=float).reshape(-1)
         # the viewer hangs a label below its point: anchored just south of the circle, it never covers it
