@@ -131,6 +131,21 @@ def with_rays_and_obstacles(base, num_rays: int, num_obstacles: int):
     return expand_generator(s, seed=0)
 
 
+def paired_tick_ratios(base, rounds: int = 5) -> list[float]:
+    """Tick without the planner / raw physics, per episode, the raw reference read just before and just after it.
+
+    The machine's speed moves by 2x within minutes here: a ratio of two figures taken seconds apart varies less
+    than one of medians taken a minute apart.
+    """
+    ratios = []
+    for _ in range(rounds):
+        before = raw_tick_ms(base)
+        stages = episode(base, False, 1)["stages"]
+        after = raw_tick_ms(base)
+        ratios.append(sum(v for k, v in stages.items() if k != "planner") / (0.5 * (before + after)))
+    return ratios
+
+
 def tick_ratio(base, stages_off: dict, stages_on: dict) -> None:
     """The tick's cost beside its raw physics (ratios: these machines vary 2x in speed within a session)."""
     # the median of several readings, as the episodes' stage costs are: one reading moves the ratio by 0.5x
@@ -144,6 +159,10 @@ def tick_ratio(base, stages_off: dict, stages_on: dict) -> None:
     rec = stages_on.get("recording", 0.0)
     print(f"  recording per tick (episode stage):               {rec:7.3f} ms (bar <= {RECORDING_BAR_MS} ms: "
           f"{'meets' if rec <= RECORDING_BAR_MS else 'MISSES'})")  # fmt: skip
+    ratios = paired_tick_ratios(base)
+    print(f"  the same, paired: {len(ratios)} episodes, each between two raw readings: "
+          f"{statistics.median(ratios):.2f}x median ({min(ratios):.2f}-{max(ratios):.2f}x; bar <= {TICK_RATIO_BAR}x: "
+          f"{'meets' if statistics.median(ratios) <= TICK_RATIO_BAR else 'MISSES'} on the median)")  # fmt: skip
     best, median = recorder_replay_ms(base)
     print(
         f"  recorder alone, replaying the episode's ticks:    {median:7.3f} ms median, {best:.3f} ms min of 15 "
