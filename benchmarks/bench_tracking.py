@@ -108,10 +108,15 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
 
     if args.data_dir is not None:
+        if not args.data_dir.is_dir():
+            parser.error(f"--data-dir: {args.data_dir} is not a folder (it should hold eth_ucy/)")
         os.environ[DATA_DIR_ENV] = str(args.data_dir.resolve())  # the harness and its sweep workers read it
-    report = harness.run_tracking_benchmark(
-        args.out, quick=args.quick, seeds=args.seeds, progress=not args.no_progress, workers=args.workers
-    )
+    try:
+        report = harness.run_tracking_benchmark(
+            args.out, quick=args.quick, seeds=args.seeds, progress=not args.no_progress, workers=args.workers
+        )
+    except FileNotFoundError as exc:  # no ETH/UCY files: the harness's one line says where to get them
+        parser.exit(2, f"{parser.prog}: error: {exc}\n")
     print(report.tables_md)
     cpu = report.cell_cpu_seconds
     print(f"benchmark: {report.elapsed_s:.0f} s wall, {sum(cpu.values()):.0f} s CPU in cells;",
