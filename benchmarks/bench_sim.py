@@ -131,6 +131,11 @@ def with_rays_and_obstacles(base, num_rays: int, num_obstacles: int):
     return expand_generator(s, seed=0)
 
 
+def non_planner_ms(stages: dict) -> float:
+    """A tick's cost without the planner [ms]: the sum of its other stages (the tick-ratio bar's numerator)."""
+    return sum(v for k, v in stages.items() if k != "planner")
+
+
 def paired_tick_ratios(base, rounds: int = 5) -> list[float]:
     """Tick without the planner / raw physics, per episode, the raw reference read just before and just after it.
 
@@ -142,7 +147,7 @@ def paired_tick_ratios(base, rounds: int = 5) -> list[float]:
         before = raw_tick_ms(base)
         stages = episode(base, False, 1)["stages"]
         after = raw_tick_ms(base)
-        ratios.append(sum(v for k, v in stages.items() if k != "planner") / (0.5 * (before + after)))
+        ratios.append(non_planner_ms(stages) / (0.5 * (before + after)))
     return ratios
 
 
@@ -150,7 +155,7 @@ def tick_ratio(base, stages_off: dict, stages_on: dict) -> None:
     """The tick's cost beside its raw physics (ratios: these machines vary 2x in speed within a session)."""
     # the median of several readings, as the episodes' stage costs are: one reading moves the ratio by 0.5x
     raw = statistics.median(raw_tick_ms(base) for _ in range(RAW_READINGS))
-    non_planner = sum(v for k, v in stages_off.items() if k != "planner")
+    non_planner = non_planner_ms(stages_off)
     print(f"  one tick's raw mj_step calls (sensors off):       {raw:7.3f} ms (median of {RAW_READINGS} readings)")
     print(
         f"  tick without the planner, recording off:          {non_planner:7.3f} ms = {non_planner / raw:4.2f}x raw "
