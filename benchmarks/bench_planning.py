@@ -12,7 +12,9 @@ import argparse
 import os
 from pathlib import Path
 
-from sim.bench_planning import PlanningBenchSettings, run_planning_benchmark
+from sim.checkout import benchmark_module
+
+harness = benchmark_module("planning_harness")  # run as a script, this folder is not importable as a package
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -40,8 +42,9 @@ def main(argv: list[str] | None = None) -> int:
                            ("predictors", _names(args.predictors)))
         if value is not None
     }  # fmt: skip
-    settings = PlanningBenchSettings.quick(**changes) if args.quick else PlanningBenchSettings(**changes)
-    report = run_planning_benchmark(args.out, settings, progress=not args.no_progress)
+    settings_type = harness.PlanningBenchSettings
+    settings = settings_type.quick(**changes) if args.quick else settings_type(**changes)
+    report = harness.run_planning_benchmark(args.out, settings, progress=not args.no_progress)
     print(report.tables_md)
     print("## Bars")
     for bar in report.bars:

@@ -325,12 +325,22 @@ def _name_list(text: str | None, flag: str, registered: Sequence[str], known: Se
     return names
 
 
+def _benchmark_harness(name: str):
+    """``benchmarks.<name>`` of the checkout (:func:`sim.checkout.benchmark_module`); no checkout: one line, exit 2."""
+    from sim.checkout import benchmark_module
+
+    try:
+        return benchmark_module(name)
+    except RuntimeError as exc:  # no checkout (benchmark_module's refusal, already one line saying what to do)
+        raise CliError(str(exc)) from None
+
+
 def cmd_bench_planning(args: argparse.Namespace) -> int:
     """``sdaenav bench planning``: Table 4 on the paper's scenarios and the random benchmark, with the bar verdicts."""
     from estimation.registry import estimator_names
     from planning.registry import planner_names
-    from sim.bench_planning import KNOWN_PLANNERS, PREDICTORS, PlanningBenchSettings, run_planning_benchmark
 
+    harness = _benchmark_harness("planning_harness")
     if args.seeds is not None:
         raise CliError("--seeds: only for bench tracking (bench planning takes --episodes)")
     changes: dict = {}
@@ -338,15 +348,16 @@ def cmd_bench_planning(args: argparse.Namespace) -> int:
         changes["episodes"] = check_count(args.episodes, "--episodes", 1, 100_000)
     if args.workers is not None:
         changes["workers"] = check_count(args.workers, "--workers", 1, 64)
-    planners = _name_list(args.planners, "--planners", planner_names(), KNOWN_PLANNERS)
+    planners = _name_list(args.planners, "--planners", planner_names(), harness.KNOWN_PLANNERS)
     if planners is not None:
         changes["planners"] = planners
-    predictors = _name_list(args.predictors, "--predictors", estimator_names(), PREDICTORS)
+    predictors = _name_list(args.predictors, "--predictors", estimator_names(), harness.PREDICTORS)
     if predictors is not None:
         changes["predictors"] = predictors
-    settings = PlanningBenchSettings.quick(**changes) if args.quick else PlanningBenchSettings(**changes)
+    settings_type = harness.PlanningBenchSettings
+    settings = settings_type.quick(**changes) if args.quick else settings_type(**changes)
     out = output_dir(args.out or Path("bench_out/planning"))
-    report = run_planning_benchmark(out, settings, progress=True)
+    report = harness.run_planning_benchmark(out, settings, progress=True)
     for bar in report.bars:
         print(bar.line())
     if report.missing:
@@ -359,8 +370,6 @@ def cmd_bench_planning(args: argparse.Namespace) -> int:
 
 def cmd_bench(args: argparse.Namespace) -> int:
     """``sdaenav bench tracking|planning``: the paper's tables beside stronger peers, with the bar verdicts."""
-    from sim.checkout import benchmark_module
-
     if args.what == "planning":
         if args.data_dir is not None:
             raise CliError("--data-dir: only for bench tracking (the planning benchmark reads no data files)")
@@ -375,7 +384,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
         if not args.data_dir.is_dir():
             raise CliError(f"--data-dir: {args.data_dir} is not a folder (it should hold eth_ucy/)")
         os.environ["SDAENAV_DATA"] = str(args.data_dir.resolve())  # read by the harness and by its sweep workers
-    harness = benchmark_module("tracking_harness")
+    harness = _benchmark_harness("tracking_harness")
     report = harness.run_tracking_benchmark(args.out, quick=args.quick, seeds=args.seeds, progress=True,
                                             workers=args.workers)  # fmt: skip
     for bar in report.bars:

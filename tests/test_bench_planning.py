@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 from conftest import SCENARIO_DIR
 
+from benchmarks import planning_harness as bp
 from planning.registry import PLANNER_CLASSES
-from sim import bench_planning as bp
 from sim.cli import main
 from sim.generate import expand_generator, obstacle_path, start_goal_connected
 from sim.scenario import ScenarioError, StaticObstacleSpec, load_scenario, scenario_from_dict

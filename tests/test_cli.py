@@ -137,15 +137,30 @@ def test_bench_tracking_data_dir_is_checked_and_names_where_the_tracks_come_from
     assert "only for bench tracking" in capsys.readouterr().err
 
 
-def test_the_benchmark_harness_is_not_in_the_installed_packages():
+@pytest.mark.parametrize(("old", "harness"), [("estimation.bench_tracking", "tracking_harness"),
+                                             ("sim.bench_planning", "planning_harness")])  # fmt: skip
+def test_the_benchmark_harness_is_not_in_the_installed_packages(old, harness):
     from importlib.util import find_spec
 
     from sim.checkout import CHECKOUT, benchmark_module
 
-    assert find_spec("estimation.bench_tracking") is None
-    assert benchmark_module("tracking_harness").__file__ == str(CHECKOUT / "benchmarks" / "tracking_harness.py")
+    assert find_spec(old) is None
+    assert benchmark_module(harness).__file__ == str(CHECKOUT / "benchmarks" / f"{harness}.py")
     with pytest.raises(RuntimeError, match="run from a checkout"):
         benchmark_module("no_such_harness")
+
+
+@pytest.mark.parametrize("what", ["tracking", "planning"])
+def test_bench_without_a_checkout_is_one_line(what, tmp_path, capsys, monkeypatch):
+    import sys
+
+    import sim.checkout
+
+    monkeypatch.setattr(sim.checkout, "CHECKOUT", tmp_path)  # no benchmarks/ folder there: as if installed
+    monkeypatch.delitem(sys.modules, f"benchmarks.{what}_harness", raising=False)
+    assert main(["bench", what, "--quick", "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "run from a checkout" in err[0], err
 
 
 def test_run_with_two_estimators_writes_one_episode_each_for_side_by_side_viewing(tmp_path, capsys):

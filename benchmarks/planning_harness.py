@@ -23,6 +23,9 @@ median and 95th percentile over every tick of a cell; planner time per episode i
 Outputs: ``tables.md``, ``results.csv`` (one row per episode, every setting and metric a column), the paths of every
 planner on the paper scenarios (``fig11_scenario1_paths.png``, ``fig13_scenario2_paths.png``,
 ``fig14_scenario3_paths.png``, ``narrow_passage_paths.png``) and ``success_vs_obstacles.png``.
+
+Not part of the installed library: ``sdaenav bench planning`` imports this harness from the checkout
+(``sim.checkout.benchmark_module("planning_harness")``); ``benchmarks/bench_planning.py`` is its script.
 """
 
 from __future__ import annotations
