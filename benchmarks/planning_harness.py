@@ -47,6 +47,7 @@ from typing import Any
 import numpy as np
 from scipy import stats
 
+from benchmarks.markdown import markdown_document, markdown_table
 from sim.config import SCENARIO_DIR
 
 PAPER_SCENARIOS = ("paper_scenario1", "paper_scenario2", "paper_scenario3")
@@ -786,13 +787,6 @@ def evaluate_bars(bars: Sequence[Bar], index: ResultIndex) -> list[BarVerdict]:
 # --------------------------------------------------------------------------------------------------------------
 
 
-def markdown_table(header: Sequence[str], rows: Sequence[Sequence[Any]]) -> str:
-    """A GitHub-flavoured markdown table."""
-    lines = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
-    lines += ["| " + " | ".join(str(c) for c in r) + " |" for r in rows]
-    return "\n".join(lines)
-
-
 def _num(x: float, digits: int = 3) -> str:
     return "n/a" if x is None or not math.isfinite(x) else f"{x:.{digits}g}"
 
@@ -1207,8 +1201,7 @@ def _tables_markdown(tables: dict[str, str], settings: PlanningBenchSettings, mi
         ("Success against obstacle count (random benchmark)", tables["obstacles"]),
         ("Failed episodes", tables["failed"]),
     ]
-    body = [f"## {title}\n\n{text}" for title, text in sections]
-    return "\n".join(intro) + "\n\n" + "\n\n".join(body) + "\n"
+    return markdown_document(intro, sections)
 
 
 def run_planning_benchmark(

@@ -55,6 +55,7 @@ from pathlib import Path
 import numpy as np
 from scipy import stats
 
+from benchmarks.markdown import markdown_document, markdown_table
 from estimation import models
 from estimation.metrics import chi2_average_bounds, pcrb_position_rmse, tracking_metrics
 from estimation.noise import (
@@ -941,13 +942,6 @@ def fmt_value(mean: float, half: float) -> str:
     return f"{mean:.3g} ± {half:.2g}"
 
 
-def markdown_table(header: Sequence[str], rows: Sequence[Sequence[str]]) -> str:
-    """A GitHub-flavoured markdown table."""
-    lines = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
-    lines += ["| " + " | ".join(str(c) for c in r) + " |" for r in rows]
-    return "\n".join(lines)
-
-
 def write_results_csv(path: Path, results: Sequence[CellResult], settings: BenchmarkSettings) -> Path:
     """Write the tidy long-format ``results.csv`` (one row per run and metric) and return its path."""
     with open(path, "w", newline="") as fh:
@@ -1622,8 +1616,7 @@ def _tables_markdown(
         ("Against the hindsight limit (RMSE / hindsight, geometric mean per experiment)", tables["limit"]),
         ("The paper's orderings, cell by cell (ISE)", tables["ordering"]),
     ]
-    body = [f"## {title}\n\n{text}" for title, text in sections]
-    return "\n".join(intro) + "\n\n" + "\n\n".join(body) + "\n"
+    return markdown_document(intro, sections)
 
 
 def run_tracking_benchmark(
