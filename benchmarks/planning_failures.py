@@ -3,6 +3,10 @@
 Run: ``.venv/bin/python benchmarks/planning_failures.py [--seeds 1000:160] [--estimator sdae] [--planner mpc]
 [--estimator-settings JSON] [--planner-settings JSON] [--workers 2]``. This is the tool the MPC's settings were
 chosen with. Use it on selection seeds (1000 and up), never on the benchmark's report seeds 0-99.
+``--seeds`` also takes a list (``--seeds 1023,1054,1057``), e.g. the failed seeds of a run. Re-running those with
+a change is no test of it on its own: the closed loop is chaotic, and a change of a setting that matters to
+nothing (``--planner-settings '{"w_omega": 0.0501}'``) turns about three quarters of the default's collisions into
+successes. Run that null change beside the real one, or judge the change by its rates on unused seed blocks.
 
 For each failed episode it prints:
 - at the first contact, the obstacle's motion model and radius;
@@ -117,16 +121,25 @@ def describe(args: tuple[int, str, str, dict, dict, int]) -> tuple[int, str, str
     )
 
 
-def _seed_block(text: str) -> tuple[int, int]:
-    """``FIRST:COUNT`` -> (first, count), for argparse (a malformed block is a usage error)."""
+def _seed_block(text: str) -> list[int]:
+    """``FIRST:COUNT`` or a comma-separated list ``A,B,C`` -> the seeds, for argparse (malformed: a usage error)."""
+    expected = f"expected FIRST:COUNT (integers, FIRST >= 0, COUNT >= 1) or a list A,B,C of seeds, got {text!r}"
+    if "," in text:
+        try:
+            seeds = [int(part) for part in text.split(",") if part.strip()]
+        except ValueError:
+            raise argparse.ArgumentTypeError(expected) from None
+        if not seeds or min(seeds) < 0 or len(set(seeds)) != len(seeds):
+            raise argparse.ArgumentTypeError(expected + " (seeds >= 0, each once)")
+        return seeds
     first, sep, count = text.partition(":")
     try:
         block = int(first), int(count)
     except ValueError:
         block = None
     if not sep or block is None or block[0] < 0 or block[1] < 1:
-        raise argparse.ArgumentTypeError(f"expected FIRST:COUNT (integers, FIRST >= 0, COUNT >= 1), got {text!r}")
-    return block
+        raise argparse.ArgumentTypeError(expected)
+    return list(range(block[0], block[0] + block[1]))
 
 
 def _settings_table(text: str) -> dict:
@@ -157,8 +170,8 @@ def _check_components(ap: argparse.ArgumentParser, args: argparse.Namespace, fir
 def main(argv: list[str] | None = None) -> int:
     """Run the block, print the failures and the counts."""
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--seeds", type=_seed_block, default="1000:160", metavar="FIRST:COUNT",
-                    help="the seed block (default 1000:160, selection seeds)")  # fmt: skip
+    ap.add_argument("--seeds", type=_seed_block, default="1000:160", metavar="FIRST:COUNT|A,B,C",
+                    help="a seed block (default 1000:160, selection seeds) or a list of seeds")  # fmt: skip
     ap.add_argument("--estimator", default="sdae")
     ap.add_argument("--planner", default="mpc")
     ap.add_argument("--estimator-settings", type=_settings_table, default={}, metavar="JSON")
@@ -166,16 +179,16 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--last-ticks", type=int, default=0, metavar="K", help="print the K ticks before a contact")
     args = ap.parse_args(argv)
-    first, count = args.seeds
-    if first < 100:
+    seeds = args.seeds
+    if min(seeds) < 100:
         ap.error("--seeds: 0-99 are the benchmark's report seeds; choose settings on others")
     if args.last_ticks < 0:
         ap.error("--last-ticks: a count >= 0")
     if args.workers < 1:
         ap.error("--workers: at least 1")
-    _check_components(ap, args, first)
+    _check_components(ap, args, seeds[0])
     jobs = [(seed, args.estimator, args.planner, args.estimator_settings, args.planner_settings, args.last_ticks)
-            for seed in range(first, first + count)]  # fmt: skip
+            for seed in seeds]  # fmt: skip
     try:
         with ProcessPoolExecutor(args.workers) as pool:
             results = list(pool.map(describe, jobs))
@@ -187,7 +200,10 @@ def main(argv: list[str] | None = None) -> int:
             print(f"{seed}: {status}: {text}")
     statuses = [status for _, status, _ in results]
     reached, collided = statuses.count("reached"), statuses.count("collision")
-    print(f"{args.estimator} + {args.planner}, seeds {first}-{first + count - 1}: reached {reached}/{count}, "
+    count = len(seeds)
+    contiguous = seeds == list(range(seeds[0], seeds[0] + count))
+    named = f"{seeds[0]}-{seeds[-1]}" if contiguous else ",".join(map(str, seeds))
+    print(f"{args.estimator} + {args.planner}, seeds {named}: reached {reached}/{count}, "
           f"collisions {collided}, other {count - reached - collided}")  # fmt: skip
     return 0
 
