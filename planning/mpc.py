@@ -97,6 +97,7 @@ SUCCESS = ("Solve_Succeeded", "Solved_To_Acceptable_Level")  # IPOPT return stat
 # FATROP (generic mode) failed every solve of this OCP and SQP (sqpmethod + qrqp) failed ~7 % of them with a
 # p99 of 76 ms (measured here); FATROP's structured mode needs the OCP declared stage by stage.
 SOLVERS = ("ipopt",)
+NLP_SCALINGS = ("gradient-based", "none")  # IPOPT's nlp_scaling_method values offered by MpcSettings.nlp_scaling
 
 
 @dataclass(frozen=True)
@@ -133,6 +134,10 @@ class MpcSettings:
         relevance_m: obstacles farther than this from every point the robot could reach are left out [m].
         solver: the NLP solver, "ipopt" (interior point; the only one that passed this project's tests so far).
         max_iter: solver iteration limit per tick.
+        nlp_scaling: IPOPT's ``nlp_scaling_method``: "gradient-based" (IPOPT's default, kept by default here) or
+            "none". Measured (``benchmarks/bench_mpc.py`` case, 8 obstacles): "none" halves the median solve time
+            (2.0-2.3 against 4.0-4.3 ms in the same hour) and lowers the p99 by 15-20 %; its closed-loop rates have
+            not yet been checked on enough fresh episodes to make it the default.
         max_solve_ms: a real-time deadline: a solve that takes longer is late and its result is discarded
             (fallback) [ms]. ``None`` (default): no deadline, only ``max_iter``, so that an episode does not depend
             on how busy the machine is (same seed, same numbers); set it for deployment-like runs.
@@ -171,6 +176,7 @@ class MpcSettings:
     relevance_m: float = 1.0
     solver: str = "ipopt"
     max_iter: int = 100
+    nlp_scaling: str = "gradient-based"
     max_solve_ms: float | None = None
     max_plan_reuse: int = 5
     replan_deviation_m: float = 1.0
@@ -200,6 +206,7 @@ class MpcSettings:
             "max_static": self.max_static >= 0,
             "solver": self.solver in SOLVERS,
             "max_iter": self.max_iter >= 1,
+            "nlp_scaling": self.nlp_scaling in NLP_SCALINGS,
             "max_solve_ms": self.max_solve_ms is None or self.max_solve_ms > 0,
         }
         weights = ("w_path", "w_goal", "w_heading", "w_v", "w_omega", "w_dv", "w_domega", "w_margin_slack", "w_slack",
@@ -389,6 +396,7 @@ def _solver_options(s: MpcSettings) -> dict[str, Any]:
         "warm_start_bound_push": 1e-6,
         "warm_start_mult_bound_push": 1e-6,
         "mu_init": 1e-3,
+        "nlp_scaling_method": s.nlp_scaling,
     }
     if s.max_solve_ms is not None:
         ipopt["max_wall_time"] = s.max_solve_ms / 1e3

@@ -145,6 +145,8 @@ def test_settings_are_validated():
         MpcSettings(horizon_steps=1)
     with pytest.raises(ValueError, match="solver"):
         MpcSettings(solver="snopt")  # unknown
+    with pytest.raises(ValueError, match="nlp_scaling"):
+        MpcSettings(nlp_scaling="equilibration")  # an IPOPT value this planner does not offer
     assert MpcPlanner(settings={"horizon_steps": 15}).horizon_steps == 15
     assert make_planner("mpc", horizon_steps=12, risk=0.1).settings.risk == 0.1  # a scenario's [planner] table
     with pytest.raises(ValueError, match="risky"):
@@ -215,3 +217,12 @@ def test_the_static_margin_is_separate_from_the_moving_obstacles_margin():
     wide = MpcPlanner(MpcSettings(safety_margin_m=0.6, static_margin_m=0.6))
     blocked = run_kinematic(wide, pb, duration_s=20.0)  # 0.6 m asked, 0.185 m there
     assert blocked.status == "timeout" and blocked.poses[-1, 0] < 4.0 - 0.3
+
+
+def test_without_nlp_scaling_it_still_reaches_and_keeps_clear():
+    mpc = MpcPlanner(settings={"nlp_scaling": "none"})
+    disc = constant_velocity_disc((8.5, 0.05), (-0.6, 0.0), 0.35)  # head-on
+    result = run_kinematic(mpc, EMPTY, [disc], duration_s=30.0, stop_on_collision=False)
+    assert result.status == "reached"
+    assert result.min_clearance_m > 0.5 * mpc.settings.safety_margin_m
+    assert mpc.statistics()["solver_failures"] == 0
