@@ -136,8 +136,8 @@ class MpcSettings:
         max_iter: solver iteration limit per tick.
         nlp_scaling: IPOPT's ``nlp_scaling_method``: "gradient-based" (IPOPT's default, kept by default here) or
             "none". Measured (``benchmarks/bench_mpc.py`` case, 8 obstacles): "none" halves the median solve time
-            (2.0-2.3 against 4.0-4.3 ms in the same hour) and lowers the p99 by 15-20 %; its closed-loop rates have
-            not yet been checked on enough fresh episodes to make it the default.
+            (2.0-2.3 against 4.0-4.3 ms in the same hour), but it stops at less converged plans: on the fresh
+            ``random_mixed`` seeds 8000-8299 it had 20 collisions in 300 episodes against the default's 9.
         max_solve_ms: a real-time deadline: a solve that takes longer is late and its result is discarded
             (fallback) [ms]. ``None`` (default): no deadline, only ``max_iter``, so that an episode does not depend
             on how busy the machine is (same seed, same numbers); set it for deployment-like runs.
