@@ -16,7 +16,6 @@ wall time of training the paper's SDAE configuration once (``train_sdae(Training
 from __future__ import annotations
 
 import argparse
-import os
 import statistics
 import time
 from pathlib import Path
@@ -108,9 +107,10 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
 
     if args.data_dir is not None:
-        if not args.data_dir.is_dir():
-            parser.error(f"--data-dir: {args.data_dir} is not a folder (it should hold eth_ucy/)")
-        os.environ[DATA_DIR_ENV] = str(args.data_dir.resolve())  # the harness and its sweep workers read it
+        try:
+            harness.use_data_dir(args.data_dir)  # the harness and its sweep workers read it
+        except NotADirectoryError as exc:
+            parser.error(str(exc))
     try:
         report = harness.run_tracking_benchmark(
             args.out, quick=args.quick, seeds=args.seeds, progress=not args.no_progress, workers=args.workers

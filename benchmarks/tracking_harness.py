@@ -69,8 +69,8 @@ from estimation.noise import (
 from estimation.r_base import MeasurementNoiseEstimator
 from estimation.r_estimators import R_ESTIMATORS
 from estimation.tracker import TrackerSettings, filter_trajectory
+from sim.scenario import DATA_DIR_ENV  # folder holding eth_ucy/ (`make` sets it to ../shared/data; or --data-dir)
 
-DATA_DIR_ENV = "SDAENAV_DATA"  # folder holding eth_ucy/ (`make` sets it to ../shared/data; the CLI has --data-dir)
 ETH_UCY_SOURCE = "the Trajectron++ repository, experiments/pedestrians/raw/raw/all_data"  # where to get the files
 NEES_DECORRELATION_STEPS = 10  # NEES of the CV filter decorrelates over ~4-7 ticks (measured): ANEES bounds use T / 10
 PREDICTION_HORIZONS_S = (1.0, 2.0)  # horizons of the ADE/FDE metrics [s]
@@ -150,6 +150,14 @@ PAPER_EXPERIMENTS = ("matched", "eth-ucy")
 CLASSICAL_PEERS = ("sage-husa", "innovation", "vb")  # the classical adaptive peers of the drift bar
 LIMIT_PEERS = ("sage-husa", "innovation", "vb", "imm")  # the classical adaptive peers of the hindsight bar
 ADAPTIVE_KEYS = ("sdae", "sdae-sgd", "sdae-paper", "dae", "dae-paper", "sage-husa", "innovation", "vb")
+
+
+def use_data_dir(folder: Path) -> None:
+    """Read the ETH/UCY files from ``folder/eth_ucy`` (``--data-dir``): sets ``$SDAENAV_DATA``, which the sweep workers
+    inherit. ``NotADirectoryError`` (one line, for a usage error) when ``folder`` is not a folder."""
+    if not folder.is_dir():
+        raise NotADirectoryError(f"--data-dir: {folder} is not a folder (it should hold eth_ucy/)")
+    os.environ[DATA_DIR_ENV] = str(folder.resolve())
 
 
 def default_eth_dir() -> Path | None:

@@ -380,11 +380,12 @@ def cmd_bench(args: argparse.Namespace) -> int:
     check_count(args.seeds, "--seeds", 2, 10_000)  # at least 2 seeds for an interval
     check_count(args.workers, "--workers", 1, 64)
     args.out = output_dir(args.out or Path("out/bench_tracking"))
-    if args.data_dir is not None:
-        if not args.data_dir.is_dir():
-            raise CliError(f"--data-dir: {args.data_dir} is not a folder (it should hold eth_ucy/)")
-        os.environ["SDAENAV_DATA"] = str(args.data_dir.resolve())  # read by the harness and by its sweep workers
     harness = _benchmark_harness("tracking_harness")
+    if args.data_dir is not None:
+        try:
+            harness.use_data_dir(args.data_dir)  # read by the harness and by its sweep workers
+        except NotADirectoryError as exc:
+            raise CliError(str(exc)) from None
     report = harness.run_tracking_benchmark(args.out, quick=args.quick, seeds=args.seeds, progress=True,
                                             workers=args.workers)  # fmt: skip
     for bar in report.bars:
