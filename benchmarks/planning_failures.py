@@ -121,7 +121,7 @@ def describe(args: tuple[int, str, str, dict, dict, int]) -> tuple[int, str, str
     )
 
 
-def _seed_block(text: str) -> list[int]:
+def _seeds_arg(text: str) -> list[int]:
     """``FIRST:COUNT`` or a comma-separated list ``A,B,C`` -> the seeds, for argparse (malformed: a usage error)."""
     expected = f"expected FIRST:COUNT (integers, FIRST >= 0, COUNT >= 1) or a list A,B,C of seeds, got {text!r}"
     if "," in text:
@@ -170,7 +170,7 @@ def _check_components(ap: argparse.ArgumentParser, args: argparse.Namespace, fir
 def main(argv: list[str] | None = None) -> int:
     """Run the block, print the failures and the counts."""
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--seeds", type=_seed_block, default="1000:160", metavar="FIRST:COUNT|A,B,C",
+    ap.add_argument("--seeds", type=_seeds_arg, default="1000:160", metavar="FIRST:COUNT|A,B,C",
                     help="a seed block (default 1000:160, selection seeds) or a list of seeds")  # fmt: skip
     ap.add_argument("--estimator", default="sdae")
     ap.add_argument("--planner", default="mpc")
