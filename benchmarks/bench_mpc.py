@@ -1,6 +1,6 @@
 """MPC solve time against the number of obstacles in the scene (kinematic closed loop, true predictions).
 
-    python benchmarks/bench_mpc.py [--episodes 5]
+    python benchmarks/bench_mpc.py [--episodes 5] [--solver ipopt|fatrop]
 
 For 1, 2, 4, 8, 16 and 32 moving discs crossing the way in a 16 x 14 m arena, drives the MPC from start to goal
 in `planning.kinematic.run_kinematic` over several seeds and prints the solve time (median, p95, p99, max [ms]),
@@ -17,7 +17,7 @@ import numpy as np
 
 from planning.interfaces import PlanningProblem
 from planning.kinematic import constant_velocity_disc, run_kinematic
-from planning.mpc import MpcPlanner, MpcSettings
+from planning.mpc import SOLVERS, MpcPlanner, MpcSettings
 
 PROBLEM = PlanningProblem(
     start_m=(0.0, 0.0), goal_m=(12.0, 10.0), goal_tolerance_m=0.3, arena_m=(-2.0, 14.0, -2.0, 12.0)
@@ -43,8 +43,9 @@ def crossing_discs(num: int, rng: np.random.Generator):
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--episodes", type=int, default=5)
+    parser.add_argument("--solver", choices=SOLVERS, default=MpcSettings().solver, help="the MPC's NLP solver")
     args = parser.parse_args()
-    planner = MpcPlanner(MpcSettings())
+    planner = MpcPlanner(MpcSettings(solver=args.solver))
     s = planner.settings
     print(f"solver {s.solver}, horizon {s.horizon_steps}, at most {s.max_obstacles} obstacles in the problem")
     print(

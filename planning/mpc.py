@@ -38,12 +38,13 @@ with 8 timeouts).
 Static shapes are convex, so the tangent half-plane at the previous plan's point is a conservative, linear stand-in
 for the non-convex "outside the box" constraint.
 
-Built once (CasADi ``nlpsol`` with IPOPT, ``expand``), updated only through parameters, warm-started from the
-shifted previous solution (primal and dual). Only the ``max_obstacles`` obstacles nearest to the previous plan
-enter the problem, so its size is bounded however many obstacles the scene has; the planner keeps one problem per
-slot count 1, 2, 4, ... ``max_obstacles`` and solves, each tick, the smallest that holds the relevant obstacles
-(unused slots are parked far away; the multipliers carry over between sizes). The problems are built once per
-process.
+Built once (CasADi ``nlpsol`` with IPOPT, ``expand``; or with ``solver = "fatrop"`` the same NLP declared stage by
+stage for FATROP, :class:`_StagewiseOcp`), updated only through parameters, warm-started from the shifted previous
+solution (primal and dual; FATROP takes the primal only). Only the ``max_obstacles`` obstacles nearest to the
+previous plan enter the problem, so its size is bounded however many obstacles the scene has; the planner keeps
+one problem per slot count 1, 2, 4, ... ``max_obstacles`` and solves, each tick, the smallest that holds the
+relevant obstacles (unused slots are parked far away; the multipliers carry over between sizes). The problems are
+built once per process.
 The slacks of that warm start are set to what makes it satisfy this tick's constraints (a feasible start). When
 the solve fails or its plan enters an obstacle's core (a local minimum on the wrong side of an obstacle), a second
 solve starts from the best command of the shield's sampled grid and the cheaper usable plan wins.
@@ -94,9 +95,10 @@ SOFTENED_M = 0.01  # a slack above this is reported as a softened constraint [m]
 SLACK_KINDS = ("obstacle safety margins", "obstacle inflated discs", "static")
 FEASIBLE_TOL = 1e-4  # an early-stopped iterate within this of every bound and constraint is used [m, rad, m/s]
 SUCCESS = ("Solve_Succeeded", "Solved_To_Acceptable_Level")  # IPOPT return statuses taken as solved
-# FATROP (generic mode) failed every solve of this OCP and SQP (sqpmethod + qrqp) failed ~7 % of them with a
-# p99 of 76 ms (measured here); FATROP's structured mode needs the OCP declared stage by stage.
-SOLVERS = ("ipopt",)
+# "fatrop" solves the same NLP declared stage by stage (_StagewiseOcp), which its Riccati recursion needs; in its
+# generic mode FATROP failed every solve of the stacked problem. SQP (sqpmethod + qrqp) failed ~7 % of the solves
+# with a p99 of 76 ms (measured here) and is not offered.
+SOLVERS = ("ipopt", "fatrop")
 NLP_SCALINGS = ("gradient-based", "none")  # IPOPT's nlp_scaling_method values offered by MpcSettings.nlp_scaling
 
 
@@ -132,9 +134,12 @@ class MpcSettings:
         max_obstacles: moving obstacles in the problem (the nearest to the previous plan).
         max_static: static shapes per stage in the problem (the nearest to the previous plan's point).
         relevance_m: obstacles farther than this from every point the robot could reach are left out [m].
-        solver: the NLP solver, "ipopt" (interior point; the only one that passed this project's tests so far).
+        solver: the NLP solver: "ipopt" (default; interior point, MUMPS) or "fatrop" (interior point with a
+            Riccati recursion over the stages, on the stage-wise form of the same NLP; several times faster per
+            iteration, no dual warm start, and no wall-time limit of its own: ``max_solve_ms`` is then checked
+            after the solve).
         max_iter: solver iteration limit per tick.
-        nlp_scaling: IPOPT's ``nlp_scaling_method``: "gradient-based" (IPOPT's default, kept by default here) or
+        nlp_scaling: IPOPT's ``nlp_scaling_method`` (FATROP ignores it): "gradient-based" (IPOPT's default, kept) or
             "none". Measured (``benchmarks/bench_mpc.py`` case, 8 obstacles): "none" halves the median solve time
             (2.0-2.3 against 4.0-4.3 ms in the same hour), but it stops at less converged plans: on the fresh
             ``random_mixed`` seeds 8000-8299 it had 20 collisions in 300 episodes against the default's 9.
@@ -316,6 +321,7 @@ class _Ocp:
         params = ca.vertcat(x0, u_prev, ca.vec(ref), psi, ca.vec(obs), ca.vec(stat))
         nlp = {"x": w, "p": params, "f": cost, "g": ca.vertcat(*g)}
         self.solver = ca.nlpsol("mpc", s.solver, nlp, _solver_options(s))
+        self.nlp = ca.Function("nlp", [w, params], [cost, nlp["g"]])  # (w, p) -> (cost, g), for checks
         self.lbg, self.ubg = np.array(lbg), np.array(ubg)
         self.obstacle_rows = obstacle_rows
         self.other_rows = np.setdiff1d(np.arange(len(lbg)), obstacle_rows.ravel())
@@ -330,6 +336,18 @@ class _Ocp:
         self.ubw[ui] = np.tile([limits["v_max"], limits["w_max"]], n)
         self.lbw[self.n_x + self.n_u :] = 0.0
         self.ubw[self.n_x + self.n_u :: 3] = s.safety_margin_m
+        self.pos_x = np.arange(3, self.n_x, 3)  # w's entries of x and y of stages 1..N (the walls bound them)
+        self.pos_y = self.pos_x + 1
+
+    def start(self, guess: tuple[np.ndarray, np.ndarray, np.ndarray], p: np.ndarray) -> np.ndarray:
+        """The decision vector a solve starts from: the guessed states, inputs and slacks."""
+        return self.join(*guess)
+
+    @staticmethod
+    def outcome(stats: dict[str, Any]) -> tuple[bool, str]:
+        """Whether IPOPT solved the problem (to its tolerance or its acceptable level), and its status."""
+        status = stats.get("return_status", "unknown")
+        return status in SUCCESS, status
 
     def split(self, w: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """States (N+1, 3), inputs (N, 2), slacks (N, 3: margin, core, static) of a decision vector."""
@@ -343,11 +361,138 @@ class _Ocp:
         return np.concatenate([xs.ravel(), us.ravel(), slack.ravel()])
 
 
-_OCP_CACHE: dict[tuple, _Ocp] = {}  # built problems of this process, by layout, step, limits and settings
+class _StagewiseOcp:
+    """The NLP of :class:`_Ocp` declared stage by stage, the form FATROP's Riccati recursion solves.
+
+    The same variables, constraints and cost, regrouped so that every constraint touches one stage only: the
+    stage state z_k = [x, y, theta, v_(k-1), omega_(k-1), m_(k-1), s_(k-1), c_(k-1)] carries the previous input
+    (for the acceleration limits) and the slacks of its own obstacle rows (set by the previous stage's input),
+    and the stage input is u_k = [v_k, omega_k, m_k, s_k, c_k]. Decision vector w = [z_0, u_0, z_1, u_1, ...,
+    z_N]; the parameter vector is :class:`_Ocp`'s, and so are the rows of the obstacle constraints
+    (``obstacle_rows``), the views (``split``, ``join``) and the bounds' meaning.
+    """
+
+    NZ, NU = 8, 5  # stage state and stage input sizes
+
+    def __init__(self, layout: _Layout, dt_s: float, limits: dict[str, float], s: MpcSettings) -> None:
+        """Write the NLP stage by stage and build the solver."""
+        n, no, ns = layout.n, layout.n_obs, layout.n_static
+        self.layout = layout
+        z = [ca.SX.sym(f"z{k}", self.NZ) for k in range(n + 1)]
+        u = [ca.SX.sym(f"u{k}", self.NU) for k in range(n)]
+        x0, u_prev = ca.SX.sym("x0", 3), ca.SX.sym("u_prev", 2)
+        ref, psi = ca.SX.sym("ref", 2, n), ca.SX.sym("psi", n)
+        obs = ca.SX.sym("obs", 3, no * n)
+        stat = ca.SX.sym("stat", 3, max(ns, 1) * n)
+        g, lbg, ubg, equality = [], [], [], []
+        obstacle_rows = np.zeros((no, n), dtype=int)
+
+        def add(expr, lo, hi):
+            g.append(expr)
+            lbg.extend([lo] * expr.numel())
+            ubg.extend([hi] * expr.numel())
+            equality.extend([lo == hi] * expr.numel())
+
+        def obstacle_rows_of(k: int) -> None:  # stage k >= 1: its position against the stage's discs and planes
+            p, margin, core, static = z[k][:2], z[k][5], z[k][6], z[k][7]
+            for j in range(no):
+                o = obs[:, j * n + k - 1]
+                obstacle_rows[j, k - 1] = len(lbg)
+                add(ca.sqrt(ca.sumsqr(p - o[:2]) + 1e-6) + margin + core - o[2], 0.0, ca.inf)
+            for i in range(ns):
+                h = stat[:, i * n + k - 1]
+                add(ca.dot(h[:2], p) + static - h[2], 0.0, ca.inf)
+
+        v_ref = s.ref_speed_fraction * limits["v_max"]
+        dv_max, dw_max = s.max_accel_mps2 * dt_s, s.max_turn_accel_radps2 * dt_s
+        slack_weights = (s.w_margin_slack, s.w_slack, s.w_static_slack)
+        add(z[0] - ca.vertcat(x0, u_prev, 0.0, 0.0, 0.0), 0.0, 0.0)
+        cost = 0.0
+        for k in range(n):
+            # the dynamics first, then the stage's own rows (the order FATROP's structure detection reads)
+            add(z[k + 1] - ca.vertcat(rk4_step(z[k][:3], u[k][:2], dt_s), u[k]), 0.0, 0.0)
+            du = u[k][:2] - z[k][3:5]
+            add(du[0], -dv_max, dv_max)
+            add(du[1], -dw_max, dw_max)
+            if limits.get("wheel_speed") is not None:
+                half = 0.5 * limits["wheel_separation"]
+                add(u[k][0] + half * u[k][1], -limits["wheel_speed"], limits["wheel_speed"])
+                add(u[k][0] - half * u[k][1], -limits["wheel_speed"], limits["wheel_speed"])
+            if k >= 1:
+                obstacle_rows_of(k)
+                cost += s.w_path * ca.sumsqr(z[k][:2] - ref[:, k - 1])
+                cost += s.w_heading * (1.0 - ca.cos(z[k][2] - psi[k - 1]))
+            cost += s.w_v * (u[k][0] - v_ref) ** 2 + s.w_omega * u[k][1] ** 2
+            cost += s.w_dv * du[0] ** 2 + s.w_domega * du[1] ** 2
+            for row, weight in enumerate(slack_weights):
+                cost += weight * (u[k][2 + row] + u[k][2 + row] ** 2)
+        obstacle_rows_of(n)
+        cost += s.w_goal * ca.sumsqr(z[n][:2] - ref[:, n - 1]) + s.w_heading * (1.0 - ca.cos(z[n][2] - psi[n - 1]))
+
+        w = ca.vertcat(*[v for k in range(n) for v in (z[k], u[k])], z[n])
+        params = ca.vertcat(x0, u_prev, ca.vec(ref), psi, ca.vec(obs), ca.vec(stat))
+        nlp = {"x": w, "p": params, "f": cost, "g": ca.vertcat(*g)}
+        options = {"expand": True, "print_time": False, "error_on_fail": False, "structure_detection": "auto",
+                   "equality": equality, "fatrop": _fatrop_options(s)}  # fmt: skip
+        self.solver = ca.nlpsol("mpc", "fatrop", nlp, options)
+        self.nlp = ca.Function("nlp", [w, params], [cost, nlp["g"]])  # (w, p) -> (cost, g), for checks
+        self.lbg, self.ubg = np.array(lbg), np.array(ubg)
+        self.obstacle_rows = obstacle_rows
+        self.other_rows = np.setdiff1d(np.arange(len(lbg)), obstacle_rows.ravel())
+        self.n_w = w.numel()
+        stride = self.NZ + self.NU
+        self._z = np.arange(n + 1)[:, None] * stride + np.arange(self.NZ)  # (N+1, 8) indices of z_k in w
+        self._u = np.arange(n)[:, None] * stride + self.NZ + np.arange(self.NU)  # (N, 5) indices of u_k
+        self.lbw = np.full(self.n_w, -np.inf)
+        self.ubw = np.full(self.n_w, np.inf)
+        self.lbw[self._u] = [-s.reverse_speed_mps, -limits["w_max"], 0.0, 0.0, 0.0]
+        self.ubw[self._u] = [limits["v_max"], limits["w_max"], s.safety_margin_m, np.inf, np.inf]
+        self.pos_x, self.pos_y = self._z[1:, 0], self._z[1:, 1]
+
+    def split(self, w: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """States (N+1, 3), inputs (N, 2), slacks (N, 3: margin, core, static) of a decision vector."""
+        us = w[self._u]
+        return w[self._z[:, :3]], us[:, :2], us[:, 2:]
+
+    def join(self, xs: np.ndarray, us: np.ndarray, slack: np.ndarray, u_prev: np.ndarray | None = None) -> np.ndarray:
+        """The decision vector of states (N+1, 3), inputs (N, 2) and slacks (N, 3) (z_0's input: ``u_prev``)."""
+        w = np.zeros(self.n_w)
+        inputs = np.column_stack([us, slack])
+        w[self._u] = inputs
+        w[self._z[:, :3]] = xs
+        w[self._z[1:, 3:]] = inputs
+        if u_prev is not None:
+            w[self._z[0, 3:5]] = u_prev
+        return w
+
+    def start(self, guess: tuple[np.ndarray, np.ndarray, np.ndarray], p: np.ndarray) -> np.ndarray:
+        """The decision vector a solve starts from: the guess, with z_0's input the last command (p[3:5])."""
+        return self.join(*guess, u_prev=p[3:5])
+
+    @staticmethod
+    def outcome(stats: dict[str, Any]) -> tuple[bool, str]:
+        """Whether FATROP solved the problem, and its status."""
+        return bool(stats.get("success", False)), str(stats.get("unified_return_status", "unknown"))
+
+
+def _fatrop_options(s: MpcSettings) -> dict[str, Any]:
+    """FATROP's options: silent, converged to ``tol``, started close to the (warm) primal guess.
+
+    FATROP takes no initial multipliers (measured: the same iterates with and without them), so only the primal
+    warm start carries over; a small barrier parameter and tiny pushes off the bounds keep that start from being
+    moved (on the 8-obstacle case of ``benchmarks/bench_mpc.py``: median 3 iterations against 5 with FATROP's
+    default pushes of 1e-2).
+    """
+    return {"print_level": 0, "max_iter": s.max_iter, "tol": 1e-4, "mu_init": 1e-3, "bound_push": 1e-6,
+            "bound_frac": 1e-6}  # fmt: skip
+
+
+# built problems of this process, by layout, step, limits and settings
+_OCP_CACHE: dict[tuple, _Ocp | _StagewiseOcp] = {}
 _OCP_CACHE_SIZE = 32
 
 
-def _ocp_for(layout: _Layout, dt_s: float, limits: dict[str, float], s: MpcSettings) -> _Ocp:
+def _ocp_for(layout: _Layout, dt_s: float, limits: dict[str, float], s: MpcSettings) -> _Ocp | _StagewiseOcp:
     """The problem of this layout, built once per process (an episode's planner gets its own shallow copy).
 
     Building one costs 50-100 ms (CasADi's expansion and IPOPT's set-up); a sweep worker runs hundreds of
@@ -357,7 +502,7 @@ def _ocp_for(layout: _Layout, dt_s: float, limits: dict[str, float], s: MpcSetti
     if key not in _OCP_CACHE:
         if len(_OCP_CACHE) >= _OCP_CACHE_SIZE:
             _OCP_CACHE.pop(next(iter(_OCP_CACHE)))
-        _OCP_CACHE[key] = _Ocp(layout, dt_s, limits, s)
+        _OCP_CACHE[key] = (_StagewiseOcp if s.solver == "fatrop" else _Ocp)(layout, dt_s, limits, s)
     return copy.copy(_OCP_CACHE[key])
 
 
@@ -752,9 +897,9 @@ class MpcPlanner(_ProblemHolder, Planner):
         lbw, ubw = ocp.lbw.copy(), ocp.ubw.copy()
         # walls: positions of stages 1..N inside the inset arena, or no closer to a wall than the robot is now
         x_lo, x_hi, y_lo, y_hi = self._arena
-        lbw[3 : ocp.n_x : 3], ubw[3 : ocp.n_x : 3] = min(x_lo, x0[0] - WALL_SLACK_M), max(x_hi, x0[0] + WALL_SLACK_M)
-        lbw[4 : ocp.n_x : 3], ubw[4 : ocp.n_x : 3] = min(y_lo, x0[1] - WALL_SLACK_M), max(y_hi, x0[1] + WALL_SLACK_M)
-        args = {"x0": ocp.join(*guess), "p": p, "lbx": lbw, "ubx": ubw, "lbg": ocp.lbg, "ubg": ocp.ubg}
+        lbw[ocp.pos_x], ubw[ocp.pos_x] = min(x_lo, x0[0] - WALL_SLACK_M), max(x_hi, x0[0] + WALL_SLACK_M)
+        lbw[ocp.pos_y], ubw[ocp.pos_y] = min(y_lo, x0[1] - WALL_SLACK_M), max(y_hi, x0[1] + WALL_SLACK_M)
+        args = {"x0": ocp.start(guess, p), "p": p, "lbx": lbw, "ubx": ubw, "lbg": ocp.lbg, "ubg": ocp.ubg}
         # the fixed initial state sits in x0 of the guess too; the previous multipliers warm-start the duals
         if duals is not None:
             args |= {"lam_g0": duals[0], "lam_x0": duals[1]}
@@ -763,19 +908,19 @@ class MpcPlanner(_ProblemHolder, Planner):
         ms = 1e3 * (time.perf_counter() - t0)
         self._stats["solves"] += 1
         self.solve_ms.append(ms)
-        status = ocp.solver.stats().get("return_status", "unknown")
+        solved, status = ocp.outcome(ocp.solver.stats())
         w = np.asarray(sol["x"]).ravel()
         deadline = self.settings.max_solve_ms
         if deadline is not None and (ms > deadline or status == "Maximum_WallTime_Exceeded"):
             self._stats["late_solves"] += 1
             return _Solution(None, False, f"late solve ({ms:.0f} ms > {deadline:.0f} ms)", late=True)
         note = ""
-        if status not in SUCCESS and np.all(np.isfinite(w)) and self._violation(sol, w, args) < FEASIBLE_TOL:
+        if not solved and np.all(np.isfinite(w)) and self._violation(sol, w, args) < FEASIBLE_TOL:
             # stopped early (iteration limit, slow progress) at a point that satisfies the dynamics and the input
             # limits: a usable plan, better than replaying a stale one
             self._stats["early_stops"] += 1
             note = f"solver stopped early ({status}); using its last, feasible iterate"
-        elif status not in SUCCESS or not np.all(np.isfinite(w)):
+        elif not solved or not np.all(np.isfinite(w)):
             self._stats["solver_failures"] += 1
             return _Solution(None, False, f"solver failed ({status})")
         lam_g, lam_x = np.asarray(sol["lam_g"]).ravel(), np.asarray(sol["lam_x"]).ravel()

@@ -226,3 +226,55 @@ def test_without_nlp_scaling_it_still_reaches_and_keeps_clear():
     assert result.status == "reached"
     assert result.min_clearance_m > 0.5 * mpc.settings.safety_margin_m
     assert mpc.statistics()["solver_failures"] == 0
+
+
+def _fatrop_and_ipopt_problems(n_obs: int = 2, n_static: int = 1):
+    """The same MPC problem built for both solvers (wheel limits on, so every row kind is present)."""
+    from planning.mpc import _Layout, _ocp_for
+
+    limits = {"v_max": 1.0, "w_max": 2.0, "wheel_speed": 1.1, "wheel_separation": 0.4}
+    layout = _Layout(MpcSettings().horizon_steps, n_obs, n_static)
+    return tuple(_ocp_for(layout, 0.1, limits, MpcSettings(solver=name)) for name in ("ipopt", "fatrop"))
+
+
+def test_the_stagewise_problem_for_fatrop_is_the_same_nlp():
+    """Same cost and same obstacle and static rows at any point; the stage-wise dynamics hold on a roll-out."""
+    from planning.unicycle import rk4_step
+
+    ipopt, fatrop = _fatrop_and_ipopt_problems()
+    n, rng = ipopt.layout.n, np.random.default_rng(3)
+    u_prev = np.array([0.4, -0.3])
+    us = np.column_stack([rng.uniform(-0.2, 1.0, n), rng.uniform(-2.0, 2.0, n)])
+    xs = [np.array([0.2, -0.1, 0.3])]
+    for u in us:
+        xs.append(rk4_step(xs[-1], u, 0.1))
+    xs, slack = np.array(xs), rng.uniform(0.0, 0.2, (n, 3))
+    obstacles = np.column_stack([rng.uniform(-1, 3, (2 * n, 2)), rng.uniform(0.5, 1.0, 2 * n)])
+    planes = np.column_stack([np.tile([0.6, 0.8], (n, 1)), rng.uniform(-2.0, 0.0, n)])
+    p = np.concatenate([xs[0], u_prev, rng.uniform(0, 2, 2 * n), rng.uniform(-1, 1, n), obstacles.ravel(),
+                        planes.ravel()])  # fmt: skip
+    f_ip, g_ip = (np.asarray(v).ravel() for v in ipopt.nlp(ipopt.join(xs, us, slack), p))
+    w_fa = fatrop.join(xs, us, slack, u_prev=u_prev)
+    f_fa, g_fa = (np.asarray(v).ravel() for v in fatrop.nlp(w_fa, p))
+    assert f_fa == pytest.approx(f_ip, rel=1e-12)
+    np.testing.assert_allclose(g_fa[fatrop.obstacle_rows], g_ip[ipopt.obstacle_rows], atol=1e-12)
+    static_rows = lambda ocp: np.setdiff1d(np.flatnonzero(np.isinf(ocp.ubg)), ocp.obstacle_rows.ravel())  # noqa: E731
+    np.testing.assert_allclose(np.sort(g_fa[static_rows(fatrop)]), np.sort(g_ip[static_rows(ipopt)]), atol=1e-12)
+    for ocp, g in ((ipopt, g_ip), (fatrop, g_fa)):  # dynamics and initial state hold; the input rows agree in range
+        equal = ocp.lbg == ocp.ubg
+        assert np.abs(g[equal]).max() < 1e-12
+    bounded = lambda ocp, g: np.sort(g[np.isfinite(ocp.ubg) & (ocp.lbg != ocp.ubg)])  # noqa: E731
+    np.testing.assert_allclose(bounded(fatrop, g_fa), bounded(ipopt, g_ip), atol=1e-12)
+    for a, b in zip(fatrop.split(w_fa), (xs, us, slack), strict=True):
+        np.testing.assert_array_equal(a, b)
+
+
+@pytest.mark.parametrize("velocity", [(-0.6, 0.0), (0.0, 0.7)], ids=["head-on", "crossing"])
+def test_with_fatrop_it_reaches_and_keeps_clear(velocity):
+    mpc = MpcPlanner(settings={"solver": "fatrop"})
+    start = (8.5, 0.05) if velocity[1] == 0 else (4.0, -3.5)
+    result = run_kinematic(mpc, EMPTY, [constant_velocity_disc(start, velocity, 0.35)], duration_s=30.0,
+                           stop_on_collision=False)  # fmt: skip
+    assert result.status == "reached"
+    assert result.min_clearance_m > 0.5 * mpc.settings.safety_margin_m
+    assert mpc.statistics()["solver_failures"] == 0
