@@ -31,6 +31,7 @@ if TYPE_CHECKING:
 
 ADAPTIVE_Q_METHODS = ("off", "matching", "whiteness")  # values of TrackerSettings.adaptive_q
 ROBUST_UPDATES = ("off", "huber", "student-t")  # values of TrackerSettings.robust_update
+IMM_PREDICTION_COVARIANCES = ("mixture", "cv")  # values of TrackerSettings.imm_prediction_covariance
 MEASUREMENT_DIM = 2  # m, the dimension of z (position) [-]
 
 
@@ -41,7 +42,8 @@ class TrackerSettings:
     Attributes:
         motion_model: ``"cv"`` (constant velocity), ``"unicycle"`` (coordinated turn, eq. 7-8) or ``"imm"`` (the
             interacting multiple model of :mod:`estimation.imm`: constant velocity, coordinated turn and
-            near-stationary; its own process noises, ``accel_psd_m2ps3`` then only serves foreign tracks).
+            near-stationary; its own process noises, ``accel_psd_m2ps3`` then only serves foreign tracks and the
+            ``"cv"`` prediction covariance, ``imm_prediction_covariance``).
         accel_psd_m2ps3: PSD q of the white (longitudinal) acceleration noise [m^2/s^3].
         yaw_accel_psd_rad2ps3: PSD of the white angular acceleration noise, unicycle only [rad^2/s^3].
         gate_probability: probability mass of the chi-square validation gate (2 dof).
@@ -60,6 +62,11 @@ class TrackerSettings:
         imm_prediction_settings: IMM settings whose process noise the predicted paths use (``predict_paths``), in
             the same forms; ``None``: those of the filter. The mixture prediction ignores mode switches within the
             horizon and motion outside the three models, so a planner may want it wider than the filter's own.
+        imm_prediction_covariance: the position covariance of the IMM's predicted paths (``predict_paths``; the
+            means are the mixture's either way): ``"mixture"``, the mixture's own (each mode's covariance plus the
+            spread of the mode means); or ``"cv"``, the constant-velocity propagation of the combined posterior
+            [x, y, vx, vy] covariance with ``accel_psd_m2ps3``, the covariance a CV tracker of these settings
+            predicts from that state (:func:`_cv_paths`). Other motion models ignore it.
         adaptive_q: ``"off"`` (the fixed ``accel_psd_m2ps3``), ``"matching"`` or ``"whiteness"``: each
             constant-velocity track adapts its own acceleration PSD q, by covariance matching of its velocity
             corrections (:func:`matched_accel_psd`) or by driving the lag-1 correlation of its whitened innovations
@@ -91,6 +98,7 @@ class TrackerSettings:
     truth_match_m: float = 1.0
     imm_settings: ImmSettings | dict | None = None
     imm_prediction_settings: ImmSettings | dict | None = None
+    imm_prediction_covariance: str = "mixture"
     adaptive_q: str = "off"
     adaptive_q_time_constant_s: float = 2.0
     adaptive_q_min_factor: float = 0.25
@@ -117,7 +125,7 @@ class TrackerSettings:
         self._check_adaptive()
 
     def _check_adaptive(self) -> None:
-        """Validate the adaptive-Q and robust-update settings."""
+        """Validate the adaptive-Q, robust-update and IMM prediction-covariance settings."""
         if self.adaptive_q not in ADAPTIVE_Q_METHODS:
             raise ValueError(f"adaptive_q must be one of {ADAPTIVE_Q_METHODS}, got {self.adaptive_q!r}")
         if self.adaptive_q != "off" and self.motion_model == "imm":
@@ -132,6 +140,9 @@ class TrackerSettings:
             raise ValueError(f"robust_update must be one of {ROBUST_UPDATES}, got {self.robust_update!r}")
         if not (self.robust_huber_threshold > 0.0 and self.robust_student_dof > 0.0):
             raise ValueError("robust_huber_threshold and robust_student_dof must be > 0")
+        if self.imm_prediction_covariance not in IMM_PREDICTION_COVARIANCES:
+            raise ValueError(f"imm_prediction_covariance must be one of {IMM_PREDICTION_COVARIANCES}, "
+                             f"got {self.imm_prediction_covariance!r}")  # fmt: skip
 
 
 def _imm_settings_from_table(table: dict) -> ImmSettings:

@@ -24,7 +24,8 @@ velocity, coordinated turn, near-stationary on [x, y, vx, vy, omega]), stacked l
 (C, 3, 5), covariances (C, 3, 5, 5) and mode probabilities (C, 3), one mixing, predict and update per tick
 (filterpy's ``IMMEstimator`` equations, :mod:`estimation.kalman`); the slot's x and P hold the combined estimate,
 which gating, association, hand-over, the R estimators and the outputs see. Its paths are the IMM mixture
-prediction (``estimation.imm.predict_path``).
+prediction (``estimation.imm.predict_path``); with ``imm_prediction_covariance="cv"`` the mixture's means with the
+covariance of a constant-velocity propagation of the combined posterior (the CV tracker's ``_cv_paths``).
 
 The module is one idea of four: the Kalman maths are in :mod:`estimation.kalman`, association in
 :mod:`estimation.association`, offline filtering of recorded trajectories (:func:`filter_trajectory`,
@@ -600,7 +601,8 @@ class EkfTracker(ObstacleEstimator):
         Tracks this tracker does not hold (e.g. made elsewhere) fall back to the constant-velocity prediction
         with the same acceleration PSD. The held ones are predicted in one batch per motion model (closed form over
         the horizon for CV, step by step for the unicycle; :func:`predict_filter_paths` does the same for filters);
-        IMM tracks by the IMM's mixture prediction.
+        IMM tracks by the IMM's mixture prediction, whose covariances ``imm_prediction_covariance="cv"`` replaces
+        by those of the CV prediction (``accel_psd_m2ps3``) of each track's combined [x, y, vx, vy] and covariance.
         """
         if horizon_steps < 1:
             raise ValueError(f"horizon_steps must be >= 1, got {horizon_steps}")
@@ -619,6 +621,9 @@ class EkfTracker(ObstacleEstimator):
             if self._is_imm:
                 parts = []  # every track an IMM: the mixture prediction
                 means[:], covs[:] = self._imm_paths(slots, first, horizon_steps, dt_s)
+                if self.settings.imm_prediction_covariance == "cv":  # the mixture's means, the CV tracker's room
+                    covs[:] = _cv_paths(self.x[slots, :4, 0], self.P[slots, :4, :4], first, horizon_steps, dt_s,
+                                        self.settings)[1]  # fmt: skip
             else:
                 parts = [(False, slice(None))] if not uni.any() else [(False, ~uni), (True, uni)]
             for is_uni, part in parts:

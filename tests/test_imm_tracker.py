@@ -229,3 +229,55 @@ def test_prediction_settings_widen_the_paths_but_not_the_filter():
     # the same modes and weights propagated with more process noise: the same mean path in a wider cone
     np.testing.assert_allclose(p_wide.means_m, p_plain.means_m, rtol=0, atol=1e-12)
     assert np.all(np.linalg.eigvalsh(p_wide.covariances[-1] - p_plain.covariances[-1]) > 0.1)
+
+
+def _circle_tracker(**settings) -> tuple[EkfTracker, list, float]:
+    """An IMM tracker (fixed R) run over the circle target: the tracker, its last estimates and the last time."""
+    t, z = _circle(40)
+    tracker = make_tracker("fixed", motion_model="imm", **settings)
+    tracker.reset()
+    for k in range(len(t)):
+        estimates = tracker.step(_tick(t[k], z[k : k + 1]))
+    return tracker, estimates, float(t[-1])
+
+
+def test_the_mixture_prediction_covariance_is_the_default_and_unchanged():
+    default, estimates, t_s = _circle_tracker()
+    mixture, _, _ = _circle_tracker(imm_prediction_covariance="mixture")
+    slot = default._order[0]
+    posterior = imm.ImmSnapshot(float(default._t[slot]), default._xm[slot], default._Pm[slot], default._mu[slot],
+                                default.imm_settings)  # fmt: skip
+    first = t_s + DT_S - default._t[slot]  # the lead times as predict_paths forms them
+    means, covs = imm.predict_path(posterior, first + DT_S * np.arange(20))
+    for tracker in (default, mixture):  # bit for bit the mixture prediction of the track's modes, as before
+        (path,) = tracker.predict_paths(estimates, 20, DT_S, t_s)
+        np.testing.assert_array_equal(path.means_m, means)
+        np.testing.assert_array_equal(path.covariances, 0.5 * (covs + covs.swapaxes(-1, -2)))
+
+
+def test_the_cv_prediction_covariance_is_the_cv_trackers_from_the_combined_posterior():
+    mixture, estimates, t_s = _circle_tracker()
+    cv_cov, _, _ = _circle_tracker(imm_prediction_covariance="cv")
+    np.testing.assert_array_equal(cv_cov.tracks[0].x, mixture.tracks[0].x)  # the filter is the same
+    (p_mixture,) = mixture.predict_paths(estimates, 20, DT_S, t_s)
+    (p_cv,) = cv_cov.predict_paths(estimates, 20, DT_S, t_s)
+    # the CV tracker (its own settings, q = accel_psd_m2ps3) holding the IMM's combined [x, y, vx, vy] and P
+    cv = make_tracker("fixed")
+    t, z = _circle(40)
+    cv.reset()
+    for k in range(len(t)):
+        cv_estimates = cv.step(_tick(t[k], z[k : k + 1]))
+    imm_slot, cv_slot = cv_cov._order[0], cv._order[0]
+    cv.x[cv_slot, :4], cv.P[cv_slot, :4, :4] = cv_cov.x[imm_slot, :4], cv_cov.P[imm_slot, :4, :4]
+    cv._t[cv_slot] = cv_cov._t[imm_slot]
+    (p_ref,) = cv.predict_paths(cv_estimates, 20, DT_S, t_s)
+    np.testing.assert_array_equal(p_cv.means_m, p_mixture.means_m)  # the mixture's means
+    np.testing.assert_allclose(p_cv.covariances, p_ref.covariances, rtol=0, atol=1e-15)  # the CV tracker's room
+    assert not np.allclose(p_cv.covariances, p_mixture.covariances, rtol=0.1)  # and not the mixture's
+
+
+def test_a_bad_prediction_covariance_is_refused_in_one_line():
+    with pytest.raises(ValueError, match=r"^imm_prediction_covariance must be one of \('mixture', 'cv'\), got 'CV'$"):
+        make_estimator("sdae-imm", imm_prediction_covariance="CV")
+    with pytest.raises(ValueError, match="imm_prediction_covariance = 1 is not a string"):
+        TrackerSettings(motion_model="imm", imm_prediction_covariance=1)
