@@ -12,6 +12,7 @@ selection, linearised static constraints, global re-planning).
 from __future__ import annotations
 
 import argparse
+import sys
 
 import numpy as np
 
@@ -72,4 +73,8 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    try:
+        main()
+    except KeyboardInterrupt:
+        print("interrupted: the table stops at the last finished row", file=sys.stderr)
+        sys.exit(130)

@@ -252,6 +252,16 @@ class _Layout:
     n_static: int  # static half-plane slots per stage
 
 
+def _disc_row(p, o, margin_slack, core_slack):
+    """Moving-obstacle row, >= 0 outside the disc: |p - o_xy| (smoothed at 0) + slacks - o_r."""
+    return ca.sqrt(ca.sumsqr(p - o[:2]) + 1e-6) + margin_slack + core_slack - o[2]
+
+
+def _plane_row(p, h, static_slack):
+    """Static half-plane row, >= 0 on the free side: h_n . p + slack - h_b."""
+    return ca.dot(h[:2], p) + static_slack - h[2]
+
+
 class _Ocp:
     """The NLP of the MPC as a CasADi ``nlpsol`` with fixed sizes; everything that changes is a parameter.
 
@@ -303,10 +313,10 @@ class _Ocp:
             for j in range(no):
                 o = obs[:, j * n + k]
                 obstacle_rows[j, k] = len(lbg)
-                add(ca.sqrt(ca.sumsqr(p - o[:2]) + 1e-6) + slack[0, k] + slack[1, k] - o[2], 0.0, ca.inf)
+                add(_disc_row(p, o, slack[0, k], slack[1, k]), 0.0, ca.inf)
             for i in range(ns):
                 h = stat[:, i * n + k]
-                add(ca.dot(h[:2], p) + slack[2, k] - h[2], 0.0, ca.inf)
+                add(_plane_row(p, h, slack[2, k]), 0.0, ca.inf)
         # ----- objective ---------------------------------------------------------------------------------
         v_ref = s.ref_speed_fraction * limits["v_max"]
         pos_err = x[:2, 1:] - ref
@@ -398,10 +408,10 @@ class _StagewiseOcp:
             for j in range(no):
                 o = obs[:, j * n + k - 1]
                 obstacle_rows[j, k - 1] = len(lbg)
-                add(ca.sqrt(ca.sumsqr(p - o[:2]) + 1e-6) + margin + core - o[2], 0.0, ca.inf)
+                add(_disc_row(p, o, margin, core), 0.0, ca.inf)
             for i in range(ns):
                 h = stat[:, i * n + k - 1]
-                add(ca.dot(h[:2], p) + static - h[2], 0.0, ca.inf)
+                add(_plane_row(p, h, static), 0.0, ca.inf)
 
         v_ref = s.ref_speed_fraction * limits["v_max"]
         dv_max, dw_max = s.max_accel_mps2 * dt_s, s.max_turn_accel_radps2 * dt_s
@@ -432,9 +442,7 @@ class _StagewiseOcp:
         w = ca.vertcat(*[v for k in range(n) for v in (z[k], u[k])], z[n])
         params = ca.vertcat(x0, u_prev, ca.vec(ref), psi, ca.vec(obs), ca.vec(stat))
         nlp = {"x": w, "p": params, "f": cost, "g": ca.vertcat(*g)}
-        options = {"expand": True, "print_time": False, "error_on_fail": False, "structure_detection": "auto",
-                   "equality": equality, "fatrop": _fatrop_options(s)}  # fmt: skip
-        self.solver = ca.nlpsol("mpc", "fatrop", nlp, options)
+        self.solver = ca.nlpsol("mpc", "fatrop", nlp, {**_solver_options(s), "equality": equality})
         self.nlp = ca.Function("nlp", [w, params], [cost, nlp["g"]])  # (w, p) -> (cost, g), for checks
         self.lbg, self.ubg = np.array(lbg), np.array(ubg)
         self.obstacle_rows = obstacle_rows
@@ -473,18 +481,6 @@ class _StagewiseOcp:
     def outcome(stats: dict[str, Any]) -> tuple[bool, str]:
         """Whether FATROP solved the problem, and its status."""
         return bool(stats.get("success", False)), str(stats.get("unified_return_status", "unknown"))
-
-
-def _fatrop_options(s: MpcSettings) -> dict[str, Any]:
-    """FATROP's options: silent, converged to ``tol``, started close to the (warm) primal guess.
-
-    FATROP takes no initial multipliers (measured: the same iterates with and without them), so only the primal
-    warm start carries over; a small barrier parameter and tiny pushes off the bounds keep that start from being
-    moved (on the 8-obstacle case of ``benchmarks/bench_mpc.py``: median 3 iterations against 5 with FATROP's
-    default pushes of 1e-2).
-    """
-    return {"print_level": 0, "max_iter": s.max_iter, "tol": 1e-4, "mu_init": 1e-3, "bound_push": 1e-6,
-            "bound_frac": 1e-6}  # fmt: skip
 
 
 # built problems of this process, by layout, step, limits and settings
@@ -528,8 +524,19 @@ def map_duals(lam_g: np.ndarray, src: _Ocp, dst: _Ocp) -> np.ndarray:
 
 
 def _solver_options(s: MpcSettings) -> dict[str, Any]:
-    """Silent solver options with warm start; IPOPT's wall-time limit is the late-solve limit."""
+    """Silent solver options with warm start; IPOPT's wall-time limit is the late-solve limit.
+
+    FATROP (the stage-wise problem; its caller adds the rows' ``equality`` flags) takes no initial multipliers
+    (measured: the same iterates with and without them), so only the primal warm start carries over; a small
+    barrier parameter and tiny pushes off the bounds keep that start from being moved (on the 8-obstacle case of
+    ``benchmarks/bench_mpc.py``: median 3 iterations against 5 with FATROP's default pushes of 1e-2). It has no
+    wall-time limit, and no acceptable level: it converges to ``tol``.
+    """
     common = {"expand": True, "print_time": False, "error_on_fail": False}
+    if s.solver == "fatrop":
+        fatrop = {"print_level": 0, "max_iter": s.max_iter, "tol": 1e-4, "mu_init": 1e-3, "bound_push": 1e-6,
+                  "bound_frac": 1e-6}  # fmt: skip
+        return {**common, "structure_detection": "auto", "fatrop": fatrop}
     ipopt = {
         "print_level": 0,
         "sb": "yes",
