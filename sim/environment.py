@@ -167,45 +167,43 @@ class NavigationPhysics(mujoco.Physics):
     def step(self, nstep: int = 1) -> None:
         """Advance ``nstep`` physics steps, moving the obstacles and checking clearance at every one.
 
-        Obstacle positions for all ``nstep`` steps come from one vectorised schedule look-up, and the clearance
-        of every step is computed after the loop from the robot positions recorded in it, so the per-step
-        Python work is one array assignment. MuJoCo is stepped directly (``mj_step``): going through
-        ``Physics.step`` one step at a time costs about twice as much; dm_control's divergence check wraps the
-        loop and raises ``PhysicsError`` as usual. Sensor evaluation is off inside the loop; a final
-        ``mj_forward`` computes the sensors once for the state the tick ends in.
+        The ``nstep`` steps run in one call of MuJoCo's ``rollout`` (C, on this thread): the obstacles' mocap
+        positions for every step come from one vectorised schedule look-up and enter as the rollout's per-step
+        controls beside the (constant) wheel commands, and the rollout returns the state after each step, from
+        which the clearance of every step is computed after the call. The same ``mj_step`` calls on the same
+        state as a Python loop that sets ``mocap_pos`` and steps (bit-equal, tested), without the loop's ~4 us of
+        Python per step. Sensor evaluation is off inside the rollout; a final ``mj_forward`` computes the sensors
+        once for the state the tick ends in. dm_control's divergence check wraps the call and raises
+        ``PhysicsError`` as usual.
         """
         model, data = self.model.ptr, self.data.ptr
-        dt = model.opt.timestep
         moving = self._schedule is not None and len(self._mocap_ids) > 0
-        centres = self._schedule.positions_at(data.time + dt * np.arange(1, nstep + 1)) if moving else None
-        robot_xy = np.empty((nstep, 2))
-        a = self._root_qpos
-        root_xy = data.qpos[a : a + 2]  # views into MjData: the loop copies in and out without indexing
-        obstacles_xy = data.mocap_pos[self._mocap_rows, :2] if moving else None
-        mj_step = _mujoco.mj_step
+        buf = self._rollout_buffers(nstep)
+        _mujoco.mj_getState(model, data, buf.state0[0], buf.state_spec)
+        controls = buf.control[0]
+        controls[:, : model.nu] = data.ctrl
+        if model.nmocap:
+            buf.mocap[:] = data.mocap_pos  # bodies the schedule does not move keep their place
+        centres = None
+        if moving:
+            centres = self._schedule.positions_at(data.time + model.opt.timestep * np.arange(1, nstep + 1))
+            buf.mocap[:, self._mocap_rows, :2] = centres
+        buf.warmstart[0] = data.qacc_warmstart
         sensor_bit = int(_mujoco.mjtDisableBit.mjDSBL_SENSOR)
         flags = model.opt.disableflags
         with self.check_invalid_state():
             # Sensors are read once per tick: casting every ray at every physics step would cost more than the
-            # physics itself (36 rays x 50 steps per tick), so they are off in the loop and on for mj_forward.
+            # physics itself (36 rays x 50 steps per tick), so they are off in the rollout and on for mj_forward.
             model.opt.disableflags = flags | sensor_bit
             try:
-                if moving and isinstance(self._mocap_rows, slice):
-                    # the rows as lists of views, made once: indexing centres[k] and robot_xy[k] in the loop cost
-                    # as much as the copies themselves (about half the loop's Python time)
-                    for centres_k, robot_xy_k in zip(list(centres), list(robot_xy), strict=True):
-                        obstacles_xy[...] = centres_k
-                        mj_step(model, data)
-                        robot_xy_k[...] = root_xy
-                else:
-                    for k in range(nstep):
-                        if moving:
-                            data.mocap_pos[self._mocap_rows, :2] = centres[k]
-                        mj_step(model, data)
-                        robot_xy[k] = root_xy
+                buf.runner.rollout([model], [data], nstep, buf.control_spec, buf.state0, buf.warmstart,
+                                   buf.control, buf.states, None, None)  # fmt: skip
             finally:
                 model.opt.disableflags = flags
+            if model.nmocap:  # the rollout leaves the last step's inputs in MjData; written again to be explicit
+                data.mocap_pos[:] = buf.mocap[-1]
             _mujoco.mj_forward(model, data)
+        robot_xy = buf.robot_xy
         gaps = self._static_map.signed_distance(robot_xy)
         if moving:
             d = centres - robot_xy[:, None, :]
@@ -213,6 +211,40 @@ class NavigationPhysics(mujoco.Physics):
         gap = float(np.min(gaps)) - self._robot_radius_m
         self._window_clearance = min(self._window_clearance, gap)
         self._window_collided = self._window_collided or gap < 0.0
+
+    def _rollout_buffers(self, nstep: int) -> _RolloutBuffers:
+        """The rollout's arrays for ``nstep`` steps (made once per step count and kept)."""
+        cache = self.__dict__.setdefault("_rollout_cache", {})
+        if nstep not in cache:
+            cache[nstep] = _RolloutBuffers(self.model.ptr, nstep, self._root_qpos)
+        return cache[nstep]
+
+
+class _RolloutBuffers:
+    """Preallocated inputs and outputs of one ``nstep``-step call of ``mujoco.rollout`` (one batch row).
+
+    ``control`` (1, nstep, nu + 3 nmocap) holds each step's ``ctrl`` then ``mocap_pos`` (``mocap`` is a view of the
+    latter as (nstep, nmocap, 3)); ``states`` (1, nstep, nstate) receives the full physics state after each step,
+    and ``robot_xy`` (nstep, 2) is a view of the robot's root position in it.
+    """
+
+    def __init__(self, model: _mujoco.MjModel, nstep: int, root_qpos: int) -> None:
+        from mujoco import _rollout  # the C++ runner behind mujoco.rollout, called without its Python checks
+
+        spec = _mujoco.mjtState
+        self.state_spec = int(spec.mjSTATE_FULLPHYSICS)
+        self.control_spec = int(spec.mjSTATE_CTRL) | (int(spec.mjSTATE_MOCAP_POS) if model.nmocap else 0)
+        nstate = _mujoco.mj_stateSize(model, self.state_spec)
+        ncontrol = _mujoco.mj_stateSize(model, self.control_spec)
+        self.runner = _rollout.Rollout(nthread=0)
+        self.state0 = np.zeros((1, nstate))
+        self.warmstart = np.zeros((1, model.nv))
+        self.control = np.zeros((1, nstep, ncontrol))
+        self.mocap = self.control[0, :, model.nu :].reshape(nstep, model.nmocap, 3)
+        self.states = np.zeros((1, nstep, nstate))
+        # the full physics state starts with time (1 number), then qpos
+        first = _mujoco.mj_stateSize(model, int(spec.mjSTATE_TIME)) + root_qpos
+        self.robot_xy = self.states[0, :, first : first + 2]
 
 
 class NavigationTask(control.Task):

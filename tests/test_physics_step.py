@@ -40,7 +40,7 @@ def _plain_tick(model, data, centres, rows, nstep):
 
 
 def test_a_tick_equals_the_plain_loop_bit_for_bit():
-    """Sensors off in the loop and on for one mj_forward at the end read what the sensors-on loop reads at its end."""
+    """The tick's rollout (sensors off, then one mj_forward) gives the sensors-on Python loop's state and clearance."""
     scenario = load_scenario(SCENARIO_DIR / "paper_scenario1.toml")
     env = make_environment(scenario, seed=4)
     env.reset()
@@ -54,7 +54,11 @@ def test_a_tick_equals_the_plain_loop_bit_for_bit():
         centres = env.task.schedule.positions_at(reference.time + model.opt.timestep * np.arange(1, nstep + 1))
         env.step(np.array([0.6, 0.4 * math.sin(tick)]))
         reference.ctrl[:] = data.ctrl  # the command of this tick
-        _plain_tick(model, reference, centres, rows, nstep)
+        xy = _plain_tick(model, reference, centres, rows, nstep)
+        d = centres - xy[:, None, :]
+        gaps = np.minimum(physics._static_map.signed_distance(xy),
+                          np.min(np.hypot(d[..., 0], d[..., 1]) - physics.obstacle_radii(), axis=1))  # fmt: skip
+        assert env.task.last_clearance_m == float(np.min(gaps)) - physics.robot_radius_m
         for field in ("qpos", "qvel", "act", "mocap_pos", "qacc_warmstart", "sensordata"):
             np.testing.assert_array_equal(getattr(data, field), getattr(reference, field), err_msg=field)
         assert data.time == reference.time
