@@ -83,6 +83,7 @@ from planning.interfaces import (
     invalid_state_fallback,
     stop_command,
 )
+from planning.interrupts import deferred_interrupts
 from planning.prm import NoPathError, Roadmap, RoadmapSettings, path_conflict
 from planning.shield import CommandShield, ShieldSettings, stage_index
 from planning.unicycle import rk4_step
@@ -911,8 +912,11 @@ class MpcPlanner(_ProblemHolder, Planner):
         if duals is not None:
             args |= {"lam_g0": duals[0], "lam_x0": duals[1]}
         t0 = time.perf_counter()
-        sol = ocp.solver(**args)
+        with deferred_interrupts() as interrupted:  # the solver would swallow a Ctrl-C: raise it once it returns
+            sol = ocp.solver(**args)
         ms = 1e3 * (time.perf_counter() - t0)
+        if interrupted:
+            raise KeyboardInterrupt
         self._stats["solves"] += 1
         self.solve_ms.append(ms)
         solved, status = ocp.outcome(ocp.solver.stats())

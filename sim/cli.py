@@ -493,7 +493,8 @@ def _run_components(args: argparse.Namespace, scenario) -> tuple[str, dict]:
 
 def _interrupted_at_start_up(out: Path, summary: dict, cleared: bool) -> None:
     """Leave ``episode.json`` (status ``interrupted``, no ticks) when Ctrl-C came before the episode's first tick."""
-    from sim.outputs import clear_stale_outputs, deferred_interrupts, outputs_present, write_episode_summary
+    from planning.interrupts import deferred_interrupts
+    from sim.outputs import clear_stale_outputs, outputs_present, write_episode_summary
 
     with deferred_interrupts():  # a second Ctrl-C waits until the file is written
         if not cleared:

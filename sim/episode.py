@@ -21,10 +21,11 @@ from dm_control.rl import control
 from estimation.interfaces import EstimatorInput, ObstacleEstimator, ObstacleTruth
 from estimation.registry import make_estimator
 from planning.interfaces import Planner, PlanningProblem, RobotState
+from planning.interrupts import deferred_interrupts
 from planning.registry import make_planner
 from sim.detection import DetectionSettings, detect_obstacles
 from sim.environment import NavigationPhysics, NavigationTask, make_environment
-from sim.outputs import EpisodeWriter, atomic_output, deferred_interrupts, outputs_present
+from sim.outputs import EpisodeWriter, atomic_output, outputs_present
 from sim.records import EventRecord, ScanRecord, TickRecord, contact_onsets
 from sim.scenario import Scenario
 from sim.world import static_shapes

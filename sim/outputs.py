@@ -27,7 +27,8 @@ estimate columns are empty where the obstacle was not detected or not tracked, R
 Interruptions and faults: the CSVs hold whole ticks only (each tick's rows are written and flushed together, and
 on close the files are cut back to the last whole tick); ``episode.json`` and the picture are written to a
 temporary file and renamed, so a killed process leaves either the old file, the new one, or none, never half
-of one. A Ctrl-C while the outputs are being finished is remembered (:func:`deferred_interrupts`), not raised.
+of one. A Ctrl-C while the outputs are being finished is remembered
+(:func:`planning.interrupts.deferred_interrupts`), not raised.
 """
 
 from __future__ import annotations
@@ -38,8 +39,6 @@ import io
 import json
 import math
 import os
-import signal
-import threading
 from collections.abc import Iterator
 from dataclasses import asdict
 from pathlib import Path
@@ -135,49 +134,6 @@ def write_text_atomic(path: str | Path, text: str) -> Path:
             f.flush()
             os.fsync(f.fileno())
     return Path(path)
-
-
-class InterruptFlag:
-    """Whether a Ctrl-C arrived while interrupts were deferred (see :func:`deferred_interrupts`)."""
-
-    def __init__(self) -> None:
-        """No interrupt yet."""
-        self.count = 0
-
-    def __bool__(self) -> bool:
-        """True once a Ctrl-C arrived."""
-        return self.count > 0
-
-
-@contextlib.contextmanager
-def deferred_interrupts(raise_at: int | None = None) -> Iterator[InterruptFlag]:
-    """Within the block a Ctrl-C (SIGINT) is counted in the yielded flag instead of raising ``KeyboardInterrupt``.
-
-    Used while the outputs are finished, so a second Ctrl-C cannot cut ``episode.json`` short, and around the
-    episode loop, which checks the flag between ticks: a Ctrl-C inside a solver would otherwise be swallowed by
-    it (CasADi's IPOPT turns it into a failed solve). With ``raise_at`` the Ctrl-C of that count raises at once
-    (a second press when one tick hangs). The block runs as it is outside the main thread (where Python delivers
-    no signals) and where SIGINT has a handler other than Python's default: a process that ignores Ctrl-C (a
-    pool worker whose parent handles it) or handles it its own way keeps doing so.
-    """
-    flag = InterruptFlag()
-    if (
-        threading.current_thread() is not threading.main_thread()
-        or signal.getsignal(signal.SIGINT) is not signal.default_int_handler
-    ):
-        yield flag
-        return
-
-    def remember(signum, frame) -> None:  # noqa: ARG001 - the signal handler's signature
-        flag.count += 1
-        if raise_at is not None and flag.count >= raise_at:
-            raise KeyboardInterrupt
-
-    previous = signal.signal(signal.SIGINT, remember)
-    try:
-        yield flag
-    finally:
-        signal.signal(signal.SIGINT, previous)
 
 
 def _fmt(value: float | None) -> str:

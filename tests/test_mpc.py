@@ -2,12 +2,15 @@
 
 from __future__ import annotations
 
+import signal
+
 import numpy as np
 import pytest
 
 from estimation.interfaces import PredictedPath, TrackEstimate, constant_velocity_prediction
 from planning.geometry import StaticBox, StaticCircle
 from planning.interfaces import PlanningProblem, RobotState
+from planning.interrupts import deferred_interrupts
 from planning.kinematic import constant_velocity_disc, run_kinematic
 from planning.mpc import MpcPlanner, MpcSettings, chance_margin_m
 from planning.registry import make_planner
@@ -90,6 +93,52 @@ def test_an_injected_failed_solve_takes_the_fallback_and_the_episode_goes_on():
     assert "Infeasible_Problem_Detected" in result.commands[9].events[0]
     stats = mpc.statistics()
     assert stats["solver_failures"] == 5 and stats["fallbacks"] == 5 and stats["brakes"] == 2
+
+
+class _InterruptedSolver:
+    """Wraps a CasADi solver the way IPOPT meets a Ctrl-C: the KeyboardInterrupt is caught inside, a failure returned.
+
+    The Ctrl-C arrives during the call (``signal.raise_signal``); Python runs its handler at the next bytecode,
+    still inside the call, where the default handler's KeyboardInterrupt is swallowed as CasADi's IPOPT interface
+    swallows it (status ``NonIpopt_Exception_Thrown``). A handler that only counts lets the solve finish.
+    """
+
+    def __init__(self, solver) -> None:
+        self.solver, self.finished, self._swallowed = solver, 0, False
+
+    def __call__(self, **kwargs):
+        try:
+            signal.raise_signal(signal.SIGINT)
+            sum(range(1000))  # bytecodes for the handler to run in
+        except KeyboardInterrupt:
+            self._swallowed = True
+            return {k: v * np.nan if k == "x" else v for k, v in self.solver(**kwargs).items()}
+        sol = self.solver(**kwargs)
+        self.finished += 1
+        return sol
+
+    def stats(self):
+        return {"return_status": "NonIpopt_Exception_Thrown"} if self._swallowed else self.solver.stats()
+
+
+def test_a_ctrl_c_inside_a_solve_is_raised_once_the_solver_returns():
+    mpc = MpcPlanner()
+    mpc.reset(EMPTY)
+    mpc._ocp.solver = _InterruptedSolver(mpc._ocp.solver)
+    with pytest.raises(KeyboardInterrupt):
+        mpc.step(0.0, RobotState(0.0, 0.0, 0.0, 0.0, 0.0), [])
+    assert mpc._ocp.solver.finished == 1  # the solve ran to its end, then the Ctrl-C was raised
+    assert mpc.statistics()["solver_failures"] == 0
+
+
+def test_inside_a_block_that_defers_interrupts_the_solve_counts_the_ctrl_c_and_goes_on():
+    """The episode loop defers Ctrl-C to the end of its tick: a solve inside it neither raises nor fails."""
+    mpc = MpcPlanner()
+    mpc.reset(EMPTY)
+    mpc._ocp.solver = _InterruptedSolver(mpc._ocp.solver)
+    with deferred_interrupts() as interrupted:
+        cmd = mpc.step(0.0, RobotState(0.0, 0.0, 0.0, 0.0, 0.0), [])
+    assert interrupted.count == 1 and cmd.status == "ok" and mpc.statistics()["solver_failures"] == 0
 
 
 def test_a_late_solve_is_a_fallback():
