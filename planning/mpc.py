@@ -197,30 +197,30 @@ class MpcSettings:
         from estimation.field_types import check_field_types
 
         check_field_types(self, "MPC settings")  # [planner.roadmap] / [planner.shield] tables too
-        checks = {
-            "horizon_steps": self.horizon_steps >= 2,
-            "step_s": self.step_s is None or self.step_s > 0,
-            "max_accel_mps2": self.max_accel_mps2 > 0,
-            "max_turn_accel_radps2": self.max_turn_accel_radps2 > 0,
-            "reverse_speed_mps": self.reverse_speed_mps >= 0,
-            "ref_speed_fraction": 0 < self.ref_speed_fraction <= 1,
-            "risk": 0 < self.risk < 0.5,
-            "max_inflation_m": self.max_inflation_m >= 0,
-            "safety_margin_m": self.safety_margin_m >= 0,
-            "static_margin_m": self.static_margin_m >= 0,
-            "max_obstacles": self.max_obstacles >= 1,
-            "max_static": self.max_static >= 0,
-            "solver": self.solver in SOLVERS,
-            "max_iter": self.max_iter >= 1,
-            "nlp_scaling": self.nlp_scaling in NLP_SCALINGS,
-            "max_solve_ms": self.max_solve_ms is None or self.max_solve_ms > 0,
+        checks = {  # field: (valid, what it must be)
+            "horizon_steps": (self.horizon_steps >= 2, ">= 2"),
+            "step_s": (self.step_s is None or self.step_s > 0, "> 0 or unset"),
+            "max_accel_mps2": (self.max_accel_mps2 > 0, "> 0"),
+            "max_turn_accel_radps2": (self.max_turn_accel_radps2 > 0, "> 0"),
+            "reverse_speed_mps": (self.reverse_speed_mps >= 0, ">= 0"),
+            "ref_speed_fraction": (0 < self.ref_speed_fraction <= 1, "in (0, 1]"),
+            "risk": (0 < self.risk < 0.5, "in (0, 0.5)"),
+            "max_inflation_m": (self.max_inflation_m >= 0, ">= 0"),
+            "safety_margin_m": (self.safety_margin_m >= 0, ">= 0"),
+            "static_margin_m": (self.static_margin_m >= 0, ">= 0"),
+            "max_obstacles": (self.max_obstacles >= 1, ">= 1"),
+            "max_static": (self.max_static >= 0, ">= 0"),
+            "solver": (self.solver in SOLVERS, f"one of {', '.join(SOLVERS)}"),
+            "max_iter": (self.max_iter >= 1, ">= 1"),
+            "nlp_scaling": (self.nlp_scaling in NLP_SCALINGS, f"one of {', '.join(NLP_SCALINGS)}"),
+            "max_solve_ms": (self.max_solve_ms is None or self.max_solve_ms > 0, "> 0 or unset"),
         }
         weights = ("w_path", "w_goal", "w_heading", "w_v", "w_omega", "w_dv", "w_domega", "w_margin_slack", "w_slack",
                    "w_static_slack")  # fmt: skip
-        checks.update({w: getattr(self, w) >= 0 for w in weights})
-        bad = [name for name, ok in checks.items() if not ok]
+        checks.update({w: (getattr(self, w) >= 0, ">= 0") for w in weights})
+        bad = [f"{name}={getattr(self, name)!r} (must be {need})" for name, (ok, need) in checks.items() if not ok]
         if bad:
-            raise ValueError(f"invalid MPC settings: {', '.join(f'{b}={getattr(self, b)!r}' for b in bad)}")
+            raise ValueError(f"invalid MPC settings: {', '.join(bad)}")
         if isinstance(self.roadmap, dict):  # from a scenario file's [planner.roadmap] table
             object.__setattr__(self, "roadmap", _sub_settings(RoadmapSettings, self.roadmap, "roadmap"))
         if isinstance(self.shield, dict):  # from a [planner.shield] table

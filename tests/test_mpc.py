@@ -188,13 +188,13 @@ def test_chance_margin_matches_monte_carlo():
 
 
 def test_settings_are_validated():
-    with pytest.raises(ValueError, match="risk"):
+    with pytest.raises(ValueError, match=r"risk=0\.7 \(must be in \(0, 0\.5\)\)"):
         MpcSettings(risk=0.7)
-    with pytest.raises(ValueError, match="horizon_steps"):
+    with pytest.raises(ValueError, match=r"horizon_steps=1 \(must be >= 2\)"):
         MpcSettings(horizon_steps=1)
-    with pytest.raises(ValueError, match="solver"):
-        MpcSettings(solver="snopt")  # unknown
-    with pytest.raises(ValueError, match="nlp_scaling"):
+    with pytest.raises(ValueError, match=r"solver='snopt' \(must be one of ipopt, fatrop\)"):
+        MpcSettings(solver="snopt")  # unknown: the error lists what is offered
+    with pytest.raises(ValueError, match=r"nlp_scaling='equilibration' \(must be one of gradient-based, none\)"):
         MpcSettings(nlp_scaling="equilibration")  # an IPOPT value this planner does not offer
     assert MpcPlanner(settings={"horizon_steps": 15}).horizon_steps == 15
     assert make_planner("mpc", horizon_steps=12, risk=0.1).settings.risk == 0.1  # a scenario's [planner] table
