@@ -157,7 +157,7 @@ class EpisodeRunner:
         self.nominal_sigma_m = _nominal_sigma(scenario)
         self.writer = EpisodeWriter(settings.out_dir) if settings.out_dir is not None else None
         self.stage_s = dict.fromkeys(
-            ("physics_and_sensing", "detection", "estimator", "planner", "outputs", "recording"), 0.0
+            ("physics_and_sensing", "detection", "estimator", "planner", "outputs", "recording", "other"), 0.0
         )
         self._in_contact = False  # the robot touched something at the previous tick
         self.recorder = None
@@ -225,6 +225,7 @@ class EpisodeRunner:
         td = time.perf_counter()
         dets = detect_obstacles(scan.origin_m, scan.angles_rad, scan.ranges_m, hit, self.task.static_map,
                                 self.detection)  # fmt: skip
+        t_det = time.perf_counter()
         truth = self._truth()
         noise = self.scenario.noise
         t0 = time.perf_counter()
@@ -245,7 +246,7 @@ class EpisodeRunner:
         v, w = obs["velocity"]
         cmd = self.planner.step(t, RobotState(pose[0], pose[1], pose[2], v, w), predictions)
         t2 = time.perf_counter()
-        self.stage_s["detection"] += t0 - td
+        self.stage_s["detection"] += t_det - td
         self.stage_s["estimator"] += t1 - t0
         self.stage_s["planner"] += t2 - t1
         return TickRecord(
@@ -268,7 +269,7 @@ class EpisodeRunner:
             planned_path_m=cmd.planned_path_m,
             command=np.array([cmd.v_mps, cmd.omega_radps]),
             planner_status=cmd.status,
-            detection_ms=1e3 * (t0 - td),
+            detection_ms=1e3 * (t_det - td),
             replanned=bool(cmd.replanned),
             global_path_m=_copy_or_none(cmd.global_path_m),
             obstacle_discs_m=_copy_or_none(cmd.obstacle_discs_m),
@@ -296,6 +297,15 @@ class EpisodeRunner:
         ts = self.env.reset()
         clearance = self.task.last_clearance_m
         self._in_contact = False
+        loop0, staged0 = time.perf_counter(), sum(self.stage_s.values())
+        try:
+            return self._ticks(ts, clearance, ticks, bar)
+        finally:  # the loop's time outside the named stages: the records, the truth, the end checks, the bar
+            staged = sum(self.stage_s.values()) - staged0
+            self.stage_s["other"] += max(time.perf_counter() - loop0 - staged, 0.0)
+
+    def _ticks(self, ts: Any, clearance: float, ticks: list[TickRecord], bar) -> str:
+        """The loop proper: tick, emit, step, until the episode ends."""
         while True:
             if self._stop:  # Ctrl-C during the previous tick
                 raise KeyboardInterrupt
