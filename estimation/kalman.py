@@ -32,6 +32,7 @@ if TYPE_CHECKING:
 ADAPTIVE_Q_METHODS = ("off", "matching", "whiteness")  # values of TrackerSettings.adaptive_q
 ROBUST_UPDATES = ("off", "huber", "student-t")  # values of TrackerSettings.robust_update
 IMM_PREDICTION_COVARIANCES = ("mixture", "cv")  # values of TrackerSettings.imm_prediction_covariance
+IMM_PREDICTION_MEANS = ("mixture", "cv")  # values of TrackerSettings.imm_prediction_means
 MEASUREMENT_DIM = 2  # m, the dimension of z (position) [-]
 
 
@@ -67,6 +68,9 @@ class TrackerSettings:
             spread of the mode means); or ``"cv"``, the constant-velocity propagation of the combined posterior
             [x, y, vx, vy] covariance with ``accel_psd_m2ps3``, the covariance a CV tracker of these settings
             predicts from that state (:func:`_cv_paths`). Other motion models ignore it.
+        imm_prediction_means: the means of the IMM's predicted paths: ``"mixture"``, the mixture prediction's;
+            or ``"cv"``, constant-velocity extrapolation of the combined posterior (the IMM filters, the paths are
+            a CV tracker's from its state). Other motion models ignore it.
         adaptive_q: ``"off"`` (the fixed ``accel_psd_m2ps3``), ``"matching"`` or ``"whiteness"``: each
             constant-velocity track adapts its own acceleration PSD q, by covariance matching of its velocity
             corrections (:func:`matched_accel_psd`) or by driving the lag-1 correlation of its whitened innovations
@@ -102,6 +106,7 @@ class TrackerSettings:
     imm_settings: ImmSettings | dict | None = None
     imm_prediction_settings: ImmSettings | dict | None = None
     imm_prediction_covariance: str = "mixture"
+    imm_prediction_means: str = "mixture"
     adaptive_q: str = "off"
     adaptive_q_in_predictions: bool = True
     adaptive_q_time_constant_s: float = 2.0
@@ -129,7 +134,7 @@ class TrackerSettings:
         self._check_adaptive()
 
     def _check_adaptive(self) -> None:
-        """Validate the adaptive-Q, robust-update and IMM prediction-covariance settings."""
+        """Validate the adaptive-Q, robust-update and IMM prediction settings."""
         if self.adaptive_q not in ADAPTIVE_Q_METHODS:
             raise ValueError(f"adaptive_q must be one of {ADAPTIVE_Q_METHODS}, got {self.adaptive_q!r}")
         if self.adaptive_q != "off" and self.motion_model == "imm":
@@ -147,6 +152,9 @@ class TrackerSettings:
         if self.imm_prediction_covariance not in IMM_PREDICTION_COVARIANCES:
             raise ValueError(f"imm_prediction_covariance must be one of {IMM_PREDICTION_COVARIANCES}, "
                              f"got {self.imm_prediction_covariance!r}")  # fmt: skip
+        if self.imm_prediction_means not in IMM_PREDICTION_MEANS:
+            raise ValueError(f"imm_prediction_means must be one of {IMM_PREDICTION_MEANS}, "
+                             f"got {self.imm_prediction_means!r}")  # fmt: skip
 
 
 def _imm_settings_from_table(table: dict) -> ImmSettings:

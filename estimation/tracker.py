@@ -601,8 +601,9 @@ class EkfTracker(ObstacleEstimator):
         Tracks this tracker does not hold (e.g. made elsewhere) fall back to the constant-velocity prediction
         with the same acceleration PSD. The held ones are predicted in one batch per motion model (closed form over
         the horizon for CV, step by step for the unicycle; :func:`predict_filter_paths` does the same for filters);
-        IMM tracks by the IMM's mixture prediction, whose covariances ``imm_prediction_covariance="cv"`` replaces
-        by those of the CV prediction (``accel_psd_m2ps3``) of each track's combined [x, y, vx, vy] and covariance.
+        IMM tracks by the IMM's mixture prediction, whose covariances ``imm_prediction_covariance="cv"`` (and means
+        ``imm_prediction_means="cv"``) replaces by those of the CV prediction (``accel_psd_m2ps3``) of each track's
+        combined [x, y, vx, vy] and covariance.
         """
         if horizon_steps < 1:
             raise ValueError(f"horizon_steps must be >= 1, got {horizon_steps}")
@@ -621,9 +622,14 @@ class EkfTracker(ObstacleEstimator):
             if self._is_imm:
                 parts = []  # every track an IMM: the mixture prediction
                 means[:], covs[:] = self._imm_paths(slots, first, horizon_steps, dt_s)
-                if self.settings.imm_prediction_covariance == "cv":  # the mixture's means, the CV tracker's room
-                    covs[:] = _cv_paths(self.x[slots, :4, 0], self.P[slots, :4, :4], first, horizon_steps, dt_s,
-                                        self.settings)[1]  # fmt: skip
+                s = self.settings
+                if "cv" in (s.imm_prediction_covariance, s.imm_prediction_means):  # a CV tracker's paths of the state
+                    cv_means, cv_covs = _cv_paths(self.x[slots, :4, 0], self.P[slots, :4, :4], first, horizon_steps,
+                                                  dt_s, s)  # fmt: skip
+                    if s.imm_prediction_covariance == "cv":
+                        covs[:] = cv_covs
+                    if s.imm_prediction_means == "cv":
+                        means[:] = cv_means
             else:
                 parts = [(False, slice(None))] if not uni.any() else [(False, ~uni), (True, uni)]
             for is_uni, part in parts:

@@ -276,8 +276,28 @@ def test_the_cv_prediction_covariance_is_the_cv_trackers_from_the_combined_poste
     assert not np.allclose(p_cv.covariances, p_mixture.covariances, rtol=0.1)  # and not the mixture's
 
 
+def test_cv_prediction_means_are_the_cv_extrapolation_of_the_combined_posterior():
+    mixture, estimates, t_s = _circle_tracker()
+    cv_means, _, _ = _circle_tracker(imm_prediction_means="cv")
+    both, _, _ = _circle_tracker(imm_prediction_means="cv", imm_prediction_covariance="cv")
+    np.testing.assert_array_equal(cv_means.tracks[0].x, mixture.tracks[0].x)  # the filter is the same
+    (p_mixture,) = mixture.predict_paths(estimates, 20, DT_S, t_s)
+    (p_means,) = cv_means.predict_paths(estimates, 20, DT_S, t_s)
+    (p_both,) = both.predict_paths(estimates, 20, DT_S, t_s)
+    slot = cv_means._order[0]
+    x = cv_means.x[slot, :4, 0]
+    tau = p_means.times_s - cv_means._t[slot]
+    np.testing.assert_allclose(p_means.means_m, x[:2] + tau[:, None] * x[2:], rtol=0, atol=1e-12)  # straight on
+    np.testing.assert_array_equal(p_means.covariances, p_mixture.covariances)  # the mixture's room kept
+    np.testing.assert_array_equal(p_both.means_m, p_means.means_m)
+    assert not np.allclose(p_both.covariances, p_mixture.covariances, rtol=0.1)  # the CV tracker's room
+    assert not np.allclose(p_means.means_m[-1], p_mixture.means_m[-1], atol=1e-3)  # the circle: the modes turn
+
+
 def test_a_bad_prediction_covariance_is_refused_in_one_line():
     with pytest.raises(ValueError, match=r"^imm_prediction_covariance must be one of \('mixture', 'cv'\), got 'CV'$"):
         make_estimator("sdae-imm", imm_prediction_covariance="CV")
     with pytest.raises(ValueError, match="imm_prediction_covariance = 1 is not a string"):
         TrackerSettings(motion_model="imm", imm_prediction_covariance=1)
+    with pytest.raises(ValueError, match=r"^imm_prediction_means must be one of \('mixture', 'cv'\), got 'ct'$"):
+        make_estimator("sdae-imm", imm_prediction_means="ct")
