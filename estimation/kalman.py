@@ -74,11 +74,8 @@ class TrackerSettings:
         adaptive_q: ``"off"`` (the fixed ``accel_psd_m2ps3``), ``"matching"`` or ``"whiteness"``: each
             constant-velocity track adapts its own acceleration PSD q, by covariance matching of its velocity
             corrections (:func:`matched_accel_psd`) or by driving the lag-1 correlation of its whitened innovations
-            to zero (:func:`whiteness_accel_psd`); the predicted paths use each track's q (unless
-            ``adaptive_q_in_predictions`` is off). Unicycle tracks keep the fixed PSDs.
-        adaptive_q_in_predictions: with ``adaptive_q``, whether the predicted paths (``predict_paths``,
-            :func:`predict_filter_paths`) propagate with each track's adapted q (``True``) or with the fixed
-            ``accel_psd_m2ps3`` (``False``: the filter adapts, a planner keeps the room of the nominal q).
+            to zero (:func:`whiteness_accel_psd`); the predicted paths use each track's q. Unicycle tracks keep the
+            fixed PSDs.
         adaptive_q_time_constant_s: time constant of the fading-memory average of the matching [s].
         adaptive_q_min_factor: lower bound of the adapted q, as a multiple of ``accel_psd_m2ps3`` [-].
         adaptive_q_max_factor: upper bound of the adapted q, as a multiple of ``accel_psd_m2ps3`` [-].
@@ -108,7 +105,6 @@ class TrackerSettings:
     imm_prediction_covariance: str = "mixture"
     imm_prediction_means: str = "mixture"
     adaptive_q: str = "off"
-    adaptive_q_in_predictions: bool = True
     adaptive_q_time_constant_s: float = 2.0
     adaptive_q_min_factor: float = 0.25
     adaptive_q_max_factor: float = 16.0
@@ -613,8 +609,7 @@ def predict_filter_paths(
         p = np.array([flt.kf.P for flt in group])
         first = np.maximum(float(times[0]) - np.array([flt.t_s for flt in group]), 0.0)  # may sit before t_s
         if group[0].model == "cv":
-            adapted = group[0].settings.adaptive_q != "off" and group[0].settings.adaptive_q_in_predictions
-            q = np.array([flt.q_psd for flt in group]) if adapted else None
+            q = np.array([flt.q_psd for flt in group]) if group[0].settings.adaptive_q != "off" else None
             means[idx], covs[idx] = _cv_paths(x, p, first, horizon_steps, dt_s, group[0].settings, q)
         else:
             means[idx], covs[idx] = _unicycle_paths(x, p, first, horizon_steps, dt_s, group[0].settings)

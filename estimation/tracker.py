@@ -636,8 +636,7 @@ class EkfTracker(ObstacleEstimator):
                 n, predict = (5, _unicycle_paths) if is_uni else (4, _cv_paths)
                 sl = slots[part]
                 if sl.size:
-                    adapted = self.settings.adaptive_q != "off" and self.settings.adaptive_q_in_predictions
-                    q = (self._q_psd[sl],) if not is_uni and adapted else ()
+                    q = (self._q_psd[sl],) if not is_uni and self.settings.adaptive_q != "off" else ()
                     means[part], covs[part] = predict(self.x[sl, :n, 0], self.P[sl, :n, :n], first[part],
                                                       horizon_steps, dt_s, self.settings, *q)  # fmt: skip
             covs = 0.5 * (covs + covs.swapaxes(-1, -2))

@@ -171,19 +171,6 @@ def test_predicted_paths_use_the_tracks_own_q():
     assert not np.allclose(path.covariances[-1], fixed_q[-1], rtol=1e-3)
 
 
-def test_without_adaptive_q_in_predictions_the_paths_keep_the_fixed_q_and_the_filter_adapts():
-    s = TrackerSettings(adaptive_q="matching", adaptive_q_in_predictions=False)
-    tracker, tracks, flt, t = tracker_run(s)
-    slot = tracker._order[0]
-    assert tracker._q_psd[slot] != pytest.approx(Q0)  # the filter adapted as with the predictions' flag on
-    adapting, *_ = tracker_run(TrackerSettings(adaptive_q="matching"))
-    np.testing.assert_array_equal(tracker.x, adapting.x)
-    path = tracker.predict_paths(tracks, 10, 0.1, t)[0]
-    x, p = tracker.x[slot, :4, 0][None], tracker.P[slot, :4, :4][None]
-    np.testing.assert_allclose(path.covariances, _cv_paths(x, p, np.array([0.1]), 10, 0.1, s)[1][0], rtol=1e-12)
-    np.testing.assert_allclose(path.covariances, predict_filter_paths([flt], 10, 0.1, t)[2][0], rtol=1e-9)
-
-
 @pytest.mark.parametrize(
     "fields",
     [{"adaptive_q": "nis"}, {"adaptive_q": "matching", "motion_model": "imm"}, {"adaptive_q_time_constant_s": 0.0},
