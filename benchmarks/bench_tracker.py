@@ -1,7 +1,9 @@
 """Tracker speed: one ``EkfTracker.step`` and one ``predict_paths`` call with 8 and with 32 confirmed tracks.
 
 Run: ``.venv/bin/python benchmarks/bench_tracker.py [--ticks 500] [--repeats 1] [--tracks 8,32] [--models cv,unicycle]
-[--save out.npz]`` (``--models cv,unicycle,imm`` adds the interacting multiple model of ``estimation.imm``).
+[--save out.npz]`` (``--models cv,unicycle,imm`` adds the interacting multiple model of ``estimation.imm``;
+``imm-cv`` is the IMM predicting a CV tracker's paths from its state, ``imm_prediction_means`` and
+``imm_prediction_covariance`` both ``"cv"``).
 
 Scenario: N obstacles in parallel lanes 3 m apart, each at its own constant velocity, detected every tick
 (0.1 s) with white noise of 0.05 m and in a shuffled order; the tracker (``fixed`` and ``sdae`` R, motion models
@@ -37,6 +39,8 @@ HORIZON_STEPS = 10
 BAR_US = {8: 400.0, 32: 1200.0}  # issue 7 part 6: median tick per track count [us]
 R_NAMES = ("fixed", "sdae")
 MODELS = ("cv", "unicycle")  # the default of --models
+#: --models names beyond the motion models: the tracker settings they stand for
+MODEL_SETTINGS = {"imm-cv": {"motion_model": "imm", "imm_prediction_means": "cv", "imm_prediction_covariance": "cv"}}
 
 
 def scenario(n_ticks: int, seed: int = 0, n_obstacles: int = 8):
@@ -61,7 +65,7 @@ def run(
     r_name: str, model: str, ticks, record: dict | None = None, prefix: str = ""
 ) -> tuple[np.ndarray, np.ndarray, int]:
     """Per-call times [us] of ``step`` and ``predict_paths`` after the warm-up; also the confirmed-track count."""
-    tracker = make_tracker(r_name, motion_model=model)
+    tracker = make_tracker(r_name, **MODEL_SETTINGS.get(model, {"motion_model": model}))
     tracker.reset()
     robot = np.zeros(2)
     t_step, t_pred = [], []
@@ -102,7 +106,8 @@ def main() -> None:
     parser.add_argument("--ticks", type=int, default=500, help="timed ticks per run (after the warm-up)")
     parser.add_argument("--repeats", type=int, default=1, help="runs per configuration (times are pooled)")
     parser.add_argument("--tracks", default="8,32", help="comma-separated obstacle counts")
-    parser.add_argument("--models", default=",".join(MODELS), help="comma-separated motion models (cv, unicycle, imm)")
+    parser.add_argument("--models", default=",".join(MODELS),
+                        help="comma-separated motion models (cv, unicycle, imm, imm-cv)")  # fmt: skip
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--save", default=None, help="write every output of the first run to this .npz")
     args = parser.parse_args()

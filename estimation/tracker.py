@@ -593,6 +593,22 @@ class EkfTracker(ObstacleEstimator):
             out.append(imm_models.predict_path(posterior, first[n] + steps))
         return np.array([m for m, _ in out]), np.array([c for _, c in out])
 
+    def _imm_prediction(self, slots, first, horizon_steps: int, dt_s: float) -> tuple[np.ndarray, np.ndarray]:
+        """Means and covariances of the IMM slots' paths (the mixture's, or a CV tracker's in their place).
+
+        ``imm_prediction_means`` and ``imm_prediction_covariance`` ``"cv"``: that part is the CV prediction of the
+        combined posterior (:func:`_cv_paths`); with both, the mixture prediction is not computed.
+        """
+        s = self.settings
+        cv = (s.imm_prediction_means == "cv", s.imm_prediction_covariance == "cv")
+        if all(cv):  # nothing of the mixture prediction (scalar Python per track) is used
+            return _cv_paths(self.x[slots, :4, 0], self.P[slots, :4, :4], first, horizon_steps, dt_s, s)
+        means, covs = self._imm_paths(slots, first, horizon_steps, dt_s)
+        if any(cv):
+            cv_means, cv_covs = _cv_paths(self.x[slots, :4, 0], self.P[slots, :4, :4], first, horizon_steps, dt_s, s)
+            means, covs = (cv_means if cv[0] else means), (cv_covs if cv[1] else covs)
+        return means, covs
+
     def predict_paths(
         self, tracks: list[TrackEstimate], horizon_steps: int, dt_s: float, t_s: float
     ) -> list[PredictedPath]:
@@ -621,15 +637,7 @@ class EkfTracker(ObstacleEstimator):
             uni = self._unicycle[slots]
             if self._is_imm:
                 parts = []  # every track an IMM: the mixture prediction
-                means[:], covs[:] = self._imm_paths(slots, first, horizon_steps, dt_s)
-                s = self.settings
-                if "cv" in (s.imm_prediction_covariance, s.imm_prediction_means):  # a CV tracker's paths of the state
-                    cv_means, cv_covs = _cv_paths(self.x[slots, :4, 0], self.P[slots, :4, :4], first, horizon_steps,
-                                                  dt_s, s)  # fmt: skip
-                    if s.imm_prediction_covariance == "cv":
-                        covs[:] = cv_covs
-                    if s.imm_prediction_means == "cv":
-                        means[:] = cv_means
+                means[:], covs[:] = self._imm_prediction(slots, first, horizon_steps, dt_s)
             else:
                 parts = [(False, slice(None))] if not uni.any() else [(False, ~uni), (True, uni)]
             for is_uni, part in parts:
