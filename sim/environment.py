@@ -58,6 +58,7 @@ class NavigationPhysics(mujoco.Physics):
         ids = self._mocap_ids
         consecutive = len(ids) > 0 and np.array_equal(ids, np.arange(ids[0], ids[0] + len(ids)))
         self._mocap_rows = slice(int(ids[0]), int(ids[0]) + len(ids)) if consecutive else ids
+        self._rollout_cache: dict[int, _RolloutBuffers] = {}  # per step count, sized for this model
         self.reset_clearance()
 
     # ----- robot ---------------------------------------------------------------------------------------------
@@ -171,10 +172,10 @@ class NavigationPhysics(mujoco.Physics):
         positions for every step come from one vectorised schedule look-up and enter as the rollout's per-step
         controls beside the (constant) wheel commands, and the rollout returns the state after each step, from
         which the clearance of every step is computed after the call. The same ``mj_step`` calls on the same
-        state as a Python loop that sets ``mocap_pos`` and steps (bit-equal, tested), without the loop's ~4 us of
-        Python per step. Sensor evaluation is off inside the rollout; a final ``mj_forward`` computes the sensors
-        once for the state the tick ends in. dm_control's divergence check wraps the call and raises
-        ``PhysicsError`` as usual.
+        state as a Python loop that sets ``mocap_pos`` and steps (bit-equal, tested), without the loop's Python
+        per step (measured: 0.81 -> 0.77 ms a tick of paper scenario 1, raw calls 0.60 ms). Sensor evaluation
+        is off inside the rollout; a final ``mj_forward`` computes the sensors once for the state the tick ends
+        in. dm_control's divergence check wraps the call and raises ``PhysicsError`` as usual.
         """
         model, data = self.model.ptr, self.data.ptr
         moving = self._schedule is not None and len(self._mocap_ids) > 0
@@ -214,10 +215,9 @@ class NavigationPhysics(mujoco.Physics):
 
     def _rollout_buffers(self, nstep: int) -> _RolloutBuffers:
         """The rollout's arrays for ``nstep`` steps (made once per step count and kept)."""
-        cache = self.__dict__.setdefault("_rollout_cache", {})
-        if nstep not in cache:
-            cache[nstep] = _RolloutBuffers(self.model.ptr, nstep, self._root_qpos)
-        return cache[nstep]
+        if nstep not in self._rollout_cache:
+            self._rollout_cache[nstep] = _RolloutBuffers(self.model.ptr, nstep, self._root_qpos)
+        return self._rollout_cache[nstep]
 
 
 class _RolloutBuffers:
