@@ -1,4 +1,5 @@
 import os
+import signal
 
 os.environ.setdefault("MUJOCO_GL", "disable")
 
@@ -25,6 +26,19 @@ radius_m = 0.3
 model = "constant_velocity"
 start = [3.0, 0.0]
 """
+
+
+@pytest.fixture
+def ctrl_c_handled():
+    """Python's own SIGINT handler for the test, whatever this process inherited.
+
+    A test runner started in the background of a non-interactive shell (``cmd &``, nohup) inherits SIGINT
+    ignored, and the code deliberately keeps an ignored SIGINT ignored (a pool worker's): the real-SIGINT cases
+    would then test nothing but that rule.
+    """
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    yield
+    signal.signal(signal.SIGINT, previous)
 
 
 @pytest.fixture

@@ -20,17 +20,7 @@ BASE_ARGS = ["run", "paper_scenario3", "--duration", "2", "--estimator", "ground
 NUM_OBSTACLES = 1  # paper_scenario3 has one moving obstacle
 
 
-@pytest.fixture(autouse=True)
-def ctrl_c_handled():
-    """Python's own SIGINT handler for each test, whatever this process inherited.
-
-    A test runner started in the background of a non-interactive shell (``cmd &``, nohup) inherits SIGINT
-    ignored, and the CLI deliberately keeps an ignored SIGINT ignored (a pool worker's): the real-SIGINT cases
-    would then test nothing but that rule.
-    """
-    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
-    yield
-    signal.signal(signal.SIGINT, previous)
+pytestmark = pytest.mark.usefixtures("ctrl_c_handled")  # Python's own SIGINT handler (conftest.py)
 
 
 def _run(tmp_path, *extra: str) -> tuple[int, dict]:

@@ -121,6 +121,7 @@ class _InterruptedSolver:
         return {"return_status": "NonIpopt_Exception_Thrown"} if self._swallowed else self.solver.stats()
 
 
+@pytest.mark.usefixtures("ctrl_c_handled")
 def test_a_ctrl_c_inside_a_solve_is_raised_once_the_solver_returns():
     mpc = MpcPlanner()
     mpc.reset(EMPTY)
@@ -131,6 +132,7 @@ def test_a_ctrl_c_inside_a_solve_is_raised_once_the_solver_returns():
     assert mpc.statistics()["solver_failures"] == 0
 
 
+@pytest.mark.usefixtures("ctrl_c_handled")
 def test_inside_a_block_that_defers_interrupts_the_solve_counts_the_ctrl_c_and_goes_on():
     """The episode loop defers Ctrl-C to the end of its tick: a solve inside it neither raises nor fails."""
     mpc = MpcPlanner()
