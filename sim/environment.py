@@ -201,8 +201,6 @@ class NavigationPhysics(mujoco.Physics):
                                    buf.control, buf.states, None, None)  # fmt: skip
             finally:
                 model.opt.disableflags = flags
-            if model.nmocap:  # the rollout leaves the last step's inputs in MjData; written again to be explicit
-                data.mocap_pos[:] = buf.mocap[-1]
             _mujoco.mj_forward(model, data)
         robot_xy = buf.robot_xy
         gaps = self._static_map.signed_distance(robot_xy)
