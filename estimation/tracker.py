@@ -600,14 +600,13 @@ class EkfTracker(ObstacleEstimator):
         combined posterior (:func:`_cv_paths`); with both, the mixture prediction is not computed.
         """
         s = self.settings
-        cv = (s.imm_prediction_means == "cv", s.imm_prediction_covariance == "cv")
-        if all(cv):  # nothing of the mixture prediction (scalar Python per track) is used
-            return _cv_paths(self.x[slots, :4, 0], self.P[slots, :4, :4], first, horizon_steps, dt_s, s)
-        means, covs = self._imm_paths(slots, first, horizon_steps, dt_s)
-        if any(cv):
-            cv_means, cv_covs = _cv_paths(self.x[slots, :4, 0], self.P[slots, :4, :4], first, horizon_steps, dt_s, s)
-            means, covs = (cv_means if cv[0] else means), (cv_covs if cv[1] else covs)
-        return means, covs
+        cv_means, cv_covs = s.imm_prediction_means == "cv", s.imm_prediction_covariance == "cv"
+        if cv_means or cv_covs:
+            cv = _cv_paths(self.x[slots, :4, 0], self.P[slots, :4, :4], first, horizon_steps, dt_s, s)
+            if cv_means and cv_covs:  # nothing of the mixture prediction (scalar Python per track) is used
+                return cv
+        mixture = self._imm_paths(slots, first, horizon_steps, dt_s)
+        return (cv[0] if cv_means else mixture[0]), (cv[1] if cv_covs else mixture[1])
 
     def predict_paths(
         self, tracks: list[TrackEstimate], horizon_steps: int, dt_s: float, t_s: float
