@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import sys
 import time
 
 os.environ.setdefault("MUJOCO_GL", "disable")
@@ -30,6 +31,7 @@ import numpy as np  # noqa: E402
 
 import estimation.sdae_r  # noqa: E402, F401 - registers the "sdae" R estimator
 from estimation.interfaces import EstimatorInput, ObstacleTruth  # noqa: E402
+from estimation.models import TRACKER_MODELS  # noqa: E402
 from estimation.tracker import make_tracker  # noqa: E402
 
 DT_S = 0.1
@@ -111,6 +113,9 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--save", default=None, help="write every output of the first run to this .npz")
     args = parser.parse_args()
+    known = (*TRACKER_MODELS, *MODEL_SETTINGS)
+    if unknown := [m for m in args.models.split(",") if m not in known]:
+        parser.error(f"--models: unknown {', '.join(unknown)}; expected some of {', '.join(known)}")
     record = {} if args.save else None
     verdicts = []
     for n_obstacles in (int(n) for n in args.tracks.split(",")):
@@ -146,4 +151,8 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    try:
+        main()
+    except KeyboardInterrupt:
+        print("interrupted: the tables stop at the last finished row (no --save file written)", file=sys.stderr)
+        sys.exit(130)
