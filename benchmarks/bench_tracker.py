@@ -3,7 +3,8 @@
 Run: ``.venv/bin/python benchmarks/bench_tracker.py [--ticks 500] [--repeats 1] [--tracks 8,32] [--models cv,unicycle]
 [--save out.npz]`` (``--models cv,unicycle,imm`` adds the interacting multiple model of ``estimation.imm``;
 ``imm-cv`` is the IMM predicting a CV tracker's paths from its state, ``imm_prediction_means`` and
-``imm_prediction_covariance`` both ``"cv"``).
+``imm_prediction_covariance`` both ``"cv"``; ``cv-aq`` the CV tracker with adaptive process noise,
+``adaptive_q="whiteness"``, and ``cv-aq-huber`` that with ``robust_update="huber"``: the settings of ``sdae-aq``).
 
 Scenario: N obstacles in parallel lanes 3 m apart, each at its own constant velocity, detected every tick
 (0.1 s) with white noise of 0.05 m and in a shuffled order; the tracker (``fixed`` and ``sdae`` R, motion models
@@ -42,7 +43,11 @@ BAR_US = {8: 400.0, 32: 1200.0}  # issue 7 part 6: median tick per track count [
 R_NAMES = ("fixed", "sdae")
 MODELS = ("cv", "unicycle")  # the default of --models
 #: --models names beyond the motion models: the tracker settings they stand for
-MODEL_SETTINGS = {"imm-cv": {"motion_model": "imm", "imm_prediction_means": "cv", "imm_prediction_covariance": "cv"}}
+MODEL_SETTINGS = {
+    "imm-cv": {"motion_model": "imm", "imm_prediction_means": "cv", "imm_prediction_covariance": "cv"},
+    "cv-aq": {"motion_model": "cv", "adaptive_q": "whiteness"},
+    "cv-aq-huber": {"motion_model": "cv", "adaptive_q": "whiteness", "robust_update": "huber"},
+}
 
 
 def scenario(n_ticks: int, seed: int = 0, n_obstacles: int = 8):
@@ -109,7 +114,7 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=1, help="runs per configuration (times are pooled)")
     parser.add_argument("--tracks", default="8,32", help="comma-separated obstacle counts")
     parser.add_argument("--models", default=",".join(MODELS),
-                        help="comma-separated motion models (cv, unicycle, imm, imm-cv)")  # fmt: skip
+                        help="comma-separated models (cv, unicycle, imm, imm-cv, cv-aq, cv-aq-huber)")  # fmt: skip
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--save", default=None, help="write every output of the first run to this .npz")
     args = parser.parse_args()

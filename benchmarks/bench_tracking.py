@@ -8,8 +8,9 @@ paper's, then issue 7's against the hindsight limit), the CPU time per experimen
 ``results.csv``: the ``hindsight`` row's search is the one to watch). Asserts nothing: the bars are measured and
 reported.
 
-Timing: one :class:`estimation.tracker.EkfTracker` tick with 8 confirmed tracks, for the ``fixed`` and ``sdae``
-R estimators (median over 500 ticks after 50 warm-up ticks; the bar is < 1 ms per tick for ``sdae``), and the
+Timing: one :class:`estimation.tracker.EkfTracker` tick with 8 confirmed tracks, for ``fixed``, ``sdae`` and the
+default estimator (``sdae-aq``; median over 500 ticks after 50 warm-up ticks; the bar, < 1 ms per tick, is on the
+default; ``benchmarks/bench_tracker.py`` has issue 7's finer bars), and the
 wall time of training the paper's SDAE configuration once (``train_sdae(TrainingConfig())``).
 """
 
@@ -22,30 +23,27 @@ from pathlib import Path
 
 import numpy as np
 
+from estimation import DEFAULT_ESTIMATOR
 from estimation.interfaces import EstimatorInput
-from estimation.r_estimators import R_ESTIMATORS
-from estimation.tracker import EkfTracker, TrackerSettings, make_tracker
+from estimation.registry import make_estimator
+from estimation.tracker import EkfTracker
 from sim.checkout import benchmark_module
 
 harness = benchmark_module("tracking_harness")  # run as a script, this folder is not importable as a package
 DATA_DIR_ENV = harness.DATA_DIR_ENV
 
 REPO = Path(__file__).resolve().parents[1]
-TICK_BAR_US = 1000.0  # one sdae tracker tick with 8 tracks must take less than this [us]
+TICK_BAR_US = 1000.0  # one tick of the default tracker with 8 tracks must take less than this [us]
 N_TRACKS = 8
 DT_S = 0.1  # control tick [s]
 
 
 def tracker_for(name: str) -> tuple[EkfTracker, str]:
-    """``make_tracker(name)``; an SDAE estimator not (yet) registered is built from ``estimation.sdae_r`` directly."""
-    try:
-        import estimation.sdae_r  # noqa: F401  (registers the network R estimators, once it does)
-    except ImportError:
-        pass
-    if name in R_ESTIMATORS:
-        return make_tracker(name), ""
-    factory = harness.r_estimator_factory(name)  # KeyError when nowhere to be found
-    return EkfTracker(TrackerSettings(), factory), f" ({name!r} not registered: built from estimation.sdae_r)"
+    """The registered tracker ``name`` (``make_estimator``), and a note for the timing line (empty)."""
+    tracker = make_estimator(name)
+    if not isinstance(tracker, EkfTracker):
+        raise KeyError(f"{name!r} is not an EKF tracker")
+    return tracker, ""
 
 
 def tick_cost_us(name: str, n_ticks: int = 500, warmup: int = 50, sigma_m: float = 0.05) -> tuple[float, int, str]:
@@ -131,13 +129,14 @@ def main(argv: list[str] | None = None) -> int:
         print(bar.line())
 
     print(f"\n## Timing (one tracker tick, {N_TRACKS} tracks, median of 500 after 50 warm-up)")
-    for name in ("fixed", "sdae"):
+    for name in dict.fromkeys(("fixed", "sdae", DEFAULT_ESTIMATOR)):
         try:
             us, n_confirmed, note = tick_cost_us(name)
         except KeyError:
             print(f"{name}: not available")
             continue
-        bar = f"  [{'PASS' if us < TICK_BAR_US else 'FAIL'} < {TICK_BAR_US:.0f} us]" if name == "sdae" else ""
+        verdict = "PASS" if us < TICK_BAR_US else "FAIL"
+        bar = f"  [{verdict} < {TICK_BAR_US:.0f} us]" if name == DEFAULT_ESTIMATOR else ""
         print(f"{name}: {us:.0f} us per tick ({us / N_TRACKS:.0f} us per track, {n_confirmed} confirmed){bar}{note}")
     if not args.no_train:
         print(training_seconds())

@@ -1,6 +1,6 @@
 """Why episodes fail: run a block of ``random_mixed`` seeds and describe every collision and timeout.
 
-Run: ``.venv/bin/python benchmarks/planning_failures.py [--seeds 1000:160] [--estimator sdae] [--planner mpc]
+Run: ``.venv/bin/python benchmarks/planning_failures.py [--seeds 1000:160] [--estimator sdae-aq] [--planner mpc]
 [--estimator-settings JSON] [--planner-settings JSON] [--workers 2]``. This is the tool the MPC's settings were
 chosen with. Use it on selection seeds (1000 and up), never on the benchmark's report seeds 0-99.
 ``--seeds`` also takes a list (``--seeds 1023,1054,1057``), e.g. the failed seeds of a run. Re-running those with
@@ -33,6 +33,8 @@ from concurrent.futures import ProcessPoolExecutor
 os.environ.setdefault("MUJOCO_GL", "disable")
 
 import numpy as np  # noqa: E402
+
+from estimation import DEFAULT_ESTIMATOR  # noqa: E402
 
 SCENARIO = "random_mixed"
 
@@ -172,7 +174,7 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", type=_seeds_arg, default="1000:160", metavar="FIRST:COUNT|A,B,C",
                     help="a seed block (default 1000:160, selection seeds) or a list of seeds")  # fmt: skip
-    ap.add_argument("--estimator", default="sdae")
+    ap.add_argument("--estimator", default=DEFAULT_ESTIMATOR)
     ap.add_argument("--planner", default="mpc")
     ap.add_argument("--estimator-settings", type=_settings_table, default={}, metavar="JSON")
     ap.add_argument("--planner-settings", type=_settings_table, default={}, metavar="JSON")

@@ -4,14 +4,15 @@ Two experiments, every episode a full closed loop (``sim.episode.run_episode``: 
 the predictor, the planner) that goes on after a contact (``end_on_collision=False``), so an episode ends at the
 goal or at the scenario's time limit:
 
-* ``paper``: every planner with the ``sdae`` predictor on ``paper_scenario1/2/3`` (``paper_seeds`` seeds each) and
-  on ``narrow_passage`` (``narrow_seeds`` seeds: "robustness in narrow passages" is k of n reached without a
-  collision). Reported beside the paper's Table 4 (computation time in MATLAB, robustness yes/no).
+* ``paper``: every planner with the default predictor (``estimation.DEFAULT_ESTIMATOR``, ``sdae-aq``) on
+  ``paper_scenario1/2/3`` (``paper_seeds`` seeds each) and on ``narrow_passage`` (``narrow_seeds`` seeds:
+  "robustness in narrow passages" is k of n reached without a collision). Reported beside the paper's Table 4
+  (computation time in MATLAB, robustness yes/no).
 * ``random``: ``episodes`` scenarios of ``random_mixed`` (``sim.generate``, kind ``mixed``), episode seeds
   0..episodes-1 (planner tuning uses seeds 1000-1999, so the two never meet). Grid: the sweep planner (``mpc``) with
-  every predictor (``ground-truth-future``, ``ground-truth``, ``sdae``, ``fixed``, ``raw-cv``), and every other
-  planner with ``sdae``. Every cell of a seed runs the same scenario, so cells are compared pairwise (McNemar's
-  exact test on the discordant seeds).
+  every predictor (``ground-truth-future``, ``ground-truth``, ``sdae-aq``, ``sdae`` (the paper's SDAE-EKF, fixed q),
+  ``fixed``, ``raw-cv``), and every other planner with ``sdae-aq``. Every cell of a seed runs the same scenario,
+  so cells are compared pairwise (McNemar's exact test on the discordant seeds).
 
 An episode is a pure function of its :class:`Trial` (scenario file, seed, planner, predictor, duration), run in
 worker processes; an episode that raises becomes a ``failed`` row with its error text and the benchmark goes on.
@@ -48,6 +49,7 @@ import numpy as np
 from scipy import stats
 
 from benchmarks.markdown import markdown_document, markdown_table
+from estimation import DEFAULT_ESTIMATOR
 from sim.config import SCENARIO_DIR
 
 PAPER_SCENARIOS = ("paper_scenario1", "paper_scenario2", "paper_scenario3")
@@ -56,7 +58,7 @@ RANDOM_SCENARIO = "random_mixed"
 #: planners the benchmark knows how to label, in table order (any other registered planner follows them)
 KNOWN_PLANNERS = ("mpc", "prm", "hybrid-astar", "apf", "decision", "dwa", "go-to-goal")
 #: predictors of the sweep, best information first
-PREDICTORS = ("ground-truth-future", "ground-truth", "sdae", "fixed", "raw-cv")
+PREDICTORS = ("ground-truth-future", "ground-truth", DEFAULT_ESTIMATOR, "sdae", "fixed", "raw-cv")
 TUNING_SEEDS = (1000, 1999)  # planner tuning uses these episode seeds (inclusive); the benchmark never does
 CONFIDENCE = 0.95  # of every interval
 TIMING_COLUMNS = ("planner_ms_median", "planner_ms_p95", "planner_ms_max", "planner_total_s", "wall_time_s")
@@ -74,7 +76,8 @@ PLANNER_LABELS = {
 PREDICTOR_LABELS = {
     "ground-truth-future": "true future (the limit)",
     "ground-truth": "true state, CV prediction",
-    "sdae": "SDAE-EKF",
+    "sdae-aq": "SDAE-EKF, adaptive Q (default)",
+    "sdae": "SDAE-EKF (paper: fixed q)",
     "fixed": "conventional KF (fixed R)",
     "raw-cv": "raw detections, CV",
 }
@@ -133,16 +136,17 @@ class Bar:
     check: str
     threshold: float = 0.0
     planner: str = "mpc"
-    predictor: str = "sdae"
+    predictor: str = DEFAULT_ESTIMATOR
     reference: str = ""
 
 
 DEFAULT_BARS = (
-    Bar("mpc+sdae success >= 97%", "success_at_least", 0.97),
-    Bar("mpc+sdae collision-free >= 98%", "collision_free_at_least", 0.98),
-    Bar("mpc+sdae success within 2 points of ground-truth-future", "within_points", 0.02,
+    Bar(f"mpc+{DEFAULT_ESTIMATOR} success >= 97%", "success_at_least", 0.97),
+    Bar(f"mpc+{DEFAULT_ESTIMATOR} collision-free >= 98%", "collision_free_at_least", 0.98),
+    Bar(f"mpc+{DEFAULT_ESTIMATOR} success within 2 points of ground-truth-future", "within_points", 0.02,
         reference="ground-truth-future"),
-    Bar("mpc+sdae success ahead of every baseline planner (with sdae)", "ahead_of_baselines"),
+    Bar(f"mpc+{DEFAULT_ESTIMATOR} success ahead of every baseline planner (with {DEFAULT_ESTIMATOR})",
+        "ahead_of_baselines"),
     Bar("mpc planner time per episode <= hybrid-astar's", "time_at_most", reference="hybrid-astar"),
 )  # fmt: skip
 
@@ -172,7 +176,7 @@ class PlanningBenchSettings:
     planners: tuple[str, ...] | None = None
     predictors: tuple[str, ...] = PREDICTORS
     sweep_planner: str = "mpc"
-    baseline_predictor: str = "sdae"
+    baseline_predictor: str = DEFAULT_ESTIMATOR
     max_duration_s: float | None = None
     workers: int = field(default_factory=lambda: min(2, os.cpu_count() or 1))
     bars: tuple[Bar, ...] = DEFAULT_BARS

@@ -56,7 +56,7 @@ import numpy as np
 from scipy import stats
 
 from benchmarks.markdown import markdown_document, markdown_table
-from estimation import models
+from estimation import DEFAULT_ESTIMATOR, models
 from estimation.metrics import chi2_average_bounds, pcrb_position_rmse, tracking_metrics
 from estimation.noise import (
     CLUTTER_PROBABILITY,
@@ -1262,17 +1262,20 @@ def _worst_four(cells: list[str]) -> str:
     return ", ".join(worst[:4]) + (", ..." if len(worst) > 4 else "")
 
 
-def bar_hindsight(table: ResultTable, tolerance: float = 0.05, fixed_slack: float = 0.02) -> BarVerdict:
-    """Bar (issue 7): sdae within ``tolerance`` of hindsight in every cell, never ``fixed_slack`` worse than fixed."""
+def bar_hindsight(
+    table: ResultTable, tolerance: float = 0.05, fixed_slack: float = 0.02, subject: str = DEFAULT_ESTIMATOR
+) -> BarVerdict:
+    """Bar (issue 7): ``subject`` (the default estimator's row) within ``tolerance`` of hindsight in every cell, never
+    ``fixed_slack`` worse than fixed."""
     over, behind = [], []
     for key in table.cells:
-        ratio = hindsight_ratio(table, key, "sdae")
-        vs_fixed = table.mean(key, "sdae", "rmse") / table.mean(key, "fixed", "rmse")
+        ratio = hindsight_ratio(table, key, subject)
+        vs_fixed = table.mean(key, subject, "rmse") / table.mean(key, "fixed", "rmse")
         if not ratio <= 1.0 + tolerance:
             over.append(f"{key[0]} {cell_label(key)} {ratio:.3f}")
         if not vs_fixed <= 1.0 + fixed_slack:
             behind.append(f"{key[0]} {cell_label(key)} {vs_fixed:.3f}")
-    name = (f"sdae RMSE within {100 * tolerance:.0f}% of hindsight in every cell and never more than "
+    name = (f"{subject} RMSE within {100 * tolerance:.0f}% of hindsight in every cell and never more than "
             f"{100 * fixed_slack:.0f}% above fixed")  # fmt: skip
     detail = (f"{len(over)}/{len(table.cells)} cells above hindsight +{100 * tolerance:.0f}%"
               + (f" (worst: {_worst_four(over)})" if over else "")
@@ -1281,28 +1284,32 @@ def bar_hindsight(table: ResultTable, tolerance: float = 0.05, fixed_slack: floa
     return BarVerdict(name, not over and not behind and bool(table.cells), detail)
 
 
-def bar_limit_peers(table: ResultTable, rows) -> BarVerdict:
-    """Bar (issue 7): sdae's geometric mean of RMSE / hindsight over all cells below every classical adaptive peer."""
+def bar_limit_peers(table: ResultTable, rows, subject: str = DEFAULT_ESTIMATOR) -> BarVerdict:
+    """Bar (issue 7): ``subject``'s geometric mean of RMSE / hindsight over all cells below every classical adaptive
+    peer."""
     ran = {r.key for r in rows}
-    score = {k: geometric_mean([hindsight_ratio(table, c, k) for c in table.cells]) for k in ("sdae", *LIMIT_PEERS)}
+    score = {k: geometric_mean([hindsight_ratio(table, c, k) for c in table.cells]) for k in (subject, *LIMIT_PEERS)}
     peers = [k for k in LIMIT_PEERS if k in ran]
-    ok = all(score["sdae"] < score[k] for k in peers) and bool(peers)
-    detail = f"sdae {score['sdae']:.3f} vs " + ", ".join(f"{k} {score[k]:.3f}" for k in peers)
-    return BarVerdict("geometric mean of RMSE / hindsight: sdae below " + ", ".join(peers), ok, detail)
+    ok = all(score[subject] < score[k] for k in peers) and bool(peers) and subject in ran
+    detail = f"{subject} {score[subject]:.3f} vs " + ", ".join(f"{k} {score[k]:.3f}" for k in peers)
+    return BarVerdict(f"geometric mean of RMSE / hindsight: {subject} below " + ", ".join(peers), ok, detail)
 
 
-def bar_eth_native(table: ResultTable, settings: BenchmarkSettings, gain: float = 0.10) -> BarVerdict:
-    """Bar (issue 7): on ETH/UCY at 0.4 s sdae RMSE and 2 s FDE at least ``gain`` below the fixed-R filter's."""
+def bar_eth_native(
+    table: ResultTable, settings: BenchmarkSettings, gain: float = 0.10, subject: str = DEFAULT_ESTIMATOR
+) -> BarVerdict:
+    """Bar (issue 7): on ETH/UCY at 0.4 s ``subject``'s RMSE and 2 s FDE at least ``gain`` below the fixed-R
+    filter's."""
     parts, ok = [], True
     fde = f"fde_{max(PREDICTION_HORIZONS_S):g}s"
     for key in eth_keys(settings, "eth-ucy-0.4"):
         if key not in table.cells:
             continue
         for metric in ("rmse", fde):
-            change = table.mean(key, "sdae", metric) / table.mean(key, "fixed", metric) - 1.0
+            change = table.mean(key, subject, metric) / table.mean(key, "fixed", metric) - 1.0
             ok &= bool(change <= -gain)
             parts.append(f"{key[2]} {METRIC_LABELS.get(metric, metric.upper())} {100 * change:+.1f}%")
-    name = f"ETH/UCY at 0.4 s: sdae RMSE and 2 s FDE >= {100 * gain:.0f}% below fixed (sdae/fixed - 1)"
+    name = f"ETH/UCY at 0.4 s: {subject} RMSE and 2 s FDE >= {100 * gain:.0f}% below fixed ({subject}/fixed - 1)"
     return BarVerdict(name, ok and bool(parts), "; ".join(parts) or "no data")
 
 

@@ -2,8 +2,10 @@
 
 Each id of a measurement log is filtered on its own time stamps (missing rows are gaps the filter predicts
 across), with any estimator chosen by name: an R estimator name (``fixed``, ``oracle``, ``sage-husa``,
-``innovation``, ``vb``, ``sdae``, ``sdae-paper``, ``dae``, ...) runs the EKF with that R; ``pf`` runs the particle
-filter with the fixed nominal R. Where the truth is known, metrics follow (:func:`estimation.metrics.tracking_metrics`).
+``innovation``, ``vb``, ``sdae``, ``sdae-paper``, ``dae``, ...) runs the EKF with that R; ``sdae-aq`` (the default
+of ``sdaenav track``) the EKF with the SDAE R and adaptive process noise (``adaptive_q="whiteness"``); ``pf`` runs
+the particle filter with the fixed nominal R. Where the truth is known, metrics follow
+(:func:`estimation.metrics.tracking_metrics`).
 
 Large logs: the EKF estimators filter all ids of a batch in lockstep
 (:mod:`estimation.trajectory_filter`), batches of about :data:`BATCH_ROWS` samples follow each other, and
@@ -22,7 +24,7 @@ from typing import Any
 import numpy as np
 
 from estimation.noise import colored_noise
-from estimation.registry import NETWORK_R_NAMES
+from estimation.registry import ADAPTIVE_Q_TRACKER_NAMES, NETWORK_R_NAMES, VARIANT_R_NAMES, VARIANT_SETTINGS
 
 #: {id: (times (T,), positions (T, 2))}
 Tracks = dict[int, tuple[np.ndarray, np.ndarray]]
@@ -35,7 +37,14 @@ def offline_estimator_names() -> list[str]:
     """Every name ``track_all`` accepts."""
     from estimation.r_estimators import R_ESTIMATORS
 
-    return sorted(set(R_ESTIMATORS) | set(NETWORK_R_NAMES) | {"pf"})
+    return sorted(set(R_ESTIMATORS) | set(NETWORK_R_NAMES) | set(ADAPTIVE_Q_TRACKER_NAMES) | {"pf"})
+
+
+def _filter_settings(name: str):
+    """The TrackerSettings of estimator ``name`` offline: the defaults, with a variant's own fields over them."""
+    from estimation.kalman import TrackerSettings
+
+    return TrackerSettings(**VARIANT_SETTINGS.get(name, {}))
 
 
 def add_noise(tracks: Tracks, kind: str, sigma_m: float, rng: np.random.Generator) -> Tracks:
@@ -71,11 +80,13 @@ class TrackOutput:
 
 
 def _r_estimator(name: str, r_settings: dict[str, Any] | None = None):
+    """A fresh R estimator of estimator ``name`` (a variant's own R estimator; ``pf``: the fixed R)."""
     from estimation.r_estimators import make_r_estimator
 
-    if name in NETWORK_R_NAMES:
+    r_name = VARIANT_R_NAMES.get(name, name)
+    if r_name in NETWORK_R_NAMES:
         import estimation.sdae_r  # noqa: F401  (registers the network R estimators)
-    return make_r_estimator("fixed" if name == "pf" else name, **(r_settings or {}))
+    return make_r_estimator("fixed" if r_name == "pf" else r_name, **(r_settings or {}))
 
 
 def _truth_at(truth: Tracks, track_id: int, times: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
@@ -188,7 +199,8 @@ def _batch_runner(run, measurements, estimator, nominal, true_sigma, model, r_se
 
     batch = filter_trajectories(
         [measurements[i] for i in run], _r_estimator(estimator, r_settings), model=model, nominal_sigma_m=nominal,
-        true_sigma_m=true_sigma, r_factory=lambda: _r_estimator(estimator, r_settings), on_step=advance,
+        true_sigma_m=true_sigma, settings=_filter_settings(estimator),
+        r_factory=lambda: _r_estimator(estimator, r_settings), on_step=advance,
     )  # fmt: skip
     return [batch.track(n) for n in range(len(run))]
 

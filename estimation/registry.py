@@ -16,6 +16,7 @@ from __future__ import annotations
 from collections.abc import Callable
 from typing import Any
 
+from estimation import DEFAULT_ESTIMATOR  # noqa: F401  (re-exported: the registry is where users look)
 from estimation.factories import FactoryRegistry
 from estimation.interfaces import GroundTruthEstimator, ObstacleEstimator
 
@@ -31,6 +32,11 @@ IMM_TRACKER_NAMES = {"sdae-imm": "sdae"}
 ADAPTIVE_Q_TRACKER_NAMES = {"sdae-aq": "sdae"}
 #: every registered tracker variant: name -> the R estimator it runs
 VARIANT_R_NAMES = {**IMM_TRACKER_NAMES, **ADAPTIVE_Q_TRACKER_NAMES}
+#: the TrackerSettings fields each variant sets over the defaults
+VARIANT_SETTINGS: dict[str, dict[str, Any]] = {
+    **{n: {"motion_model": "imm"} for n in IMM_TRACKER_NAMES},
+    **{n: {"adaptive_q": "whiteness"} for n in ADAPTIVE_Q_TRACKER_NAMES},
+}
 
 
 def network_r_name(name: str) -> str | None:
@@ -80,8 +86,7 @@ ESTIMATORS: FactoryRegistry[ObstacleEstimator] = FactoryRegistry(
         "ground-truth": GroundTruthEstimator,
         **{n: _predictor_factory(c) for n, c in PREDICTOR_CLASSES.items()},
         **{n: _tracker_factory(n) for n in CLASSICAL_R_NAMES + NETWORK_R_NAMES},
-        **{n: _tracker_factory(r, n, motion_model="imm") for n, r in IMM_TRACKER_NAMES.items()},
-        **{n: _tracker_factory(r, n, adaptive_q="whiteness") for n, r in ADAPTIVE_Q_TRACKER_NAMES.items()},
+        **{n: _tracker_factory(r, n, **VARIANT_SETTINGS[n]) for n, r in VARIANT_R_NAMES.items()},
     },
 )
 register_estimator = ESTIMATORS.register

@@ -17,6 +17,8 @@ import threading
 from collections.abc import Sequence
 from pathlib import Path
 
+from estimation import DEFAULT_ESTIMATOR
+
 EXIT_USAGE = 2
 EXIT_INTERRUPTED = 130  # 128 + SIGINT, what shells report for Ctrl-C
 MAX_SEED = 2**63 - 1  # seeds are non-negative 64-bit integers (as a scenario's ``seed``)
@@ -171,7 +173,9 @@ def _parser() -> argparse.ArgumentParser:
     track.add_argument("--noise", default="white:0.1", metavar="KIND:SIGMA", help="noise added to --trajectory")
     track.add_argument("--nominal-sigma", type=float, default=None, metavar="S",
                        help="the sensor's datasheet sigma [m] (default: the --noise sigma, or 0.1)")  # fmt: skip
-    track.add_argument("--estimator", default="sdae", help="R estimator name or pf (default: sdae)")
+    track.add_argument("--estimator", default=DEFAULT_ESTIMATOR,
+                       help=f"R estimator name, sdae-aq (SDAE R, adaptive Q) or pf (default: {DEFAULT_ESTIMATOR})",
+                       )  # fmt: skip
     track.add_argument("--model", choices=("cv", "unicycle"), default="cv", help="filter motion model")
     track.add_argument("--checkpoint", type=Path, default=None, metavar="FILE",
                        help="SDAE/DAE checkpoint for the network estimators (default: the shipped one)")  # fmt: skip

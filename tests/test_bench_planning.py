@@ -9,6 +9,7 @@ import pytest
 from conftest import SCENARIO_DIR
 
 from benchmarks import planning_harness as bp
+from estimation import DEFAULT_ESTIMATOR
 from planning.registry import PLANNER_CLASSES
 from sim.cli import main
 from sim.generate import expand_generator, obstacle_path, start_goal_connected
@@ -147,9 +148,9 @@ def _fake(planner: str, predictor: str, successes: list[bool], planner_s: float 
 
 
 def test_bars_measure_the_random_cells():
-    sdae = _fake("mpc", "sdae", [True] * 19 + [False])
+    sdae = _fake("mpc", DEFAULT_ESTIMATOR, [True] * 19 + [False])
     limit = _fake("mpc", "ground-truth-future", [True] * 20)
-    apf = _fake("apf", "sdae", [True] * 10 + [False] * 10, planner_s=0.5)
+    apf = _fake("apf", DEFAULT_ESTIMATOR, [True] * 10 + [False] * 10, planner_s=0.5)
     verdicts = {v.name: v for v in bp.evaluate_bars(bp.DEFAULT_BARS, bp.ResultIndex(sdae + limit + apf))}
     by_check = {bar.check: verdicts[bar.name] for bar in bp.DEFAULT_BARS}
     assert by_check["success_at_least"].passed is False and "19/20" in by_check["success_at_least"].detail
@@ -171,9 +172,12 @@ NON_TIMING = [c for c in bp.CSV_COLUMNS if c not in bp.TIMING_COLUMNS]
 def quick_report(tmp_path_factory):
     out = tmp_path_factory.mktemp("bench_planning")
     settings = bp.PlanningBenchSettings.quick(
-        planners=("go-to-goal",), sweep_planner="go-to-goal", predictors=("ground-truth", "sdae"), workers=2
+        planners=("go-to-goal",),
+        sweep_planner="go-to-goal",
+        predictors=("ground-truth", DEFAULT_ESTIMATOR),
+        workers=2,
     )
-    failing = bp.Trial("random", str(MIXED), 0, "no-such-planner", "sdae", 3.0)
+    failing = bp.Trial("random", str(MIXED), 0, "no-such-planner", DEFAULT_ESTIMATOR, 3.0)
     return bp.run_planning_benchmark(out, settings, progress=False, extra_trials=[failing])
 
 
@@ -213,7 +217,7 @@ def test_rows_are_the_same_for_the_same_trial_in_any_process(quick_report):
 
 def test_paired_comparison_uses_the_same_seeds(quick_report):
     index = bp.ResultIndex(quick_report.results)
-    pairs = index.paired(("go-to-goal", "sdae"), ("go-to-goal", "ground-truth"), "success")
+    pairs = index.paired(("go-to-goal", DEFAULT_ESTIMATOR), ("go-to-goal", "ground-truth"), "success")
     assert len(pairs) == 2
     assert all(a == b for a, b in pairs)  # go-to-goal ignores the predictions: identical outcomes
 
@@ -221,19 +225,21 @@ def test_paired_comparison_uses_the_same_seeds(quick_report):
 def test_every_shipped_planner_runs_a_short_benchmark_episode():
     # the shipped ones, not whatever other test files registered in this process (a scripted or raising planner)
     shipped = tuple(PLANNER_CLASSES)
-    planners, _, missing = bp.available_components(bp.PlanningBenchSettings(planners=shipped, predictors=("sdae",)))
+    settings = bp.PlanningBenchSettings(planners=shipped, predictors=(DEFAULT_ESTIMATOR,))
+    planners, _, missing = bp.available_components(settings)
     assert "go-to-goal" in planners
     assert set(planners) | {k.removeprefix("planner ") for k in missing} == set(shipped)
     for planner in planners:
-        result = bp.run_trial(bp.Trial("paper", str(SCENARIO_DIR / "paper_scenario3.toml"), 0, planner, "sdae", 3.0))
+        trial = bp.Trial("paper", str(SCENARIO_DIR / "paper_scenario3.toml"), 0, planner, DEFAULT_ESTIMATOR, 3.0)
+        result = bp.run_trial(trial)
         assert result.ok, f"{planner}: {result.row['error']}"
         assert result.row["ticks"] >= 30, planner
 
 
 def test_cli_bench_planning_quick(tmp_path, capsys):
     out = tmp_path / "bench"
-    argv = ["bench", "planning", "--quick", "--planners", "go-to-goal", "--predictors", "sdae", "--episodes", "1",
-            "--workers", "1", "--out", str(out)]  # fmt: skip
+    argv = ["bench", "planning", "--quick", "--planners", "go-to-goal", "--predictors", DEFAULT_ESTIMATOR,
+            "--episodes", "1", "--workers", "1", "--out", str(out)]  # fmt: skip
     assert main(argv) == 0
     text = capsys.readouterr().out
     assert sum(text.count(word) for word in ("PASS", "FAIL", "N/A")) == len(bp.DEFAULT_BARS)

@@ -4,11 +4,22 @@ import numpy as np
 import pytest
 
 import estimation.sdae_r  # noqa: F401 - registers the network R estimators
-from estimation.offline import ESTIMATE_COLUMNS, TrackOutput, add_noise, estimate_lines, track_all, write_estimates
+from estimation import DEFAULT_ESTIMATOR
+from estimation.offline import (
+    ESTIMATE_COLUMNS,
+    TrackOutput,
+    add_noise,
+    estimate_lines,
+    offline_estimator_names,
+    track_all,
+    write_estimates,
+)
 from estimation.r_estimators import make_r_estimator
-from estimation.tracker import filter_trajectory
+from estimation.registry import VARIANT_R_NAMES, VARIANT_SETTINGS
+from estimation.tracker import TrackerSettings, filter_trajectory
 
-CHEAP = ["fixed", "oracle", "sage-husa", "innovation", "vb", "sdae", "sdae-paper", "dae", "dae-paper", "sdae-sgd"]
+CHEAP = ["fixed", "oracle", "sage-husa", "innovation", "vb", "sdae", "sdae-paper", "dae", "dae-paper", "sdae-sgd",
+         "sdae-aq"]  # fmt: skip
 NOMINAL_M, TRUE_M = 0.1, 0.08
 
 
@@ -31,7 +42,9 @@ def per_id_csv(meas, name, path):
     out = TrackOutput(name)
     for i, (t, z) in sorted(meas.items()):
         if len(t) >= 2:
-            out.estimates[i] = filter_trajectory(t, z, "cv", make_r_estimator(name), nominal_sigma_m=NOMINAL_M,
+            r_estimator = make_r_estimator(VARIANT_R_NAMES.get(name, name))
+            settings = TrackerSettings(**VARIANT_SETTINGS.get(name, {}))  # sdae-aq: adaptive_q="whiteness"
+            out.estimates[i] = filter_trajectory(t, z, "cv", r_estimator, settings, nominal_sigma_m=NOMINAL_M,
                                                  true_sigma_m=TRUE_M)  # fmt: skip
     write_estimates(path, out)
     return path.read_text()
@@ -56,6 +69,18 @@ def test_batched_estimates_equal_the_per_id_filter(tmp_path, log, name):
     np.testing.assert_array_equal(np.isnan(a), np.isnan(b))
     np.testing.assert_allclose(a, b, rtol=1e-9, atol=0)
     assert out.num_filtered == 8 and out.estimates == {} and out.metrics["num_tracks"] == 8
+
+
+def test_the_default_estimator_is_tracked_offline_with_its_adaptive_process_noise(log):
+    truth, meas = log
+    assert DEFAULT_ESTIMATOR in offline_estimator_names()
+    default = track_all(meas, DEFAULT_ESTIMATOR, NOMINAL_M, truth=truth, true_sigma_m=TRUE_M)
+    paper = track_all(meas, "sdae", NOMINAL_M, truth=truth, true_sigma_m=TRUE_M)
+    # the same SDAE R and start, another q once the whiteness test has innovations to read: the states part
+    assert default.estimates.keys() == paper.estimates.keys()
+    for i, mine in default.estimates.items():
+        np.testing.assert_array_equal(mine.x[0], paper.estimates[i].x[0])
+    assert not all(np.allclose(mine.x, paper.estimates[i].x) for i, mine in default.estimates.items())
 
 
 def test_streamed_and_kept_outputs_agree_and_batch_size_does_not_matter(tmp_path, log):
