@@ -182,3 +182,18 @@ def test_a_bar_names_the_worst_cells_first_and_says_when_there_are_more():
     cells = [f"exp cell{k} {r:.3f}" for k, r in enumerate([1.03, 1.20, 1.05, 1.151, 1.04])]
     assert bt._worst_four(cells) == "exp cell1 1.200, exp cell3 1.151, exp cell2 1.050, exp cell4 1.040, ..."
     assert bt._worst_four(cells[:2]) == "exp cell1 1.200, exp cell0 1.030"
+
+
+def test_issue_7_bars_judge_the_default_estimator_not_the_papers_sdae():
+    """The limit bars read the row of ``DEFAULT_ESTIMATOR`` (``sdae-aq``): here it is at the limit, ``sdae`` far off."""
+    from estimation import DEFAULT_ESTIMATOR
+
+    rmse = {"hindsight": 1.0, DEFAULT_ESTIMATOR: 1.01, "fixed": 1.02, "sdae": 1.5}  # every other row 1.2
+    cell = bt.Cell("matched", "linear", "white", 0.05, 0.05, (0, 1))
+    records = [(row.key, seed, "rmse", rmse.get(row.key, 1.2) + 1e-3 * seed) for row in bt.ROWS for seed in (0, 1)]
+    table = bt.ResultTable([bt.CellResult(cell, records)])
+    limit = bt.bar_hindsight(table)
+    assert limit.passed and DEFAULT_ESTIMATOR in limit.name
+    peers = bt.bar_limit_peers(table, bt.ROWS)
+    assert peers.passed and peers.detail.startswith(f"{DEFAULT_ESTIMATOR} 1.0")
+    assert not bt.bar_hindsight(table, subject="sdae").passed  # the paper's sdae, 50 % above the limit
