@@ -42,8 +42,7 @@ def main(argv: list[str] | None = None) -> int:
                            ("predictors", _names(args.predictors)))
         if value is not None
     }  # fmt: skip
-    settings_type = harness.PlanningBenchSettings
-    settings = settings_type.quick(**changes) if args.quick else settings_type(**changes)
+    settings = harness.PlanningBenchSettings.for_run(args.quick, **changes)
     report = harness.run_planning_benchmark(args.out, settings, progress=not args.no_progress)
     print(report.tables_md)
     print("## Bars")

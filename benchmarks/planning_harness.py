@@ -189,6 +189,11 @@ class PlanningBenchSettings:
         values: dict[str, Any] = dict(episodes=2, paper_seeds=1, narrow_seeds=1, max_duration_s=8.0)
         return cls(**(values | overrides))
 
+    @classmethod
+    def for_run(cls, quick: bool, **overrides: Any) -> PlanningBenchSettings:
+        """The settings of a ``--quick`` run or of the full one, with ``overrides`` (the command lines' flags)."""
+        return cls.quick(**overrides) if quick else cls(**overrides)
+
     def scenario_file(self, name: str) -> Path:
         """The file of the scenario called ``name``."""
         return self.scenario_dir / f"{name}.toml"

@@ -358,8 +358,7 @@ def cmd_bench_planning(args: argparse.Namespace) -> int:
     predictors = _name_list(args.predictors, "--predictors", estimator_names(), harness.PREDICTORS)
     if predictors is not None:
         changes["predictors"] = predictors
-    settings_type = harness.PlanningBenchSettings
-    settings = settings_type.quick(**changes) if args.quick else settings_type(**changes)
+    settings = harness.PlanningBenchSettings.for_run(args.quick, **changes)
     out = output_dir(args.out or Path("bench_out/planning"))
     report = harness.run_planning_benchmark(out, settings, progress=True)
     for bar in report.bars:
