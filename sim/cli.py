@@ -199,7 +199,7 @@ def _parser() -> argparse.ArgumentParser:
                        help="planning: planners to run (default: every registered one)")  # fmt: skip
     bench.add_argument("--predictors", default=None, metavar="A,B",
                        help="planning: predictors of the mpc sweep (default: ground-truth-future, ground-truth, "
-                       "sdae, fixed, raw-cv)")  # fmt: skip
+                       f"{DEFAULT_ESTIMATOR}, sdae, fixed, raw-cv)")  # fmt: skip
     bench.add_argument("--out", type=Path, default=None, metavar="DIR",
                        help="output folder (default: out/bench_tracking, or bench_out/planning)")  # fmt: skip
     bench.add_argument("--data-dir", type=Path, default=None, metavar="DIR",

@@ -198,3 +198,15 @@ def test_an_unknown_key_in_a_planner_sub_table_is_named(tmp_path, capsys):
     path.write_text(text)
     assert main(["run", str(path), "--out", str(tmp_path / "o"), "--no-record"]) == 2
     assert "shield.look_ahead_s is unknown" in capsys.readouterr().err
+
+
+def test_bench_help_names_the_planning_harness_default_predictors(capsys, monkeypatch):
+    """The --predictors help lists the predictors the planning benchmark runs when the flag is not given."""
+    from sim.checkout import benchmark_module
+
+    harness = benchmark_module("planning_harness")
+    monkeypatch.setenv("COLUMNS", "400")  # argparse wraps at hyphens otherwise
+    assert main(["bench", "--help"]) == 0
+    text = capsys.readouterr().out
+    listed = text.split("planning: predictors of the mpc sweep (default: ")[1].split(")")[0]
+    assert [name.strip() for name in listed.split(",")] == list(harness.PREDICTORS)
