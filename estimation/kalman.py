@@ -77,7 +77,8 @@ class TrackerSettings:
             to zero (:func:`whiteness_accel_psd`); the predicted paths use each track's q. Unicycle tracks keep the
             fixed PSDs.
         adaptive_q_time_constant_s: time constant of the fading-memory average of the matching [s].
-        adaptive_q_min_factor: lower bound of the adapted q, as a multiple of ``accel_psd_m2ps3`` [-].
+        adaptive_q_min_factor: lower bound of the adapted q, as a multiple of ``accel_psd_m2ps3`` [-] (0.05 and
+            the gain 2 were chosen on selection seeds and tracks, see the README; before, 0.25 and 1).
         adaptive_q_max_factor: upper bound of the adapted q, as a multiple of ``accel_psd_m2ps3`` [-].
         adaptive_q_whiteness_gain: gain kappa of the ``"whiteness"`` law: ln q moves by kappa per time constant at a
             lag-1 correlation of one [-].
@@ -106,9 +107,9 @@ class TrackerSettings:
     imm_prediction_means: str = "mixture"
     adaptive_q: str = "off"
     adaptive_q_time_constant_s: float = 2.0
-    adaptive_q_min_factor: float = 0.25
+    adaptive_q_min_factor: float = 0.05
     adaptive_q_max_factor: float = 16.0
-    adaptive_q_whiteness_gain: float = 1.0
+    adaptive_q_whiteness_gain: float = 2.0
     robust_update: str = "off"
     robust_huber_threshold: float = 2.5
     robust_student_dof: float = 4.0

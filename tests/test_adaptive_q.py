@@ -62,7 +62,8 @@ def test_adapted_q_settles_near_the_true_psd(q_true, method):
 @pytest.mark.parametrize("method", METHODS)
 def test_adapted_q_falls_on_a_straighter_target_and_stays_inside_its_bounds(method):
     q = np.concatenate([adapted_q(0.02, 0.1, s, method)[0] for s in range(2)])
-    assert q.min() >= 0.25 * Q0 - 1e-12 and q.max() <= 16.0 * Q0 + 1e-12
+    bounds = TrackerSettings()
+    assert q.min() >= bounds.adaptive_q_min_factor * Q0 - 1e-12 and q.max() <= bounds.adaptive_q_max_factor * Q0 + 1e-12
     assert np.median(q[len(q) // 2 :]) < 0.5 * Q0
 
 
