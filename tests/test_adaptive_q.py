@@ -190,3 +190,20 @@ def test_sdae_aq_is_the_sdae_tracker_with_whiteness_adaptation():
     tracker = make_estimator("sdae-aq")
     assert tracker.settings.adaptive_q == "whiteness" and tracker.name == "ekf-sdae-aq"
     assert make_estimator("sdae-aq", adaptive_q="off").settings.adaptive_q == "off"  # the caller's setting wins
+
+
+def test_the_selection_script_names_its_grid_points_and_the_default_is_one_of_them(capsys):
+    """benchmarks/select_adaptive_q.py: a grid point is the whiteness law at that gain and floor; the default
+    sdae-aq is its k2-m0.05 point; report seeds and unknown groups are refused with one line and exit 2."""
+    from dataclasses import replace
+
+    from benchmarks import select_adaptive_q as sel
+    from estimation.registry import VARIANT_SETTINGS
+
+    (row,) = sel.grid_rows([2.0], [0.05])
+    assert row.key == "k2-m0.05" and row.r_name == "sdae"
+    grid_point = replace(TrackerSettings(), **dict(row.tracker_overrides))
+    assert grid_point == replace(TrackerSettings(), **VARIANT_SETTINGS["sdae-aq"])
+    for argv in (["--groups", "bogus"], ["--seeds", "0:3"], ["--gains", "x"]):
+        assert sel.main(argv) == 2
+        assert len(capsys.readouterr().err.strip().splitlines()) == 1

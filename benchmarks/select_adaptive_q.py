@@ -1,0 +1,155 @@
+"""Selection run of the adaptive process noise: a grid over the whiteness law's gain and floor, on selection cells.
+
+Run: ``.venv/bin/python benchmarks/select_adaptive_q.py [--gains 1,2,3] [--floors 0.25,0.05] [--groups
+eth04,maneuver,lines,turns-t,tails,eth] [--seeds 100:8] [--eth-tracks 80] [--workers 2]`` (the default groups are
+the 20 cells the defaults were chosen on, about 15 minutes on two cores with the default grid; ``tails`` and
+``eth`` add the five cells they were checked on). This is how
+``TrackerSettings.adaptive_q_whiteness_gain`` and ``adaptive_q_min_factor`` were chosen (README, "How the gain
+and the floor were chosen"). It runs only on seeds and tracks the benchmark does not report: simulated seeds from
+100 up (the report uses 0-19) and ETH/UCY tracks that are not among the benchmark's reported ones.
+
+Each grid point is an ``sdae-aq`` row (SDAE R, ``adaptive_q="whiteness"``) with that gain and floor, run beside
+``fixed``, ``sdae``, ``sdae-aq`` (the current defaults) and ``hindsight`` through the tracking harness's
+``run_cell``. Prints, per cell, RMSE / hindsight RMSE of every row; then per row the geometric mean over the
+cells, the worst cell against ``sdae-aq`` and the geometric mean of the 2 s FDE against ``sdae-aq``. Asserts
+nothing.
+"""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+import math
+import os
+import sys
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import replace
+
+os.environ.setdefault("MUJOCO_GL", "disable")
+
+from sim.checkout import benchmark_module  # noqa: E402
+
+th = benchmark_module("tracking_harness")
+
+#: the cell groups --groups picks from; the first four (20 cells) chose the defaults, the last two (5) checked them
+GROUPS = ("eth04", "maneuver", "lines", "turns-t", "tails", "eth")
+REFERENCE_KEYS = ("fixed", "sdae", "sdae-aq", "hindsight")
+
+
+def grid_rows(gains: list[float], floors: list[float]) -> list:
+    """One ``sdae-aq`` row per (gain, floor), keyed ``k<gain>-m<floor>``."""
+    rows = []
+    for gain, floor in itertools.product(gains, floors):
+        key = f"k{gain:g}-m{floor:g}"
+        overrides = (("adaptive_q", "whiteness"), ("adaptive_q_whiteness_gain", float(gain)),
+                     ("adaptive_q_min_factor", float(floor)))  # fmt: skip
+        rows.append(th.EstimatorRow(key, key, "sdae", tracker_overrides=overrides))
+    return rows
+
+
+def selection_eth_tracks(settings, experiment: str, n_tracks: int, seed: int = 5) -> tuple[object, tuple[int, ...]]:
+    """Settings that read every eligible track of ``experiment``, and ``n_tracks`` of them not among the reported."""
+    reported = {(name, float(t[0]), len(t)) for name, t, _ in th.eth_ucy_tracks(settings, experiment)}
+    every = replace(settings, eth_tracks=10**6)
+    pool = th.eth_ucy_tracks(every, experiment)
+    free = [i for i, (name, t, _) in enumerate(pool) if (name, float(t[0]), len(t)) not in reported]
+    import numpy as np
+
+    pick = np.random.default_rng(seed).choice(free, size=min(n_tracks, len(free)), replace=False)
+    return every, tuple(sorted(int(i) for i in pick))
+
+
+def selection_cells(settings, groups: list[str], seeds: tuple[int, ...], eth_tracks: int) -> list[tuple]:
+    """(settings, cell) pairs of the chosen groups."""
+    cells = []
+    if "eth04" in groups:
+        s, tracks = selection_eth_tracks(settings, "eth-ucy-0.4", eth_tracks)
+        cells.append((s, th.Cell("eth-ucy-0.4", "pedestrian", "white", 0.1, 0.1, tracks)))
+    if "eth" in groups:
+        s, tracks = selection_eth_tracks(settings, "eth-ucy", eth_tracks)
+        cells += [(s, th.Cell("eth-ucy", "pedestrian", kind, 0.1, 0.1, tracks)) for kind in ("white", "pink")]
+    if "maneuver" in groups:
+        for motion in th.MANEUVER_MOTIONS:
+            for factor in settings.maneuver_sigma_factors:
+                nominal = settings.maneuver_nominal_m
+                cell = th.Cell("maneuver", motion, "white", round(factor * nominal, 12), nominal, seeds)
+                cells.append((settings, cell))
+    if "lines" in groups:
+        for sigma in (0.05, 0.2):
+            for kind in ("white", "pink"):
+                cells.append((settings, th.Cell("matched", "linear", kind, sigma, sigma, seeds)))
+        for sigma in (0.05, 0.2):
+            cells.append((settings, th.Cell("consistency", "cv-white-accel", "white", sigma, sigma, seeds)))
+        cells.append((settings, th.Cell("drift", "linear", "white", 0.03, 0.1, seeds)))
+        cells.append((settings, th.Cell("wrong-nominal", "linear", "white", 0.05, 0.15, seeds)))
+        cells.append((settings, th.Cell("wrong-nominal", "linear", "white", 0.2, 0.2 / 3.0, seeds)))
+    for motion, kind in (("turns", "student-t"), ("linear", "student-t"), ("linear", "clutter"), ("turns", "clutter")):
+        if ("turns-t" if (motion, kind) == ("turns", "student-t") else "tails") in groups:
+            cells.append((settings, th.Cell("heavy-tails", motion, kind, 0.1, 0.1, seeds)))
+    return cells
+
+
+def _run(job) -> tuple[str, dict]:
+    """Mean RMSE and 2 s FDE per row of one cell."""
+    settings, cell, rows = job
+    result = th.run_cell(cell, settings, rows)
+    sums: dict = {}
+    for key, _seed, metric, value in result.records:
+        if metric in ("rmse", "fde_2s"):
+            sums.setdefault((key, metric), []).append(value)
+    label = f"{cell.experiment} {cell.motion} {cell.noise} σ={cell.sigma_m:.3g} nom={cell.nominal_m:.3g}"
+    return label, {k: sum(v) / len(v) for k, v in sums.items()}
+
+
+def _floats(text: str) -> list[float]:
+    return [float(x) for x in text.split(",") if x.strip()]
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--gains", default="1,1.5,2,2.5,3", help="whiteness gains kappa (comma-separated)")
+    ap.add_argument("--floors", default="0.25,0.1,0.05", help="floors of q as multiples of q0 (comma-separated)")
+    ap.add_argument("--groups", default=",".join(GROUPS[:4]), help=f"cell groups, of {', '.join(GROUPS)}")
+    ap.add_argument("--seeds", default="100:8", help="simulated seeds START:COUNT (the report uses 0-19)")
+    ap.add_argument("--eth-tracks", type=int, default=80, help="selection ETH/UCY tracks per experiment")
+    ap.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1), help="worker processes")
+    args = ap.parse_args(argv)
+    groups = [g.strip() for g in args.groups.split(",") if g.strip()]
+    unknown = sorted(set(groups) - set(GROUPS))
+    start, _, count = args.seeds.partition(":")
+    try:
+        gains, floors = _floats(args.gains), _floats(args.floors)
+        seeds = tuple(range(int(start), int(start) + int(count)))
+    except ValueError:
+        unknown = unknown or ["a number"]
+    if unknown or not groups:
+        print(f"select_adaptive_q: unknown or missing group or number: {', '.join(unknown) or '(none)'}; groups are "
+              f"{', '.join(GROUPS)}, --seeds START:COUNT", file=sys.stderr)  # fmt: skip
+        return 2
+    if min(seeds, default=0) < 20:
+        print("select_adaptive_q: seeds below 20 are the benchmark's report seeds; use 20 and up (the defaults were "
+              "chosen on 100-107)", file=sys.stderr)  # fmt: skip
+        return 2
+    rows = [th.ROW_BY_KEY[k] for k in REFERENCE_KEYS] + grid_rows(gains, floors)
+    settings = th.BenchmarkSettings(workers=1)
+    jobs = [(s, cell, rows) for s, cell in selection_cells(settings, groups, seeds, args.eth_tracks)]
+    print(f"{len(jobs)} cells x {len(rows)} rows, {args.workers} workers", flush=True)
+    results = {}
+    with ProcessPoolExecutor(max_workers=args.workers) as pool:
+        for label, means in pool.map(_run, jobs):
+            results[label] = means
+            ratios = "  ".join(f"{r.key} {means[(r.key, 'rmse')] / means[('hindsight', 'rmse')]:.3f}" for r in rows)
+            print(f"{label}: {ratios}", flush=True)
+    print("\nrow: geometric mean RMSE / hindsight | worst cell vs sdae-aq | geometric mean 2 s FDE vs sdae-aq")
+    for r in rows:
+        ratio = [m[(r.key, "rmse")] / m[("hindsight", "rmse")] for m in results.values()]
+        rel = [m[(r.key, "rmse")] / m[("sdae-aq", "rmse")] for m in results.values()]
+        fde = [m[(r.key, "fde_2s")] / m[("sdae-aq", "fde_2s")] for m in results.values() if (r.key, "fde_2s") in m]
+        geo = math.exp(sum(map(math.log, ratio)) / len(ratio))
+        geo_fde = math.exp(sum(map(math.log, fde)) / len(fde)) if fde else math.nan
+        print(f"{r.key:12s} {geo:6.3f} | {max(rel) - 1:+6.1%} | {geo_fde - 1:+6.1%}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
