@@ -38,17 +38,17 @@ N_TRACKS = 8
 DT_S = 0.1  # control tick [s]
 
 
-def tracker_for(name: str) -> tuple[EkfTracker, str]:
-    """The registered tracker ``name`` (``make_estimator``), and a note for the timing line (empty)."""
+def tracker_for(name: str) -> EkfTracker:
+    """The registered tracker ``name`` (``make_estimator``); ``KeyError`` when it is not an EKF tracker."""
     tracker = make_estimator(name)
     if not isinstance(tracker, EkfTracker):
         raise KeyError(f"{name!r} is not an EKF tracker")
-    return tracker, ""
+    return tracker
 
 
-def tick_cost_us(name: str, n_ticks: int = 500, warmup: int = 50, sigma_m: float = 0.05) -> tuple[float, int, str]:
-    """Median wall time [us] of one tick with ``N_TRACKS`` obstacles; also the confirmed tracks at the end, a note."""
-    tracker, note = tracker_for(name)
+def tick_cost_us(name: str, n_ticks: int = 500, warmup: int = 50, sigma_m: float = 0.05) -> tuple[float, int]:
+    """Median wall time [us] of one tick with ``N_TRACKS`` obstacles, and the confirmed tracks at the end."""
+    tracker = tracker_for(name)
     rng = np.random.default_rng(7)
     start = np.column_stack([np.arange(N_TRACKS) * 4.0, np.zeros(N_TRACKS)])  # 4 m apart: no ambiguity
     vel = rng.uniform(-0.8, 0.8, size=(N_TRACKS, 2))
@@ -62,7 +62,7 @@ def tick_cost_us(name: str, n_ticks: int = 500, warmup: int = 50, sigma_m: float
         tracks = tracker.step(tick)
         if k >= warmup:
             times.append(time.perf_counter() - t0)
-    return 1e6 * statistics.median(times), len(tracks), note
+    return 1e6 * statistics.median(times), len(tracks)
 
 
 def training_seconds() -> str:
@@ -131,13 +131,13 @@ def main(argv: list[str] | None = None) -> int:
     print(f"\n## Timing (one tracker tick, {N_TRACKS} tracks, median of 500 after 50 warm-up)")
     for name in dict.fromkeys(("fixed", "sdae", DEFAULT_ESTIMATOR)):
         try:
-            us, n_confirmed, note = tick_cost_us(name)
+            us, n_confirmed = tick_cost_us(name)
         except KeyError:
             print(f"{name}: not available")
             continue
         verdict = "PASS" if us < TICK_BAR_US else "FAIL"
         bar = f"  [{verdict} < {TICK_BAR_US:.0f} us]" if name == DEFAULT_ESTIMATOR else ""
-        print(f"{name}: {us:.0f} us per tick ({us / N_TRACKS:.0f} us per track, {n_confirmed} confirmed){bar}{note}")
+        print(f"{name}: {us:.0f} us per tick ({us / N_TRACKS:.0f} us per track, {n_confirmed} confirmed){bar}")
     if not args.no_train:
         print(training_seconds())
     print(f"\nwrote {', '.join(str(p) for p in report.paths.values())}")

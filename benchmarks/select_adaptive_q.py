@@ -27,6 +27,8 @@ from dataclasses import replace
 
 os.environ.setdefault("MUJOCO_GL", "disable")
 
+import numpy as np  # noqa: E402
+
 from sim.checkout import benchmark_module  # noqa: E402
 
 th = benchmark_module("tracking_harness")
@@ -53,8 +55,6 @@ def selection_eth_tracks(settings, experiment: str, n_tracks: int, seed: int = 5
     every = replace(settings, eth_tracks=10**6)
     pool = th.eth_ucy_tracks(every, experiment)
     free = [i for i, (name, t, _) in enumerate(pool) if (name, float(t[0]), len(t)) not in reported]
-    import numpy as np
-
     pick = np.random.default_rng(seed).choice(free, size=min(n_tracks, len(free)), replace=False)
     return every, tuple(sorted(int(i) for i in pick))
 

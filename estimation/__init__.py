@@ -2,7 +2,8 @@
 
 #: The estimator of the shipped scenarios, ``sdaenav track``, sweeps and the benchmarks' default rows: the SDAE R
 #: with adaptive process noise (``estimation.registry``: ``sdae`` with ``adaptive_q="whiteness"``). Over the
-#: tracking benchmark's cells it is 3 % closer to the hindsight limit than ``sdae`` and ahead of every classical
-#: adaptive peer, and it plans at least as well (README, "Which tracker is the default"). ``sdae`` stays the paper's
-#: SDAE-EKF (fixed process noise). Here, not in the registry, so the command line reads it without numpy.
+#: tracking benchmark's cells it is 5 % closer to the hindsight limit than ``sdae`` and ahead of every classical
+#: adaptive peer; in closed loop the two plan alike within the loop's noise on unreported seeds (README, "Which
+#: tracker is the default"). ``sdae`` stays the paper's SDAE-EKF (fixed process noise). Here, not in the registry,
+#: so the command line reads it without numpy.
 DEFAULT_ESTIMATOR = "sdae-aq"
