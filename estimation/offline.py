@@ -40,11 +40,18 @@ def offline_estimator_names() -> list[str]:
     return sorted(set(R_ESTIMATORS) | set(NETWORK_R_NAMES) | set(ADAPTIVE_Q_TRACKER_NAMES) | {"pf"})
 
 
-def _filter_settings(name: str):
-    """The TrackerSettings of estimator ``name`` offline: the defaults, with a variant's own fields over them."""
+def _filter_settings(name: str, accel_psd_m2ps3: float | None = None):
+    """The TrackerSettings of estimator ``name`` offline: the defaults, with a variant's own fields over them.
+
+    ``accel_psd_m2ps3`` (``None``: the tracker's default) replaces the white-acceleration PSD q0 of the motion
+    model; with adaptive Q it is where each track's q starts, and the adaptation's bounds are multiples of it.
+    """
     from estimation.kalman import TrackerSettings
 
-    return TrackerSettings(**VARIANT_SETTINGS.get(name, {}))
+    fields = dict(VARIANT_SETTINGS.get(name, {}))
+    if accel_psd_m2ps3 is not None:
+        fields["accel_psd_m2ps3"] = float(accel_psd_m2ps3)
+    return TrackerSettings(**fields)
 
 
 def add_noise(tracks: Tracks, kind: str, sigma_m: float, rng: np.random.Generator) -> Tracks:
@@ -139,6 +146,7 @@ def track_all(
     estimates_path: Path | None = None,
     progress: bool = False,
     batch_rows: int = BATCH_ROWS,
+    accel_psd_m2ps3: float | None = None,
 ) -> TrackOutput:
     """Filter every id of ``measurements`` with ``estimator``; add metrics for ids present in ``truth``.
 
@@ -160,10 +168,13 @@ def track_all(
             stays bounded by one batch), else keep every :class:`~estimation.trajectory_filter.FilterResult`.
         progress: show a progress bar (samples done) on stderr.
         batch_rows: about this many samples per lockstep batch.
+        accel_psd_m2ps3: white-acceleration PSD q0 of the motion model [m^2/s^3] (``None``: the tracker's
+            default, 0.5, set for the simulated obstacles; real pedestrians move straighter, see the README).
     """
     if estimator not in offline_estimator_names():
         raise ValueError(f"unknown estimator {estimator!r}; expected one of: {', '.join(offline_estimator_names())}")
     _r_estimator(estimator, r_settings)  # fail before any work on a bad name, setting or checkpoint
+    settings = _filter_settings(estimator, accel_psd_m2ps3)  # and on a bad q
     out = TrackOutput(estimator)
     per_id: dict[int, dict[str, float]] = {}
     children = dict(zip(sorted(measurements), np.random.SeedSequence(seed).spawn(len(measurements)), strict=True))
@@ -177,7 +188,7 @@ def track_all(
         with _progress_bar(sum(len(measurements[i][0]) for i in ids), progress) as bar:
             for run in _batches(ids, measurements, batch_rows):
                 results = runner(run, measurements, estimator, nominal_sigma_m, true_sigma_m, model, r_settings,
-                                 children, bar.update)  # fmt: skip
+                                 settings, children, bar.update)  # fmt: skip
                 for i, res in zip(run, results, strict=True):
                     _add_metrics(per_id, i, res, truth)
                     if sink is not None:
@@ -193,19 +204,19 @@ def track_all(
     return out
 
 
-def _batch_runner(run, measurements, estimator, nominal, true_sigma, model, r_settings, children, advance):
+def _batch_runner(run, measurements, estimator, nominal, true_sigma, model, r_settings, settings, children, advance):
     """FilterResults of the ids ``run``, filtered together in lockstep (EKF)."""
     from estimation.trajectory_filter import filter_trajectories
 
     batch = filter_trajectories(
         [measurements[i] for i in run], _r_estimator(estimator, r_settings), model=model, nominal_sigma_m=nominal,
-        true_sigma_m=true_sigma, settings=_filter_settings(estimator),
+        true_sigma_m=true_sigma, settings=settings,
         r_factory=lambda: _r_estimator(estimator, r_settings), on_step=advance,
     )  # fmt: skip
     return [batch.track(n) for n in range(len(run))]
 
 
-def _single_runner(run, measurements, estimator, nominal, true_sigma, model, r_settings, children, advance):
+def _single_runner(run, measurements, estimator, nominal, true_sigma, model, r_settings, settings, children, advance):
     """FilterResults of the ids ``run``, one id at a time (the particle filter)."""
     from estimation.pf import PfSettings
     from estimation.trajectory_filter import filter_trajectory
@@ -214,9 +225,9 @@ def _single_runner(run, measurements, estimator, nominal, true_sigma, model, r_s
     for i in run:
         t, z = measurements[i]
         results.append(filter_trajectory(
-            t, z, model, _r_estimator(estimator, r_settings), nominal_sigma_m=nominal, true_sigma_m=true_sigma,
-            method="pf" if estimator == "pf" else "ekf", pf_settings=PfSettings(n_particles=500),
-            rng=np.random.default_rng(children[i]),
+            t, z, model, _r_estimator(estimator, r_settings), settings, nominal_sigma_m=nominal,
+            true_sigma_m=true_sigma, method="pf" if estimator == "pf" else "ekf",
+            pf_settings=PfSettings(n_particles=500), rng=np.random.default_rng(children[i]),
         ))  # fmt: skip
         advance(len(t))
     return results

@@ -23,6 +23,7 @@ EXIT_USAGE = 2
 EXIT_INTERRUPTED = 130  # 128 + SIGINT, what shells report for Ctrl-C
 MAX_SEED = 2**63 - 1  # seeds are non-negative 64-bit integers (as a scenario's ``seed``)
 MAX_SIGMA_M = 10.0  # largest noise or nominal sigma a flag takes [m]
+MAX_ACCEL_PSD_M2PS3 = 1e4  # largest white-acceleration PSD --accel-psd takes [m^2/s^3]
 MAX_MESSAGE_CHARS = 400  # an error message longer than this is cut (one readable line)
 
 
@@ -177,6 +178,9 @@ def _parser() -> argparse.ArgumentParser:
                        help=f"R estimator name, sdae-aq (SDAE R, adaptive Q) or pf (default: {DEFAULT_ESTIMATOR})",
                        )  # fmt: skip
     track.add_argument("--model", choices=("cv", "unicycle"), default="cv", help="filter motion model")
+    track.add_argument("--accel-psd", type=float, default=None, metavar="Q",
+                       help="white-acceleration PSD of the motion model [m^2/s^3] (default 0.5, set for the "
+                       "simulated obstacles; about 0.05 suits ETH/UCY pedestrians, see the README)")  # fmt: skip
     track.add_argument("--checkpoint", type=Path, default=None, metavar="FILE",
                        help="SDAE/DAE checkpoint for the network estimators (default: the shipped one)")  # fmt: skip
     track.add_argument("--seed", type=int, default=0, help="seed of the added noise and of the particle filter")
@@ -283,6 +287,8 @@ def cmd_track(args: argparse.Namespace) -> int:
     check_positive(args.frame_period, "--frame-period", "s", maximum=60.0)
     if args.nominal_sigma is not None:
         check_positive(args.nominal_sigma, "--nominal-sigma", "m", maximum=MAX_SIGMA_M)
+    if args.accel_psd is not None:
+        check_positive(args.accel_psd, "--accel-psd", "m^2/s^3", maximum=MAX_ACCEL_PSD_M2PS3)
     check_seed(args.seed)
     parse_noise_flag(args.noise)
     if args.truth is not None and args.measurements is None:
@@ -295,7 +301,8 @@ def cmd_track(args: argparse.Namespace) -> int:
     with atomic_output(args.out / "estimates.csv") as tmp:  # written while filtering, renamed when complete
         output = _checked(lambda: track_all(measurements, args.estimator, nominal, truth=truth,
                                             true_sigma_m=true_sigma, model=args.model, seed=args.seed,
-                                            r_settings=r_settings, estimates_path=tmp, progress=progress))  # fmt: skip
+                                            r_settings=r_settings, estimates_path=tmp, progress=progress,
+                                            accel_psd_m2ps3=args.accel_psd))  # fmt: skip
     files = ["estimates.csv"]
     if output.metrics:
         config = {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items() if k != "handler"}

@@ -90,3 +90,38 @@ def test_unknown_estimator_is_a_usage_error(tmp_path, capsys):
     write_truth(tmp_path / "truth.csv")
     assert main(["track", "--trajectory", str(tmp_path / "truth.csv"), "--estimator", "tea-leaves"]) == 2
     assert "--estimator" in capsys.readouterr().err
+
+
+def write_line(path, n=150, speed=0.8):
+    """One id walking a straight line at constant speed, sampled at 0.1 s."""
+    rows = ["t,id,x,y"] + [f"{0.1 * k:.1f},0,{speed * 0.1 * k:.5f},{0.3 * speed * 0.1 * k:.5f}" for k in range(n)]
+    path.write_text("\n".join(rows) + "\n")
+
+
+@pytest.mark.parametrize("estimator", ["fixed", "sdae-aq", "pf"])
+def test_accel_psd_sets_the_motion_models_process_noise(tmp_path, estimator):
+    write_line(tmp_path / "line.csv", n=150 if estimator != "pf" else 40)
+    rmse = {}
+    for q in (None, "0.01"):
+        out = tmp_path / f"out-{q}"
+        argv = ["track", "--trajectory", str(tmp_path / "line.csv"), "--noise", "white:0.1", "--estimator", estimator,
+                "--seed", "2", "--out", str(out), *(["--accel-psd", q] if q else [])]  # fmt: skip
+        assert main(argv) == 0
+        doc = json.loads((out / "metrics.json").read_text())
+        assert doc["config"]["accel_psd"] == (None if q is None else float(q))
+        rmse[q] = doc["metrics"]["pooled_rmse"]
+    estimates = [(tmp_path / f"out-{q}" / "estimates.csv").read_text() for q in (None, "0.01")]
+    assert estimates[0] != estimates[1]
+    if estimator != "pf":  # the 500-particle filter impoverishes with a small q (measured: 0.095 against 0.090 m)
+        # a straight walker: the default q = 0.5 m^2/s^3 follows the noise more than a q 50x smaller does
+        assert rmse["0.01"] < 0.9 * rmse[None]
+
+
+@pytest.mark.parametrize("value", ["0", "-1", "nan", "inf", "1e5"])
+def test_a_bad_accel_psd_is_one_line_naming_the_flag(tmp_path, capsys, value):
+    write_line(tmp_path / "line.csv")
+    argv = ["track", "--trajectory", str(tmp_path / "line.csv"), "--accel-psd", value, "--out", str(tmp_path / "o")]
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--accel-psd" in err[0]
+    assert not (tmp_path / "o" / "estimates.csv").exists()
