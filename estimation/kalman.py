@@ -29,7 +29,7 @@ if TYPE_CHECKING:
     from filterpy.kalman import KalmanFilter
 
 
-ADAPTIVE_Q_METHODS = ("off", "matching", "whiteness")  # values of TrackerSettings.adaptive_q
+ADAPTIVE_Q_METHODS = ("off", "matching", "whiteness", "bank")  # values of TrackerSettings.adaptive_q
 ROBUST_UPDATES = ("off", "huber", "student-t")  # values of TrackerSettings.robust_update
 IMM_PREDICTION_COVARIANCES = ("mixture", "cv")  # values of TrackerSettings.imm_prediction_covariance
 IMM_PREDICTION_MEANS = ("mixture", "cv")  # values of TrackerSettings.imm_prediction_means
@@ -71,17 +71,23 @@ class TrackerSettings:
         imm_prediction_means: the means of the IMM's predicted paths: ``"mixture"``, the mixture prediction's;
             or ``"cv"``, constant-velocity extrapolation of the combined posterior (the IMM filters, the paths are
             a CV tracker's from its state). Other motion models ignore it.
-        adaptive_q: ``"off"`` (the fixed ``accel_psd_m2ps3``), ``"matching"`` or ``"whiteness"``: each
+        adaptive_q: ``"off"`` (the fixed ``accel_psd_m2ps3``), ``"matching"``, ``"whiteness"`` or ``"bank"``: each
             constant-velocity track adapts its own acceleration PSD q, by covariance matching of its velocity
-            corrections (:func:`matched_accel_psd`) or by driving the lag-1 correlation of its whitened innovations
-            to zero (:func:`whiteness_accel_psd`); the predicted paths use each track's q. Unicycle tracks keep the
-            fixed PSDs.
+            corrections (:func:`matched_accel_psd`), by driving the lag-1 correlation of its whitened innovations
+            to zero (:func:`whiteness_accel_psd`), or by a bank of CV filters over q weighted by their faded
+            innovation likelihoods (:mod:`estimation.q_bank`; the track is the bank's mixture); the predicted paths
+            use each track's q. Unicycle tracks keep the fixed PSDs. ``"bank"`` runs in the tracker and in
+            :func:`~estimation.trajectory_filter.filter_trajectories` (and ``filter_trajectory``, through it), not
+            in a lone :class:`KalmanTrackFilter`.
         adaptive_q_time_constant_s: time constant of the fading-memory average of the matching [s].
         adaptive_q_min_factor: lower bound of the adapted q, as a multiple of ``accel_psd_m2ps3`` [-] (0.05 and
             the gain 2 were chosen on selection seeds and tracks, see the README; before, 0.25 and 1).
         adaptive_q_max_factor: upper bound of the adapted q, as a multiple of ``accel_psd_m2ps3`` [-].
         adaptive_q_whiteness_gain: gain kappa of the ``"whiteness"`` law: ln q moves by kappa per time constant at a
             lag-1 correlation of one [-].
+        q_bank_factors: the lowest and highest q of the ``"bank"`` members, as multiples of ``accel_psd_m2ps3``;
+            the members lie a factor 2 apart between them [-] (chosen on selection cells, see the README).
+        q_bank_memory_s: time constant of the fading of the members' log-likelihoods in the ``"bank"`` [s].
         robust_update: ``"off"`` (Gaussian), ``"huber"`` or ``"student-t"``: the update inflates R by a factor of the
             innovation's Mahalanobis distance (:func:`robust_r_factor`), Joseph form kept.
         robust_huber_threshold: Mahalanobis distance d = sqrt(y^T S^-1 y) beyond which Huber inflates R by d / c [-].
@@ -110,6 +116,8 @@ class TrackerSettings:
     adaptive_q_min_factor: float = 0.05
     adaptive_q_max_factor: float = 16.0
     adaptive_q_whiteness_gain: float = 2.0
+    q_bank_factors: tuple[float, float] = (2.0**-8, 4.0)
+    q_bank_memory_s: float = 10.0
     robust_update: str = "off"
     robust_huber_threshold: float = 2.5
     robust_student_dof: float = 4.0
@@ -142,6 +150,10 @@ class TrackerSettings:
         if not (self.adaptive_q_time_constant_s > 0.0 and 0.0 < self.adaptive_q_min_factor <= 1.0
                 <= self.adaptive_q_max_factor):  # fmt: skip
             raise ValueError("need adaptive_q_time_constant_s > 0 and 0 < adaptive_q_min_factor <= 1 <= max_factor")
+        lo, hi = self.q_bank_factors
+        if not (math.isfinite(hi) and 0.0 < lo <= hi <= 2.0**20 * lo and self.q_bank_memory_s > 0.0):
+            raise ValueError(f"need 0 < q_bank_factors[0] <= q_bank_factors[1] <= 2^20 q_bank_factors[0] and "
+                             f"q_bank_memory_s > 0, got {self.q_bank_factors} and {self.q_bank_memory_s}")  # fmt: skip
         if self.robust_update not in ROBUST_UPDATES:
             raise ValueError(f"robust_update must be one of {ROBUST_UPDATES}, got {self.robust_update!r}")
         if not (self.robust_huber_threshold > 0.0 and self.robust_student_dof > 0.0):
@@ -273,6 +285,9 @@ class KalmanTrackFilter:
     """
 
     def __init__(self, z: np.ndarray, t_s: float, pos_var_m2: float, settings: TrackerSettings):
+        if settings.adaptive_q == "bank":
+            raise ValueError("adaptive_q='bank' is a bank of filters per track: use the tracker or "
+                             "estimation.trajectory_filter.filter_trajectories, not one KalmanTrackFilter")  # fmt: skip
         self.settings = settings
         self.model = "cv"
         self.t_s = float(t_s)

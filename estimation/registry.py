@@ -7,7 +7,8 @@ filter). Every other name is the EKF tracker of :mod:`estimation.tracker` with t
 (``fixed`` is the paper's conventional KF, ``sdae`` the project's SDAE-tuned EKF, ``sdae-paper`` the paper's
 literal eq. 15, ...). ``sdae-imm`` is the SDAE-tuned tracker whose tracks run the interacting multiple model of
 :mod:`estimation.imm` (``motion_model="imm"``; any tracker takes that setting too); ``sdae-aq`` the SDAE-tuned
-tracker whose tracks adapt their process noise (``adaptive_q="whiteness"``, :mod:`estimation.kalman`).
+tracker whose tracks adapt their process noise (``adaptive_q="whiteness"``, :mod:`estimation.kalman`), ``sdae-bank``
+the same tracker with a bank of filters over q per track instead (``adaptive_q="bank"``, :mod:`estimation.q_bank`).
 Factories import their modules on first use, so listing names does not load torch.
 """
 
@@ -28,14 +29,16 @@ CLASSICAL_R_NAMES = ("fixed", "oracle", "sage-husa", "innovation", "vb")
 PREDICTOR_CLASSES = {"ground-truth-future": "GroundTruthFutureEstimator", "raw-cv": "RawCvEstimator"}
 #: trackers whose default motion model is the IMM: name -> R estimator name
 IMM_TRACKER_NAMES = {"sdae-imm": "sdae"}
-#: trackers with adaptive process noise (``adaptive_q="whiteness"``) by default: name -> R estimator name
-ADAPTIVE_Q_TRACKER_NAMES = {"sdae-aq": "sdae"}
+#: trackers with adaptive process noise by default: name -> R estimator name
+ADAPTIVE_Q_TRACKER_NAMES = {"sdae-aq": "sdae", "sdae-bank": "sdae"}
+#: their ``adaptive_q`` method: the whiteness law, or the bank of filters over q (``estimation.q_bank``)
+ADAPTIVE_Q_TRACKER_METHODS = {"sdae-aq": "whiteness", "sdae-bank": "bank"}
 #: every registered tracker variant: name -> the R estimator it runs
 VARIANT_R_NAMES = {**IMM_TRACKER_NAMES, **ADAPTIVE_Q_TRACKER_NAMES}
 #: the TrackerSettings fields each variant sets over the defaults
 VARIANT_SETTINGS: dict[str, dict[str, Any]] = {
     **{n: {"motion_model": "imm"} for n in IMM_TRACKER_NAMES},
-    **{n: {"adaptive_q": "whiteness"} for n in ADAPTIVE_Q_TRACKER_NAMES},
+    **{n: {"adaptive_q": ADAPTIVE_Q_TRACKER_METHODS[n]} for n in ADAPTIVE_Q_TRACKER_NAMES},
 }
 
 

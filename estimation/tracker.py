@@ -81,6 +81,7 @@ from estimation.kalman import (  # noqa: F401 - re-exported
     safe_r_batch,
     update_filters,
 )
+from estimation.q_bank import bank_factors, bank_mixture, bank_predict, bank_update, faded_log_weights
 from estimation.r_base import BatchNoiseEstimator, BatchRContext, MeasurementNoiseEstimator, batch_estimator
 from estimation.r_estimators import DEFAULT_FLOOR_M2, R_ESTIMATORS, make_r_estimator
 from estimation.trajectory_filter import (  # noqa: F401 - re-exported
@@ -199,6 +200,12 @@ class EkfTracker(ObstacleEstimator):
         m = N_IMM_MODES  # IMM per slot: per-mode x and P, mode probabilities mu, cbar, and the last step's M
         self._xm, self._Pm = np.zeros((n, m, 5)), np.zeros((n, m, 5, 5))
         self._mu, self._cbar, self._M = np.zeros((n, m)), np.zeros((n, m)), np.zeros((n, m, m))
+        # adaptive_q "bank" per slot: members (K of them, 0 otherwise) and their faded log-likelihoods
+        s = self.settings
+        self._bank = s.adaptive_q == "bank"
+        self._bank_q = s.accel_psd_m2ps3 * bank_factors(*s.q_bank_factors) if self._bank else np.zeros(0)
+        k = len(self._bank_q)
+        self._xb, self._Pb, self._log_w = np.zeros((n, k, 4)), np.zeros((n, k, 4, 4)), np.zeros((n, k))
         self._order: list[int] = []
         self._next_id = 0
         self.r_batch.reset(n)
@@ -211,7 +218,7 @@ class EkfTracker(ObstacleEstimator):
             grow = max(old, 1)
             for name in ("x", "P", "_unicycle", "_t", "_n_updates", "_q_psd", "_u_prev", "last_r", "_last_update",
                          "_born", "_hits", "_n_hits", "_track_id", "_used", "_xm", "_Pm", "_mu", "_cbar",
-                         "_M"):  # fmt: skip
+                         "_M", "_xb", "_Pb", "_log_w"):  # fmt: skip
                 arr = getattr(self, name)
                 pad = np.full((grow, *arr.shape[1:]), -1 if name == "_track_id" else 0, dtype=arr.dtype)
                 setattr(self, name, np.concatenate([arr, pad]))
@@ -284,7 +291,12 @@ class EkfTracker(ObstacleEstimator):
         uni = self._unicycle[slots]
         any_uni = bool(uni.any())
         cv = slots[~uni] if any_uni else slots
-        if cv.size:
+        if cv.size and self._bank:  # every member by its own q, the track the mixture (weights unchanged)
+            q = np.broadcast_to(self._bank_q, (len(cv), len(self._bank_q)))
+            self._xb[cv], self._Pb[cv] = bank_predict(self._xb[cv], self._Pb[cv], t - self._t[cv], q)
+            self.x[cv, :4, 0], self.P[cv, :4, :4], self._q_psd[cv], _ = bank_mixture(self._xb[cv], self._Pb[cv],
+                                                                                     self._log_w[cv], q)  # fmt: skip
+        elif cv.size:
             psd = self._q_psd[cv] if s.adaptive_q != "off" else s.accel_psd_m2ps3  # each track's own q, adapted
             dts = (t - self._t[cv]).tolist()
             F, Q = _cv_f_q_batch(dts, psd)  # noqa: N806 - filterpy's names
@@ -394,6 +406,8 @@ class EkfTracker(ObstacleEstimator):
 
     def _joseph(self, slots: np.ndarray, z: np.ndarray, r: np.ndarray, model: str) -> np.ndarray:
         """Joseph-form update of ``slots`` (one motion model); a non-finite result keeps the prior. Returns ok (U,)."""
+        if self._bank and model == "cv":
+            return self._bank_update(slots, z, r)
         n = models.STATE_DIM[model]
         H, I = _H_I[model]  # noqa: N806, E741 - filterpy's names
         x, P = self.x[slots, :n], self.P[slots, :n, :n]  # noqa: N806
@@ -412,6 +426,18 @@ class EkfTracker(ObstacleEstimator):
             return np.ones(len(slots), dtype=bool)
         ok = np.isfinite(x_post).all(axis=(1, 2)) & np.isfinite(P_post).all(axis=(1, 2))
         self.x[slots[ok], :n], self.P[slots[ok], :n, :n] = x_post[ok], P_post[ok]
+        return ok
+
+    def _bank_update(self, slots: np.ndarray, z: np.ndarray, r: np.ndarray) -> np.ndarray:
+        """The ``"bank"`` update of CV ``slots`` (:mod:`estimation.q_bank`): every member, then the mixture."""
+        H, I = _H_I["cv"]  # noqa: N806, E741 - filterpy's names
+        xb, pb, loglik, ok = bank_update(self._xb[slots], self._Pb[slots], z, r, H, I, self.settings)
+        good = slots[ok]
+        log_w = faded_log_weights(self._log_w[good], loglik[ok], self._t[good] - self._last_update[good],
+                                  self.settings.q_bank_memory_s)  # fmt: skip
+        self._xb[good], self._Pb[good], self._log_w[good] = xb[ok], pb[ok], log_w
+        q = np.broadcast_to(self._bank_q, (len(good), len(self._bank_q)))
+        self.x[good, :4, 0], self.P[good, :4, :4], self._q_psd[good], _ = bank_mixture(xb[ok], pb[ok], log_w, q)
         return ok
 
     def _start_unicycles(self, slots: np.ndarray) -> None:
@@ -435,6 +461,10 @@ class EkfTracker(ObstacleEstimator):
         self.P[slot, :4, :4] = np.diag([var, var, v_var, v_var])
         self._unicycle[slot], self._t[slot], self._n_updates[slot] = False, t, 0
         self._q_psd[slot], self._u_prev[slot] = self.settings.accel_psd_m2ps3, 0.0
+        if self._bank:  # every member starts from the birth prior, with equal weights
+            self._xb[slot], self._Pb[slot] = self.x[slot, :4, 0], self.P[slot, :4, :4]
+            self._log_w[slot] = 0.0
+            self._q_psd[slot] = float(self._bank_q.mean())
         self.last_r[slot] = var * np.eye(2)
         self._last_update[slot] = self._born[slot] = t
         self._hits[slot] = False

@@ -48,6 +48,7 @@ from estimation.kalman import (
     safe_r_batch,
 )
 from estimation.pf import ParticleFilter, PfSettings
+from estimation.q_bank import bank_factors, bank_mixture, bank_predict, bank_update, faded_log_weights
 from estimation.r_base import BatchNoiseEstimator, BatchRContext, MeasurementNoiseEstimator, RContext, batch_estimator
 from estimation.r_estimators import DEFAULT_FLOOR_M2, make_r_estimator
 
@@ -164,6 +165,9 @@ def filter_trajectory(
         rng: generator of the particle filter (default: seeded from ``pf_settings.seed``).
     """
     settings = _single_model_settings(settings, model)
+    if settings.adaptive_q == "bank":  # a bank of filters per target: the lockstep filter holds it
+        return _bank_trajectory(times_s, measurements_m, r_estimator, settings, nominal_sigma_m, true_sigma_m,
+                                sensor_xy_m, method)  # fmt: skip
     times, z_all = checked_series(times_s, measurements_m)
     n = len(times)
     nominal = _per_step(nominal_sigma_m, n, "nominal_sigma_m")
@@ -192,6 +196,24 @@ def filter_trajectory(
     return FilterResult(
         times, out["x"], out["P"], out["R"], out["innovation"], out["S"], out["updated"], settings.motion_model, method
     )
+
+
+def _bank_trajectory(times_s, measurements_m, r_estimator, settings, nominal_sigma_m, true_sigma_m, sensor_xy_m,
+                     method: str) -> FilterResult:
+    """:func:`filter_trajectory` with ``adaptive_q="bank"``: :func:`filter_trajectories` of the one series."""
+    if method != "ekf":
+        raise ValueError(f"adaptive_q='bank' is a bank of Kalman filters; method {method!r} has none")
+    if sensor_xy_m is not None:
+        raise ValueError("adaptive_q='bank': sensor_xy_m is not taken (the lockstep filter gives no ranges)")
+    nominal = np.unique(np.asarray(nominal_sigma_m, dtype=float))
+    if nominal.size != 1:
+        raise ValueError("adaptive_q='bank': nominal_sigma_m must be one number")
+    true_sigma = None if true_sigma_m is None else [true_sigma_m]
+    est = r_estimator or make_r_estimator("fixed")
+    est.reset()
+    batch = filter_trajectories([(times_s, measurements_m)], est, settings, nominal_sigma_m=float(nominal[0]),
+                                true_sigma_m=true_sigma, r_factory=lambda: est)  # fmt: skip
+    return batch.track(0)
 
 
 def _result_shapes(n: int) -> dict[str, tuple[int, ...]]:
@@ -334,6 +356,11 @@ class _Lockstep:
             self.accel_psd0 = np.broadcast_to(np.asarray(self.accel_psd, dtype=float), (n,)).copy()
             self.accel_psd = self.accel_psd0.copy()
             self.u_prev = np.zeros((n, 2))  # whitened innovation of each filter's last update
+        self.bank = settings.adaptive_q == "bank"  # then each CV filter is the mixture of a bank over q
+        if self.bank:  # members' q (N, K), states (N, K, 4), (N, K, 4, 4) and faded log-likelihoods (N, K)
+            self.bank_q = self.accel_psd0[:, None] * bank_factors(*settings.q_bank_factors)[None, :]
+            k = self.bank_q.shape[1]
+            self.xb, self.pb, self.log_w = np.zeros((n, k, 4)), np.zeros((n, k, 4, 4)), np.zeros((n, k))
         self.t_update = np.zeros(n)  # time of each filter's last update (or start) [s]
         self.x, self.P = np.zeros((n, 5)), np.zeros((n, 5, 5))
         self.unicycle = np.zeros(n, dtype=bool)
@@ -360,6 +387,11 @@ class _Lockstep:
         self.last_r[idx] = var[:, None, None] * np.eye(2)
         self.t_s[idx] = self.t_update[idx] = t
         self.started[idx] = True
+        if self.bank:  # every member starts from the same prior, with equal weights
+            self.xb[idx] = self.x[idx, None, :4]
+            self.pb[idx] = self.P[idx, None, :4, :4]
+            self.log_w[idx] = 0.0
+            self.accel_psd[idx] = self.bank_q[idx].mean(axis=1)
 
     def predict(self, idx: np.ndarray, t: np.ndarray) -> None:
         """Predict the filters ``idx`` to times t (U,) (those already there stay, as ``predict_filters``)."""
@@ -370,7 +402,11 @@ class _Lockstep:
             return
         uni = self.unicycle[idx]
         cv, dt_cv = (idx, dt) if not uni.any() else (idx[~uni], dt[~uni])
-        if cv.size:
+        if cv.size and self.bank:
+            self.xb[cv], self.pb[cv] = bank_predict(self.xb[cv], self.pb[cv], dt_cv, self.bank_q[cv])
+            self.x[cv, :4], self.P[cv, :4, :4], self.accel_psd[cv], _ = bank_mixture(
+                self.xb[cv], self.pb[cv], self.log_w[cv], self.bank_q[cv])  # fmt: skip
+        elif cv.size:
             self.x[cv, :4], self.P[cv, :4, :4] = _cv_predict(self.x[cv, :4], self.P[cv, :4, :4], dt_cv,
                                                              self._psd(self.accel_psd, cv))  # fmt: skip
         if uni.any():
@@ -399,6 +435,8 @@ class _Lockstep:
 
     def _joseph(self, idx, rows, z, r, model: str) -> np.ndarray:
         """Joseph-form update of filters ``idx`` of one model; records y, S, R at ``rows``; returns ok (U,)."""
+        if self.bank and model == "cv":
+            return self._bank_update(idx, rows, z, r)
         n = models.STATE_DIM[model]
         h, eye = _H_I[model]
         y, s, _, k, x_post, p_post, _ = kalman_update(self.x[idx, :n, None], self.P[idx, :n, :n], z[:, :, None], r,
@@ -416,6 +454,25 @@ class _Lockstep:
         good, rows = idx[ok], rows[ok]
         self.x[good, :n], self.P[good, :n, :n] = x_post[ok, :, 0], p_post[ok]
         self.out_r[rows], self.out_y[rows], self.out_s[rows] = r[ok], y[ok, :, 0], s[ok]
+        self.updated[rows] = True
+        return ok
+
+    def _bank_update(self, idx, rows, z, r) -> np.ndarray:
+        """The ``"bank"`` update of CV filters ``idx`` (:mod:`estimation.q_bank`): every member, then the mixture.
+
+        Records the mixture prior's innovation and S at ``rows`` (what the R estimator was given); returns ok (U,).
+        """
+        h, eye = _H_I["cv"]
+        xb, pb, loglik, ok = bank_update(self.xb[idx], self.pb[idx], z, r, h, eye, self.settings)
+        good, rows = idx[ok], rows[ok]
+        log_w = faded_log_weights(self.log_w[good], loglik[ok], self.t_s[good] - self.t_update[good],
+                                  self.settings.q_bank_memory_s)  # fmt: skip
+        y, s = z[ok] - self.x[good, :2], self.P[good, :2, :2] + r[ok]
+        self.xb[good], self.pb[good], self.log_w[good] = xb[ok], pb[ok], log_w
+        self.x[good, :4], self.P[good, :4, :4], self.accel_psd[good], _ = bank_mixture(xb[ok], pb[ok], log_w,
+                                                                                      self.bank_q[good])  # fmt: skip
+        self.t_update[good] = self.t_s[good]
+        self.out_r[rows], self.out_y[rows], self.out_s[rows] = r[ok], y, s
         self.updated[rows] = True
         return ok
 
@@ -459,7 +516,7 @@ def filter_trajectories(
     *,
     model: str | None = None,
     nominal_sigma_m: float = 0.1,
-    true_sigma_m: float | None = None,
+    true_sigma_m: float | Sequence | None = None,
     r_factory: Callable[[], MeasurementNoiseEstimator] | None = None,
     on_step: Callable[[int], None] | None = None,
     accel_psd_m2ps3: Sequence[float] | None = None,
@@ -477,7 +534,8 @@ def filter_trajectories(
         settings: filter settings (process noise, priors); default :class:`~estimation.kalman.TrackerSettings`.
         model: ``"cv"``, ``"unicycle"`` or ``None`` (the settings' model).
         nominal_sigma_m: nominal sensor sigma [m].
-        true_sigma_m: true sigma [m] for the oracle, or ``None``.
+        true_sigma_m: true sigma [m] for the oracle: one number, one per sample of each series (a sequence of N
+            arrays (T_n,) or numbers), or ``None``.
         r_factory: zero-argument factory of fresh per-track estimators, for estimators without a batched twin.
         on_step: called after each step with the number of samples it processed (progress display).
         accel_psd_m2ps3: one white-acceleration PSD per series (N,) [m^2/s^3] instead of the settings' one (a
@@ -497,6 +555,7 @@ def filter_trajectories(
     psd = _per_series_psd(accel_psd_m2ps3, yaw_accel_psd_rad2ps3, settings, len(series))
     psd = None if psd is None else (psd[0][order], psd[1][order])  # in the lockstep's order
     state = _Lockstep(offsets[:-1][order], len(times), settings, psd)
+    true_all = _flat_true_sigma(true_sigma_m, offsets)
     est.reset(len(series))
     finite_all = np.isfinite(z_all).all(axis=1)
     for k in range(int(running[0]) if len(running) else 0):
@@ -505,11 +564,22 @@ def filter_trajectories(
         rows = state.starts[:n_k] + k
         t, z, finite = times[rows], z_all[rows], finite_all[rows]
         was = state.started[:n_k].copy()
-        _step(state, est, idx, rows, t, z, finite, was, nominal_sigma_m, true_sigma_m)
+        _step(state, est, idx, rows, t, z, finite, was, nominal_sigma_m, None if true_all is None else true_all[rows])
         if on_step is not None:
             on_step(n_k)
     return BatchFilterResult(offsets, times, state.out_x, state.out_p, state.out_r, state.out_y, state.out_s,
                              state.updated, settings.motion_model, "ekf")  # fmt: skip
+
+
+def _flat_true_sigma(true_sigma_m, offsets: np.ndarray) -> np.ndarray | None:
+    """The true sigma of every sample (R,) from one number or one array (T_n,) per series; ``None`` stays."""
+    if true_sigma_m is None:
+        return None
+    if np.ndim(true_sigma_m) == 0:
+        return np.full(int(offsets[-1]), float(true_sigma_m))
+    per_series = [np.broadcast_to(np.asarray(s, dtype=float), (int(b - a),))
+                  for s, a, b in zip(true_sigma_m, offsets[:-1], offsets[1:], strict=True)]  # fmt: skip
+    return np.concatenate(per_series) if per_series else np.zeros(0)
 
 
 def _per_series_psd(accel_psd, yaw_psd, settings: TrackerSettings, n: int):
@@ -523,8 +593,8 @@ def _per_series_psd(accel_psd, yaw_psd, settings: TrackerSettings, n: int):
     return accel, yaw
 
 
-def _step(state: _Lockstep, est, idx, rows, t, z, finite, was, nominal_sigma_m, true_sigma_m) -> None:
-    """One lockstep step: start, predict, update (one R call), record."""
+def _step(state: _Lockstep, est, idx, rows, t, z, finite, was, nominal_sigma_m, true_sigma) -> None:
+    """One lockstep step: start, predict, update (one R call), record (``true_sigma``: per row, or ``None``)."""
     new = ~was & finite
     if new.any():
         state.start(idx[new], z[new], t[new], np.full(int(new.sum()), float(nominal_sigma_m)))
@@ -540,7 +610,7 @@ def _step(state: _Lockstep, est, idx, rows, t, z, finite, was, nominal_sigma_m, 
                 state.x[u, :2].copy(),
                 state.P[u, :2, :2].copy(),
                 np.full(n_u, float(nominal_sigma_m)),
-                None if true_sigma_m is None else np.full(n_u, float(true_sigma_m)),
+                None if true_sigma is None else true_sigma[upd],
                 None,
             )
             state.update(u, rows[upd], ctx, est)

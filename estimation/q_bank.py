@@ -1,0 +1,95 @@
+"""Adaptive process noise by a bank of constant-velocity filters over q (``TrackerSettings.adaptive_q = "bank"``).
+
+Multiple-model adaptive estimation (Magill 1965; the static multiple-model estimator of Bar-Shalom, Li &
+Kirubarajan 2001, Sec. 11.6) over the one unknown of the CV model, its white-acceleration PSD q: each track
+carries K Kalman filters that share its measurements and R and differ only in q, q_j = q0 f_j with factors
+f_j = f_lo, 2 f_lo, 4 f_lo, ..., f_hi (``q_bank_factors``). Filter j scores each update by its innovation
+log-likelihood
+
+    l_j = -1/2 (ln det S_j + y_j^T S_j^-1 y_j),
+
+and the track keeps the faded sum L_j <- a L_j + l_j with a = exp(-dt / tau) (``q_bank_memory_s``, a time, so the
+memory is the same at any sample period; it lets the weights follow a target that changes its manner of motion).
+The weights w_j = exp(L_j) / sum exp(L) make the track's estimate the moments of the mixture,
+
+    x = sum_j w_j x_j,   P = sum_j w_j (P_j + (x_j - x)(x_j - x)^T),
+
+which is what association, the R estimators and the outputs see, and its q for predicted paths is
+sum_j w_j q_j (the mixture's process-noise growth: the q-weighted white-acceleration covariance is linear in q).
+
+Why a bank and not a recursive law (``"matching"``, ``"whiteness"``): the likelihood uses every innovation's size
+and direction against each candidate's own S at once, so a short track (ETH/UCY pedestrians at 0.4 s: a median of
+37 samples) settles in a few updates, and its optimum is that of one-step prediction under the data, which on
+pedestrians and straight or noise-free lines lies far below where the innovations' lag-1 correlation vanishes
+(README, "A bank of filters over q"). The filters are not mixed between updates (no Markov switching, unlike an
+IMM): each is an ordinary Kalman filter, so one that the data do not favour still tracks and can take the weight
+back when the motion changes.
+
+Every function here works on stacked arrays of U tracks x K members; the online tracker
+(:mod:`estimation.tracker`) and the offline lockstep filter (:mod:`estimation.trajectory_filter`) both call them, so
+the two give the same numbers.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from estimation.kalman import _cv_f_q_batch, _inv_2x2, kalman_update
+
+
+def bank_factors(lowest: float, highest: float) -> np.ndarray:
+    """The members' q as multiples of q0 (K,): ``lowest``, 2 ``lowest``, ... up to ``highest`` (a factor 2 apart)."""
+    k = int(round(math.log2(highest / lowest)))
+    return lowest * 2.0 ** np.arange(k + 1)
+
+
+def bank_predict(xb: np.ndarray, pb: np.ndarray, dt_s: np.ndarray, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Members (U, K, 4), (U, K, 4, 4) predicted over each track's dt (U,) with their PSDs q (U, K)."""
+    u, k = q.shape
+    f, qq = _cv_f_q_batch(np.repeat(np.asarray(dt_s, dtype=float), k).tolist(), q.reshape(-1))  # noqa: N806
+    x = (f @ xb.reshape(u * k, 4, 1)).reshape(u, k, 4)
+    p = pb.reshape(u * k, 4, 4)
+    p = (f @ p @ np.swapaxes(f, -1, -2) + qq).reshape(u, k, 4, 4)
+    return x, p
+
+
+def bank_update(xb, pb, z, r, h, eye, settings):
+    """Joseph-form update of every member with its track's z (U, 2) and R (U, 2, 2).
+
+    Returns the posterior members (U, K, 4), (U, K, 4, 4) (P symmetrised), each member's innovation
+    log-likelihood l (U, K) (constant dropped) and ok (U,): every member of the track finite.
+    """
+    u, k = xb.shape[:2]
+    x = xb.reshape(u * k, 4, 1)
+    p = pb.reshape(u * k, 4, 4)
+    zz = np.repeat(z, k, axis=0).reshape(u * k, 2, 1)
+    rr = np.repeat(r, k, axis=0)
+    y, s, _, _, x_post, p_post, _ = kalman_update(x, p, zz, rr, h, eye, settings)
+    p_post = 0.5 * (p_post + np.swapaxes(p_post, -1, -2))
+    det = s[:, 0, 0] * s[:, 1, 1] - s[:, 0, 1] * s[:, 1, 0]
+    d2 = (np.swapaxes(y, -1, -2) @ _inv_2x2(s) @ y)[:, 0, 0]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        loglik = (-0.5 * (np.log(det) + d2)).reshape(u, k)
+    x_post, p_post = x_post.reshape(u, k, 4), p_post.reshape(u, k, 4, 4)
+    ok = np.isfinite(x_post).all(axis=(1, 2)) & np.isfinite(p_post).all(axis=(1, 2, 3)) & np.isfinite(loglik).all(1)
+    return x_post, p_post, loglik, ok
+
+
+def faded_log_weights(log_w: np.ndarray, loglik: np.ndarray, dt_s: np.ndarray, memory_s: float) -> np.ndarray:
+    """L (U, K) after an update: exp(-dt / memory) L + l, shifted so each track's largest is 0 (weights unchanged)."""
+    fade = np.exp(-np.maximum(np.asarray(dt_s, dtype=float), 0.0) / memory_s)
+    out = fade[:, None] * log_w + loglik
+    return out - out.max(axis=1, keepdims=True)
+
+
+def bank_mixture(xb: np.ndarray, pb: np.ndarray, log_w: np.ndarray, q: np.ndarray):
+    """Mixture moments of each track's members: x (U, 4), P (U, 4, 4), the weighted q (U,) and the weights (U, K)."""
+    w = np.exp(log_w - log_w.max(axis=1, keepdims=True))
+    w /= w.sum(axis=1, keepdims=True)
+    x = np.einsum("uk,uki->ui", w, xb)
+    d = xb - x[:, None, :]
+    p = np.einsum("uk,ukij->uij", w, pb) + np.einsum("uk,uki,ukj->uij", w, d, d)
+    p = 0.5 * (p + np.swapaxes(p, -1, -2))
+    return x, p, (w * q).sum(axis=1), w

@@ -1,0 +1,157 @@
+"""Adaptive process noise by a bank of CV filters over q (``adaptive_q="bank"``, ``estimation.q_bank``)."""
+
+import numpy as np
+import pytest
+
+from benchmarks.tracking_harness import cv_white_acceleration_trajectory
+from estimation.interfaces import EstimatorInput
+from estimation.kalman import KalmanTrackFilter, TrackerSettings
+from estimation.q_bank import bank_factors, bank_mixture
+from estimation.r_estimators import make_r_estimator
+from estimation.registry import make_estimator
+from estimation.tracker import EkfTracker, filter_trajectory
+from estimation.trajectory_filter import filter_trajectories
+
+SIGMA_M = 0.1
+BANK = TrackerSettings(adaptive_q="bank")
+
+
+def noisy(truth: np.ndarray, seed: int) -> np.ndarray:
+    return truth + SIGMA_M * np.random.default_rng(seed).standard_normal(truth.shape)
+
+
+def line(n: int, dt_s: float = 0.1) -> tuple[np.ndarray, np.ndarray]:
+    t = dt_s * np.arange(n)
+    return t, np.column_stack([0.8 * t, 1.0 - 0.3 * t])
+
+
+def test_the_members_lie_a_factor_two_apart_between_the_bounds():
+    np.testing.assert_allclose(bank_factors(2.0**-8, 4.0), 2.0 ** np.arange(-8, 3))
+    assert len(bank_factors(1.0, 1.0)) == 1
+
+
+def test_a_bank_of_one_is_the_fixed_filter():
+    t, truth = line(80)
+    z = noisy(truth, 0)
+    z[[10, 11, 40]] = np.nan
+    plain = filter_trajectory(t, z, "cv", settings=TrackerSettings())
+    one = filter_trajectory(t, z, "cv", settings=TrackerSettings(adaptive_q="bank", q_bank_factors=(1.0, 1.0)))
+    for field in ("x", "P", "S"):
+        np.testing.assert_allclose(getattr(one, field), getattr(plain, field), rtol=1e-12, atol=1e-15, err_msg=field)
+
+
+def test_the_mixture_moments():
+    rng = np.random.default_rng(1)
+    xb = rng.standard_normal((2, 3, 4))
+    a = rng.standard_normal((2, 3, 4, 4))
+    pb = a @ a.swapaxes(-1, -2)
+    log_w = np.log(np.array([[0.2, 0.3, 0.5], [1.0, 1.0, 2.0]]))
+    q = np.array([[0.1, 0.2, 0.4]] * 2)
+    x, p, q_mix, w = bank_mixture(xb, pb, log_w, q)
+    np.testing.assert_allclose(w[1], [0.25, 0.25, 0.5])
+    for u in range(2):
+        samples_mean = (w[u][:, None] * xb[u]).sum(0)
+        spread = sum(w[u, j] * np.outer(xb[u, j] - samples_mean, xb[u, j] - samples_mean) for j in range(3))
+        np.testing.assert_allclose(x[u], samples_mean)
+        np.testing.assert_allclose(p[u], (w[u][:, None, None] * pb[u]).sum(0) + spread)
+        assert q_mix[u] == pytest.approx(w[u] @ q[u])
+
+
+def test_batched_series_are_each_the_single_series_filter():
+    series = []
+    for n, (length, period) in enumerate([(90, 0.1), (40, 0.4), (60, 0.1)]):
+        t, truth = line(length, period)
+        z = noisy(truth, n)
+        z[[5, 6]] = np.nan
+        series.append((t, z))
+    s = TrackerSettings(adaptive_q="bank", robust_update="huber")
+    batch = filter_trajectories(series, make_r_estimator("sage-husa"), s, nominal_sigma_m=SIGMA_M)
+    for n, (t, z) in enumerate(series):
+        one = filter_trajectory(t, z, "cv", make_r_estimator("sage-husa"), s, nominal_sigma_m=SIGMA_M)
+        for field in ("x", "P", "S", "R"):
+            np.testing.assert_allclose(getattr(batch.track(n), field), getattr(one, field), rtol=1e-12, atol=1e-15)
+
+
+@pytest.mark.parametrize("model", ["cv", "unicycle"])
+def test_the_tracker_filters_a_target_as_the_offline_filter(model):
+    t = 0.1 * np.arange(60)
+    z = noisy(np.column_stack([3.0 * np.sin(0.5 * t), 0.9 * t]), 11)
+    s = TrackerSettings(adaptive_q="bank", motion_model=model)
+    tracker = EkfTracker(s)
+    for k in range(len(t)):
+        tracks = tracker.step(EstimatorInput(float(t[k]), z[k][None], np.zeros(2), SIGMA_M))
+        assert tracker._order == [0]  # one track from the first detection on (no re-birth, no hand-over)
+    offline = filter_trajectory(t, z, model, settings=s, nominal_sigma_m=SIGMA_M)
+    assert len(tracks) == 1
+    np.testing.assert_allclose(tracks[0].position_m, offline.x[-1, :2], rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(tracks[0].velocity_mps, offline.x[-1, 2:], rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(tracks[0].covariance, offline.P[-1], rtol=1e-9, atol=1e-15)
+
+
+def run_bank(truth: np.ndarray, dt_s: float, seed: int, q0: float = 0.5):
+    """The tracker's weighted q (T,) and its squared errors, one target detected every step."""
+    tracker = EkfTracker(TrackerSettings(adaptive_q="bank", accel_psd_m2ps3=q0))
+    z = noisy(truth, seed)
+    q, err2 = [], []
+    for k in range(len(truth)):
+        tracks = tracker.step(EstimatorInput(k * dt_s, z[k][None], np.zeros(2), SIGMA_M))
+        slot = tracker._order[0]
+        q.append(tracker._q_psd[slot])
+        if tracks:
+            err2.append(np.sum((tracks[0].position_m - truth[k]) ** 2))
+    return np.array(q), np.array(err2)
+
+
+def test_a_straight_walker_takes_the_low_q_members_and_a_maneuvering_one_the_high():
+    dt = 0.1
+    _, straight = line(200, dt)
+    q_line, err_line = run_bank(straight, dt, 0)
+    assert q_line[-50:].max() < 0.05 * 0.5  # measured 0.0026 m^2/s^3 (near the lowest member, q0 / 256)
+    agile = cv_white_acceleration_trajectory(200, dt, 4.0, 0.6, np.random.default_rng(2))
+    q_agile, _ = run_bank(agile, dt, 0)
+    assert np.median(q_agile[-100:]) > 1.0  # measured 1.96: the truth is 8 q0, the highest member 4 q0 = 2
+    # on the line it filters better than the fixed q0 = 0.5 m^2/s^3
+    fixed = EkfTracker(TrackerSettings())
+    z = noisy(straight, 0)
+    err_fixed = []
+    for k in range(len(straight)):
+        tr = fixed.step(EstimatorInput(k * dt, z[k][None], np.zeros(2), SIGMA_M))
+        if tr:
+            err_fixed.append(np.sum((tr[0].position_m - straight[k]) ** 2))
+    assert np.sqrt(np.mean(err_line[-100:])) < 0.7 * np.sqrt(np.mean(err_fixed[-100:]))
+
+
+def test_predicted_paths_use_the_mixtures_q():
+    _, straight = line(100)
+    tracker = EkfTracker(BANK)
+    z = noisy(straight, 4)
+    for k in range(len(straight)):
+        tracks = tracker.step(EstimatorInput(0.1 * k, z[k][None], np.zeros(2), SIGMA_M))
+    path = tracker.predict_paths(tracks, 20, 0.1, 9.9)[0]
+    plain = EkfTracker(TrackerSettings())
+    for k in range(len(straight)):
+        plain_tracks = plain.step(EstimatorInput(0.1 * k, z[k][None], np.zeros(2), SIGMA_M))
+    wide = plain.predict_paths(plain_tracks, 20, 0.1, 9.9)[0]
+    assert np.trace(path.covariances[-1]) < 0.3 * np.trace(wide.covariances[-1])
+
+
+def test_sdae_bank_is_registered_with_the_bank():
+    est = make_estimator("sdae-bank")
+    assert est.settings.adaptive_q == "bank" and est.name == "ekf-sdae-bank"
+
+
+@pytest.mark.parametrize(
+    "fields", [{"q_bank_factors": (0.0, 1.0)}, {"q_bank_factors": (2.0, 1.0)}, {"q_bank_factors": (1e-9, 1.0)},
+               {"q_bank_memory_s": 0.0}, {"adaptive_q": "bank", "motion_model": "imm"}],
+)  # fmt: skip
+def test_bad_bank_settings_raise(fields):
+    with pytest.raises(ValueError):
+        TrackerSettings(**fields)
+
+
+def test_the_bank_is_refused_where_it_cannot_run():
+    with pytest.raises(ValueError, match="bank"):
+        KalmanTrackFilter(np.zeros(2), 0.0, SIGMA_M**2, BANK)
+    t, truth = line(20)
+    with pytest.raises(ValueError, match="bank"):
+        filter_trajectory(t, truth, "cv", settings=BANK, method="pf")
