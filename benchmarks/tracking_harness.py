@@ -26,7 +26,8 @@ Rows: the filters of :data:`ROWS`, plus ``hindsight`` (:mod:`estimation.hindsigh
 and the R scale tuned on the truth of the very run, the limit every other row is measured against as RMSE /
 hindsight), the interacting-multiple-model filters ``imm`` / ``imm-sdae`` (:mod:`estimation.imm`) and rows with
 their own filter settings (``EstimatorRow.tracker_overrides``): ``sdae-aq`` / ``fixed-aq`` adapt q per track
-(``adaptive_q="whiteness"``), ``sdae-aq-huber`` adds the Huber update (``robust_update="huber"``).
+(``adaptive_q="whiteness"``), ``sdae-aq-huber`` adds the Huber update (``robust_update="huber"``), ``sdae-bank`` /
+``fixed-bank`` run a bank of filters over q per track (``adaptive_q="bank"``, :mod:`estimation.q_bank`).
 
 Metrics per run (:func:`estimation.metrics.tracking_metrics`): ISE, IAE (eq. 20-21), MAE, RMSE of the position,
 the position ANEES, and the prediction error a planner sees (:func:`prediction_errors`): ADE and FDE of the path
@@ -141,6 +142,8 @@ ROWS: tuple[EstimatorRow, ...] = (
         tracker_overrides=(("adaptive_q", "whiteness"), ("robust_update", "huber")),
     ),
     EstimatorRow("Conventional KF, adaptive Q", "fixed-aq", "fixed", tracker_overrides=(("adaptive_q", "whiteness"),)),
+    EstimatorRow("SDAE-EKF, bank of filters over q", "sdae-bank", "sdae", tracker_overrides=(("adaptive_q", "bank"),)),
+    EstimatorRow("Conventional KF, bank over q", "fixed-bank", "fixed", tracker_overrides=(("adaptive_q", "bank"),)),
 )  # new rows go at the end: a row's index is part of the particle filter's seed
 ROW_BY_KEY = {row.key: row for row in ROWS}
 #: rows run only in the paper's own settings (matched, ETH/UCY): the particle filter uses the fixed nominal R, so
