@@ -4,7 +4,8 @@ Run: ``.venv/bin/python benchmarks/bench_tracker.py [--ticks 500] [--repeats 1] 
 [--save out.npz]`` (``--models cv,unicycle,imm`` adds the interacting multiple model of ``estimation.imm``;
 ``imm-cv`` is the IMM predicting a CV tracker's paths from its state, ``imm_prediction_means`` and
 ``imm_prediction_covariance`` both ``"cv"``; ``cv-aq`` the CV tracker with adaptive process noise,
-``adaptive_q="whiteness"``, and ``cv-aq-huber`` that with ``robust_update="huber"``: the settings of ``sdae-aq``).
+``adaptive_q="whiteness"``, and ``cv-aq-huber`` that with ``robust_update="huber"``: the settings of ``sdae-aq``;
+``cv-bank`` the bank of filters over q, ``adaptive_q="bank"``, the settings of ``sdae-bank``).
 
 Scenario: N obstacles in parallel lanes 3 m apart, each at its own constant velocity, detected every tick
 (0.1 s) with white noise of 0.05 m and in a shuffled order; the tracker (``fixed`` and ``sdae`` R, motion models
@@ -47,6 +48,7 @@ MODEL_SETTINGS = {
     "imm-cv": {"motion_model": "imm", "imm_prediction_means": "cv", "imm_prediction_covariance": "cv"},
     "cv-aq": {"motion_model": "cv", "adaptive_q": "whiteness"},
     "cv-aq-huber": {"motion_model": "cv", "adaptive_q": "whiteness", "robust_update": "huber"},
+    "cv-bank": {"motion_model": "cv", "adaptive_q": "bank"},
 }
 
 
@@ -114,7 +116,7 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=1, help="runs per configuration (times are pooled)")
     parser.add_argument("--tracks", default="8,32", help="comma-separated obstacle counts")
     parser.add_argument("--models", default=",".join(MODELS),
-                        help="comma-separated models (cv, unicycle, imm, imm-cv, cv-aq, cv-aq-huber)")  # fmt: skip
+                        help=f"comma-separated models ({', '.join((*TRACKER_MODELS, *MODEL_SETTINGS))})")  # fmt: skip
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--save", default=None, help="write every output of the first run to this .npz")
     args = parser.parse_args()

@@ -1,15 +1,18 @@
 """Selection run of the adaptive process noise: a grid over the whiteness law's gain and floor, on selection cells.
 
-Run: ``.venv/bin/python benchmarks/select_adaptive_q.py [--gains 1,2,3] [--floors 0.25,0.05] [--groups
-eth04,maneuver,lines,turns-t,tails,eth] [--seeds 100:8] [--eth-tracks 80] [--workers 2]`` (the default groups are
+Run: ``.venv/bin/python benchmarks/select_adaptive_q.py [--gains 1,2,3] [--floors 0.25,0.05] [--banks
+1/256:4:10,1/64:4:10] [--groups eth04,maneuver,lines,turns-t,tails,eth] [--seeds 100:8] [--eth-tracks 80]
+[--workers 2]`` (the default groups are
 the 20 cells the defaults were chosen on, about 15 minutes on two cores with the default grid; ``tails`` and
 ``eth`` add the five cells they were checked on). This is how
 ``TrackerSettings.adaptive_q_whiteness_gain`` and ``adaptive_q_min_factor`` were chosen (README, "How the gain
 and the floor were chosen"). It runs only on seeds and tracks the benchmark does not report: simulated seeds from
 100 up (the report uses 0-19) and ETH/UCY tracks that are not among the benchmark's reported ones.
 
-Each grid point is an ``sdae-aq`` row (SDAE R, ``adaptive_q="whiteness"``) with that gain and floor, run beside
-``fixed``, ``sdae``, ``sdae-aq`` (the current defaults) and ``hindsight`` through the tracking harness's
+Each grid point is an ``sdae-aq`` row (SDAE R, ``adaptive_q="whiteness"``) with that gain and floor, and each
+``--banks`` entry LOW:HIGH:MEMORY an ``sdae-bank`` row (``adaptive_q="bank"``, ``q_bank_factors`` = (LOW, HIGH),
+``q_bank_memory_s`` = MEMORY; LOW and HIGH may be fractions such as 1/256; how the bank's default was chosen),
+run beside ``fixed``, ``sdae``, ``sdae-aq`` (the current defaults) and ``hindsight`` through the tracking harness's
 ``run_cell``. Prints, per cell, RMSE / hindsight RMSE of every row; then per row the geometric mean over the
 cells, the worst cell against ``sdae-aq`` and the geometric mean of the 2 s FDE against ``sdae-aq``. Asserts
 nothing.
@@ -29,6 +32,7 @@ os.environ.setdefault("MUJOCO_GL", "disable")
 
 import numpy as np  # noqa: E402
 
+from estimation.kalman import TrackerSettings  # noqa: E402
 from sim.checkout import benchmark_module  # noqa: E402
 
 th = benchmark_module("tracking_harness")
@@ -36,6 +40,20 @@ th = benchmark_module("tracking_harness")
 #: the cell groups --groups picks from; the first four (20 cells) chose the defaults, the last two (5) checked them
 GROUPS = ("eth04", "maneuver", "lines", "turns-t", "tails", "eth")
 REFERENCE_KEYS = ("fixed", "sdae", "sdae-aq", "hindsight")
+
+
+def bank_rows(specs: list[str]) -> list:
+    """One ``sdae-bank`` row per LOW:HIGH:MEMORY spec, keyed ``bank<LOW>-<HIGH>-<MEMORY>s``."""
+    from fractions import Fraction
+
+    rows = []
+    for spec in specs:
+        low, high, memory = spec.split(":")
+        factors = (float(Fraction(low)), float(Fraction(high)))
+        key = f"bank{low}-{high}-{memory}s"
+        overrides = (("adaptive_q", "bank"), ("q_bank_factors", factors), ("q_bank_memory_s", float(memory)))
+        rows.append(th.EstimatorRow(key, key, "sdae", tracker_overrides=overrides))
+    return rows
 
 
 def grid_rows(gains: list[float], floors: list[float]) -> list:
@@ -109,6 +127,7 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--gains", default="1,1.5,2,2.5,3", help="whiteness gains kappa (comma-separated)")
     ap.add_argument("--floors", default="0.25,0.1,0.05", help="floors of q as multiples of q0 (comma-separated)")
+    ap.add_argument("--banks", default="", help="bank rows LOW:HIGH:MEMORY (comma-separated; e.g. 1/256:4:10)")
     ap.add_argument("--groups", default=",".join(GROUPS[:4]), help=f"cell groups, of {', '.join(GROUPS)}")
     ap.add_argument("--seeds", default="100:8", help="simulated seeds START:COUNT (the report uses 0-19)")
     ap.add_argument("--eth-tracks", type=int, default=80, help="selection ETH/UCY tracks per experiment")
@@ -120,17 +139,20 @@ def main(argv: list[str] | None = None) -> int:
     try:
         gains, floors = _floats(args.gains), _floats(args.floors)
         seeds = tuple(range(int(start), int(start) + int(count)))
-    except ValueError:
+        banks = bank_rows([b.strip() for b in args.banks.split(",") if b.strip()])
+        for row in banks:  # a bad bound or memory is refused here, not in a worker
+            TrackerSettings(**dict(row.tracker_overrides))
+    except (ValueError, ZeroDivisionError):
         unknown = unknown or ["a number"]
     if unknown or not groups:
         print(f"select_adaptive_q: unknown or missing group or number: {', '.join(unknown) or '(none)'}; groups are "
-              f"{', '.join(GROUPS)}, --seeds START:COUNT", file=sys.stderr)  # fmt: skip
+              f"{', '.join(GROUPS)}, --seeds START:COUNT, --banks LOW:HIGH:MEMORY,...", file=sys.stderr)  # fmt: skip
         return 2
     if min(seeds, default=0) < 20:
         print("select_adaptive_q: seeds below 20 are the benchmark's report seeds; use 20 and up (the defaults were "
               "chosen on 100-107)", file=sys.stderr)  # fmt: skip
         return 2
-    rows = [th.ROW_BY_KEY[k] for k in REFERENCE_KEYS] + grid_rows(gains, floors)
+    rows = [th.ROW_BY_KEY[k] for k in REFERENCE_KEYS] + grid_rows(gains, floors) + banks
     settings = th.BenchmarkSettings(workers=1)
     jobs = [(s, cell, rows) for s, cell in selection_cells(settings, groups, seeds, args.eth_tracks)]
     print(f"{len(jobs)} cells x {len(rows)} rows, {args.workers} workers", flush=True)

@@ -198,8 +198,9 @@ def filter_trajectory(
     )
 
 
-def _bank_trajectory(times_s, measurements_m, r_estimator, settings, nominal_sigma_m, true_sigma_m, sensor_xy_m,
-                     method: str) -> FilterResult:
+def _bank_trajectory(
+    times_s, measurements_m, r_estimator, settings, nominal_sigma_m, true_sigma_m, sensor_xy_m, method: str
+) -> FilterResult:
     """:func:`filter_trajectory` with ``adaptive_q="bank"``: :func:`filter_trajectories` of the one series."""
     if method != "ekf":
         raise ValueError(f"adaptive_q='bank' is a bank of Kalman filters; method {method!r} has none")

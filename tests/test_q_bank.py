@@ -155,3 +155,17 @@ def test_the_bank_is_refused_where_it_cannot_run():
     t, truth = line(20)
     with pytest.raises(ValueError, match="bank"):
         filter_trajectory(t, truth, "cv", settings=BANK, method="pf")
+
+
+def test_the_selection_script_runs_bank_rows_and_the_default_is_one_of_them(capsys):
+    from dataclasses import replace
+
+    from benchmarks import select_adaptive_q as sel
+    from estimation.registry import VARIANT_SETTINGS
+
+    (row,) = sel.bank_rows(["1/256:4:10"])
+    assert row.key == "bank1/256-4-10s" and row.r_name == "sdae"
+    assert replace(TrackerSettings(), **dict(row.tracker_overrides)) == TrackerSettings(**VARIANT_SETTINGS["sdae-bank"])
+    for spec in ("1/256:4", "4:1/256:10", "0:4:10", "1/0:4:10", "a:b:c"):
+        assert sel.main(["--banks", spec]) == 2
+        assert len(capsys.readouterr().err.strip().splitlines()) == 1
