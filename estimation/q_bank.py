@@ -88,8 +88,10 @@ def bank_mixture(xb: np.ndarray, pb: np.ndarray, log_w: np.ndarray, q: np.ndarra
     """Mixture moments of each track's members: x (U, 4), P (U, 4, 4), the weighted q (U,) and the weights (U, K)."""
     w = np.exp(log_w - log_w.max(axis=1, keepdims=True))
     w /= w.sum(axis=1, keepdims=True)
-    x = np.einsum("uk,uki->ui", w, xb)
+    x = (w[:, None, :] @ xb)[:, 0, :]
     d = xb - x[:, None, :]
-    p = np.einsum("uk,ukij->uij", w, pb) + np.einsum("uk,uki,ukj->uij", w, d, d)
+    u, k = w.shape
+    p = (w[:, None, :] @ pb.reshape(u, k, 16))[:, 0]
+    p = p.reshape(u, 4, 4) + np.swapaxes(d * w[:, :, None], 1, 2) @ d
     p = 0.5 * (p + np.swapaxes(p, -1, -2))
     return x, p, (w * q).sum(axis=1), w
