@@ -150,6 +150,7 @@ class TrackerSettings:
         if not (self.adaptive_q_time_constant_s > 0.0 and 0.0 < self.adaptive_q_min_factor <= 1.0
                 <= self.adaptive_q_max_factor):  # fmt: skip
             raise ValueError("need adaptive_q_time_constant_s > 0 and 0 < adaptive_q_min_factor <= 1 <= max_factor")
+        object.__setattr__(self, "q_bank_factors", tuple(float(f) for f in self.q_bank_factors))  # a TOML list too
         lo, hi = self.q_bank_factors
         if not (math.isfinite(hi) and 0.0 < lo <= hi <= 2.0**20 * lo and self.q_bank_memory_s > 0.0):
             raise ValueError(f"need 0 < q_bank_factors[0] <= q_bank_factors[1] <= 2^20 q_bank_factors[0] and "

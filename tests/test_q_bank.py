@@ -169,3 +169,9 @@ def test_the_selection_script_runs_bank_rows_and_the_default_is_one_of_them(caps
     for spec in ("1/256:4", "4:1/256:10", "0:4:10", "1/0:4:10", "a:b:c"):
         assert sel.main(["--banks", spec]) == 2
         assert len(capsys.readouterr().err.strip().splitlines()) == 1
+
+
+def test_bank_bounds_from_a_toml_list_are_a_tuple_of_floats():
+    s = TrackerSettings(adaptive_q="bank", q_bank_factors=[1 / 64, 4])
+    assert s.q_bank_factors == (1 / 64, 4.0) and isinstance(s.q_bank_factors[1], float)
+    assert hash(s) == hash(TrackerSettings(adaptive_q="bank", q_bank_factors=(1 / 64, 4.0)))
