@@ -30,6 +30,7 @@ if TYPE_CHECKING:
 
 
 ADAPTIVE_Q_METHODS = ("off", "matching", "whiteness", "bank")  # values of TrackerSettings.adaptive_q
+ADAPTIVE_Q_PREDICTIONS = ("adapted", "nominal")  # values of TrackerSettings.adaptive_q_predictions
 ROBUST_UPDATES = ("off", "huber", "student-t")  # values of TrackerSettings.robust_update
 IMM_PREDICTION_COVARIANCES = ("mixture", "cv")  # values of TrackerSettings.imm_prediction_covariance
 IMM_PREDICTION_MEANS = ("mixture", "cv")  # values of TrackerSettings.imm_prediction_means
@@ -88,6 +89,10 @@ class TrackerSettings:
         q_bank_factors: the lowest and highest q of the ``"bank"`` members, as multiples of ``accel_psd_m2ps3``;
             the members lie a factor 2 apart between them [-] (chosen on selection cells, see the README).
         q_bank_memory_s: time constant of the fading of the members' log-likelihoods in the ``"bank"`` [s].
+        adaptive_q_predictions: the q of an adaptive track's predicted paths (``predict_paths``, the planner's
+            input): ``"adapted"``, the track's own (adapted, or the bank's weighted) q; or ``"nominal"``,
+            ``accel_psd_m2ps3``: the track's state comes from the adaptation, the uncertainty it is extrapolated
+            with is the nominal model's (a planner's margin for a change of motion within the horizon).
         robust_update: ``"off"`` (Gaussian), ``"huber"`` or ``"student-t"``: the update inflates R by a factor of the
             innovation's Mahalanobis distance (:func:`robust_r_factor`), Joseph form kept.
         robust_huber_threshold: Mahalanobis distance d = sqrt(y^T S^-1 y) beyond which Huber inflates R by d / c [-].
@@ -118,6 +123,7 @@ class TrackerSettings:
     adaptive_q_whiteness_gain: float = 2.0
     q_bank_factors: tuple[float, float] = (2.0**-8, 4.0)
     q_bank_memory_s: float = 10.0
+    adaptive_q_predictions: str = "adapted"
     robust_update: str = "off"
     robust_huber_threshold: float = 2.5
     robust_student_dof: float = 4.0
@@ -155,6 +161,9 @@ class TrackerSettings:
         if not (math.isfinite(hi) and 0.0 < lo <= hi <= 2.0**20 * lo and self.q_bank_memory_s > 0.0):
             raise ValueError(f"need 0 < q_bank_factors[0] <= q_bank_factors[1] <= 2^20 q_bank_factors[0] and "
                              f"q_bank_memory_s > 0, got {self.q_bank_factors} and {self.q_bank_memory_s}")  # fmt: skip
+        if self.adaptive_q_predictions not in ADAPTIVE_Q_PREDICTIONS:
+            raise ValueError(f"adaptive_q_predictions must be one of {ADAPTIVE_Q_PREDICTIONS}, "
+                             f"got {self.adaptive_q_predictions!r}")  # fmt: skip
         if self.robust_update not in ROBUST_UPDATES:
             raise ValueError(f"robust_update must be one of {ROBUST_UPDATES}, got {self.robust_update!r}")
         if not (self.robust_huber_threshold > 0.0 and self.robust_student_dof > 0.0):
@@ -626,12 +635,17 @@ def predict_filter_paths(
         p = np.array([flt.kf.P for flt in group])
         first = np.maximum(float(times[0]) - np.array([flt.t_s for flt in group]), 0.0)  # may sit before t_s
         if group[0].model == "cv":
-            q = np.array([flt.q_psd for flt in group]) if group[0].settings.adaptive_q != "off" else None
+            q = np.array([flt.q_psd for flt in group]) if _adapted_predictions(group[0].settings) else None
             means[idx], covs[idx] = _cv_paths(x, p, first, horizon_steps, dt_s, group[0].settings, q)
         else:
             means[idx], covs[idx] = _unicycle_paths(x, p, first, horizon_steps, dt_s, group[0].settings)
     covs = 0.5 * (covs + covs.swapaxes(-1, -2))
     return times, means, covs
+
+
+def _adapted_predictions(settings: TrackerSettings) -> bool:
+    """Whether predicted paths use each track's own q (adaptive Q with ``adaptive_q_predictions="adapted"``)."""
+    return settings.adaptive_q != "off" and settings.adaptive_q_predictions == "adapted"
 
 
 def _cv_paths(x, p, first, horizon_steps, dt_s, settings, accel_psd=None):

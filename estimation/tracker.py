@@ -60,6 +60,7 @@ from estimation.kalman import (  # noqa: F401 - re-exported
     _H_I,
     KalmanTrackFilter,
     TrackerSettings,
+    _adapted_predictions,
     _cv_f_q_batch,
     _cv_paths,
     _groups,
@@ -673,7 +674,7 @@ class EkfTracker(ObstacleEstimator):
                 n, predict = (5, _unicycle_paths) if is_uni else (4, _cv_paths)
                 sl = slots[part]
                 if sl.size:
-                    q = (self._q_psd[sl],) if not is_uni and self.settings.adaptive_q != "off" else ()
+                    q = (self._q_psd[sl],) if not is_uni and _adapted_predictions(self.settings) else ()
                     means[part], covs[part] = predict(self.x[sl, :n, 0], self.P[sl, :n, :n], first[part],
                                                       horizon_steps, dt_s, self.settings, *q)  # fmt: skip
             covs = 0.5 * (covs + covs.swapaxes(-1, -2))

@@ -175,3 +175,29 @@ def test_bank_bounds_from_a_toml_list_are_a_tuple_of_floats():
     s = TrackerSettings(adaptive_q="bank", q_bank_factors=[1 / 64, 4])
     assert s.q_bank_factors == (1 / 64, 4.0) and isinstance(s.q_bank_factors[1], float)
     assert hash(s) == hash(TrackerSettings(adaptive_q="bank", q_bank_factors=(1 / 64, 4.0)))
+
+
+@pytest.mark.parametrize("method", ["whiteness", "bank"])
+def test_nominal_predictions_extrapolate_the_adapted_state_with_q0(method):
+    from estimation.kalman import _cv_paths
+
+    _, straight = line(100)
+    z = noisy(straight, 4)
+    paths = {}
+    for how in ("adapted", "nominal"):
+        s = TrackerSettings(adaptive_q=method, adaptive_q_predictions=how)
+        tracker = EkfTracker(s)
+        for k in range(len(straight)):
+            tracks = tracker.step(EstimatorInput(0.1 * k, z[k][None], np.zeros(2), SIGMA_M))
+        paths[how] = tracker.predict_paths(tracks, 20, 0.1, 9.9)[0]
+        slot = tracker._order[0]
+    x, p = tracker.x[slot, :4, 0][None], tracker.P[slot, :4, :4][None]
+    q0_covs = _cv_paths(x, p, np.array([0.1]), 20, 0.1, TrackerSettings())[1][0]
+    np.testing.assert_allclose(paths["nominal"].covariances, q0_covs, rtol=1e-12)
+    np.testing.assert_allclose(paths["nominal"].means_m, paths["adapted"].means_m, rtol=1e-12)  # the same state
+    assert np.trace(paths["adapted"].covariances[-1]) < np.trace(paths["nominal"].covariances[-1])
+
+
+def test_a_bad_prediction_choice_raises():
+    with pytest.raises(ValueError, match="adaptive_q_predictions"):
+        TrackerSettings(adaptive_q_predictions="wide")
