@@ -175,7 +175,8 @@ def _parser() -> argparse.ArgumentParser:
     track.add_argument("--nominal-sigma", type=float, default=None, metavar="S",
                        help="the sensor's datasheet sigma [m] (default: the --noise sigma, or 0.1)")  # fmt: skip
     track.add_argument("--estimator", default=DEFAULT_ESTIMATOR,
-                       help=f"R estimator name, sdae-aq (SDAE R, adaptive Q) or pf (default: {DEFAULT_ESTIMATOR})",
+                       help=f"R estimator name, sdae-aq (SDAE R, adaptive Q), sdae-bank (SDAE R, a bank of filters "
+                       f"over q) or pf (default: {DEFAULT_ESTIMATOR})",
                        )  # fmt: skip
     track.add_argument("--model", choices=("cv", "unicycle"), default="cv", help="filter motion model")
     track.add_argument("--accel-psd", type=float, default=None, metavar="Q",
