@@ -57,7 +57,7 @@ import numpy as np
 from scipy import stats
 
 from benchmarks.markdown import markdown_document, markdown_table
-from estimation import DEFAULT_ESTIMATOR, models
+from estimation import DEFAULT_ESTIMATOR, DEFAULT_TRACK_ESTIMATOR, models
 from estimation.metrics import chi2_average_bounds, pcrb_position_rmse, tracking_metrics
 from estimation.noise import (
     CLUTTER_PROBABILITY,
@@ -1316,6 +1316,16 @@ def bar_eth_native(
     return BarVerdict(name, ok and bool(parts), "; ".join(parts) or "no data")
 
 
+def limit_bars_of(table: ResultTable, rows, settings: BenchmarkSettings, subject: str) -> list[BarVerdict]:
+    """Issue 7's three bars for ``subject``: the hindsight limit per cell, the peers, ETH/UCY at 0.4 s.
+
+    The benchmark reports them for both defaults: ``sdaenav track``'s (``DEFAULT_TRACK_ESTIMATOR``) and the
+    episodes' (``DEFAULT_ESTIMATOR``).
+    """
+    return [bar_hindsight(table, subject=subject), bar_limit_peers(table, rows, subject),
+            bar_eth_native(table, settings, subject=subject)]  # fmt: skip
+
+
 # --------------------------------------------------------------------------------------------------------------
 # Plots
 # --------------------------------------------------------------------------------------------------------------
@@ -1668,7 +1678,8 @@ def run_tracking_benchmark(
     results = _run_cells(make_cells(settings, n_eth, n_eth04), settings, rows, progress, out / "sweep")
     table = ResultTable(results)
     bars = [bar_oracle_match(table, settings), bar_fixed_gain(table, settings), bar_drift(table, settings)]
-    limit_bars = [bar_hindsight(table), bar_limit_peers(table, rows), bar_eth_native(table, settings)]
+    subjects = [k for k in dict.fromkeys((DEFAULT_TRACK_ESTIMATOR, DEFAULT_ESTIMATOR)) if k in {r.key for r in rows}]
+    limit_bars = [bar for k in subjects for bar in limit_bars_of(table, rows, settings, k)]
     paths = {"csv": write_results_csv(out / "results.csv", results, settings)}
     ran = {r.key for r in rows}
     sdae_dae = [k for k in ("sdae", "dae", "sdae-paper", "dae-paper") if k in ran]

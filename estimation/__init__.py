@@ -7,3 +7,8 @@
 #: tracker is the default"). ``sdae`` stays the paper's SDAE-EKF (fixed process noise). Here, not in the registry,
 #: so the command line reads it without numpy.
 DEFAULT_ESTIMATOR = "sdae-aq"
+#: The estimator ``sdaenav track`` runs unless told: the SDAE R with a bank of filters over q per track
+#: (``adaptive_q="bank"``). It is the best tracker of the tracking benchmark's CV filters (1.205 x the hindsight limit
+#: against 1.288), but in closed loop the planner did worse with it (README, "Which tracker is the default"), so
+#: episodes keep ``DEFAULT_ESTIMATOR``.
+DEFAULT_TRACK_ESTIMATOR = "sdae-bank"

@@ -17,7 +17,7 @@ import threading
 from collections.abc import Sequence
 from pathlib import Path
 
-from estimation import DEFAULT_ESTIMATOR
+from estimation import DEFAULT_ESTIMATOR, DEFAULT_TRACK_ESTIMATOR
 
 EXIT_USAGE = 2
 EXIT_INTERRUPTED = 130  # 128 + SIGINT, what shells report for Ctrl-C
@@ -174,9 +174,9 @@ def _parser() -> argparse.ArgumentParser:
     track.add_argument("--noise", default="white:0.1", metavar="KIND:SIGMA", help="noise added to --trajectory")
     track.add_argument("--nominal-sigma", type=float, default=None, metavar="S",
                        help="the sensor's datasheet sigma [m] (default: the --noise sigma, or 0.1)")  # fmt: skip
-    track.add_argument("--estimator", default=DEFAULT_ESTIMATOR,
-                       help=f"R estimator name, sdae-aq (SDAE R, adaptive Q), sdae-bank (SDAE R, a bank of filters "
-                       f"over q) or pf (default: {DEFAULT_ESTIMATOR})",
+    track.add_argument("--estimator", default=DEFAULT_TRACK_ESTIMATOR,
+                       help=f"R estimator name, sdae-bank (SDAE R, a bank of filters over q), sdae-aq (SDAE R, "
+                       f"adaptive Q) or pf (default: {DEFAULT_TRACK_ESTIMATOR})",
                        )  # fmt: skip
     track.add_argument("--model", choices=("cv", "unicycle"), default="cv", help="filter motion model")
     track.add_argument("--accel-psd", type=float, default=None, metavar="Q",

@@ -125,3 +125,12 @@ def test_a_bad_accel_psd_is_one_line_naming_the_flag(tmp_path, capsys, value):
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "--accel-psd" in err[0]
     assert not (tmp_path / "o" / "estimates.csv").exists()
+
+
+def test_the_default_estimator_is_the_bank_of_filters_over_q(tmp_path):
+    from estimation import DEFAULT_TRACK_ESTIMATOR
+
+    write_line(tmp_path / "line.csv", n=60)
+    assert main(["track", "--trajectory", str(tmp_path / "line.csv"), "--out", str(tmp_path / "o")]) == 0
+    doc = json.loads((tmp_path / "o" / "metrics.json").read_text())
+    assert doc["estimator"] == DEFAULT_TRACK_ESTIMATOR == "sdae-bank"
