@@ -1678,10 +1678,10 @@ def run_tracking_benchmark(
     results = _run_cells(make_cells(settings, n_eth, n_eth04), settings, rows, progress, out / "sweep")
     table = ResultTable(results)
     bars = [bar_oracle_match(table, settings), bar_fixed_gain(table, settings), bar_drift(table, settings)]
-    subjects = [k for k in dict.fromkeys((DEFAULT_TRACK_ESTIMATOR, DEFAULT_ESTIMATOR)) if k in {r.key for r in rows}]
+    ran = {r.key for r in rows}
+    subjects = [k for k in dict.fromkeys((DEFAULT_TRACK_ESTIMATOR, DEFAULT_ESTIMATOR)) if k in ran]
     limit_bars = [bar for k in subjects for bar in limit_bars_of(table, rows, settings, k)]
     paths = {"csv": write_results_csv(out / "results.csv", results, settings)}
-    ran = {r.key for r in rows}
     sdae_dae = [k for k in ("sdae", "dae", "sdae-paper", "dae-paper") if k in ran]
     adam_sgd = [k for k in ("sdae", "sdae-sgd", "fixed") if k in ran]
     figures = {

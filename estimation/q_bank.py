@@ -17,13 +17,13 @@ The weights w_j = exp(L_j) / sum exp(L) make the track's estimate the moments of
 which is what association, the R estimators and the outputs see, and its q for predicted paths is
 sum_j w_j q_j (the mixture's process-noise growth: the q-weighted white-acceleration covariance is linear in q).
 
-Why a bank and not a recursive law (``"matching"``, ``"whiteness"``): the likelihood uses every innovation's size
-and direction against each candidate's own S at once, so a short track (ETH/UCY pedestrians at 0.4 s: a median of
-37 samples) settles in a few updates, and its optimum is that of one-step prediction under the data, which on
-pedestrians and straight or noise-free lines lies far below where the innovations' lag-1 correlation vanishes
-(README, "A bank of filters over q"). The filters are not mixed between updates (no Markov switching, unlike an
-IMM): each is an ordinary Kalman filter, so one that the data do not favour still tracks and can take the weight
-back when the motion changes.
+Why a bank and not a recursive law (``"matching"``, ``"whiteness"``): the likelihood weighs every innovation's size
+and direction against each candidate's own S at once, and its optimum is that of one-step prediction under the
+data. On the short ETH/UCY pedestrian tracks at 0.4 s (a median of 37 samples) and on straight or noise-free lines
+that optimum lies far below where the innovations' lag-1 correlation vanishes, and no recursive law's setting
+reached it (README, "A bank of filters over q"). The filters are not mixed between updates (no Markov switching,
+unlike an IMM): each is an ordinary Kalman filter, so one that the data do not favour still tracks and can take the
+weight back when the motion changes.
 
 Every function here works on stacked arrays of U tracks x K members; the online tracker
 (:mod:`estimation.tracker`) and the offline lockstep filter (:mod:`estimation.trajectory_filter`) both call them, so
