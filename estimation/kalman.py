@@ -30,7 +30,7 @@ if TYPE_CHECKING:
 
 
 ADAPTIVE_Q_METHODS = ("off", "matching", "whiteness", "bank")  # values of TrackerSettings.adaptive_q
-ADAPTIVE_Q_PREDICTIONS = ("adapted", "nominal")  # values of TrackerSettings.adaptive_q_predictions
+ADAPTIVE_Q_PREDICTIONS = ("adapted", "nominal", "nominal-member")  # values of TrackerSettings.adaptive_q_predictions
 ROBUST_UPDATES = ("off", "huber", "student-t")  # values of TrackerSettings.robust_update
 IMM_PREDICTION_COVARIANCES = ("mixture", "cv")  # values of TrackerSettings.imm_prediction_covariance
 IMM_PREDICTION_MEANS = ("mixture", "cv")  # values of TrackerSettings.imm_prediction_means
@@ -92,7 +92,11 @@ class TrackerSettings:
         adaptive_q_predictions: the q of an adaptive track's predicted paths (``predict_paths``, the planner's
             input): ``"adapted"``, the track's own (adapted, or the bank's weighted) q; or ``"nominal"``,
             ``accel_psd_m2ps3``: the track's state comes from the adaptation, the uncertainty it is extrapolated
-            with is the nominal model's (a planner's margin for a change of motion within the horizon).
+            with is the nominal model's (a planner's margin for a change of motion within the horizon); or, for
+            the ``"bank"`` only, ``"nominal-member"``: the mixture's mean with the covariance of the bank's member
+            at q0 (an ordinary filter of the nominal model beside the others), both extrapolated with q0. The
+            mixture's own covariance shrinks when the weight sits on low-q members, and the planner's margins with
+            it (README, "Which tracker is the default").
         robust_update: ``"off"`` (Gaussian), ``"huber"`` or ``"student-t"``: the update inflates R by a factor of the
             innovation's Mahalanobis distance (:func:`robust_r_factor`), Joseph form kept.
         robust_huber_threshold: Mahalanobis distance d = sqrt(y^T S^-1 y) beyond which Huber inflates R by d / c [-].
@@ -164,6 +168,12 @@ class TrackerSettings:
         if self.adaptive_q_predictions not in ADAPTIVE_Q_PREDICTIONS:
             raise ValueError(f"adaptive_q_predictions must be one of {ADAPTIVE_Q_PREDICTIONS}, "
                              f"got {self.adaptive_q_predictions!r}")  # fmt: skip
+        if self.adaptive_q_predictions == "nominal-member" and (
+            self.adaptive_q != "bank" or not (lo <= 1.0 <= hi and abs(math.log2(lo) - round(math.log2(lo))) < 1e-9)
+        ):
+            raise ValueError(f"adaptive_q_predictions 'nominal-member' needs adaptive_q 'bank' with a member at q0 "
+                             f"(q_bank_factors[0] a power of 2 at most 1, [1] at least 1), got adaptive_q "
+                             f"{self.adaptive_q!r}, q_bank_factors {self.q_bank_factors}")  # fmt: skip
         if self.robust_update not in ROBUST_UPDATES:
             raise ValueError(f"robust_update must be one of {ROBUST_UPDATES}, got {self.robust_update!r}")
         if not (self.robust_huber_threshold > 0.0 and self.robust_student_dof > 0.0):

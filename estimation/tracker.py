@@ -206,6 +206,8 @@ class EkfTracker(ObstacleEstimator):
         self._bank = s.adaptive_q == "bank"
         self._bank_q = s.accel_psd_m2ps3 * bank_factors(*s.q_bank_factors) if self._bank else np.zeros(0)
         k = len(self._bank_q)
+        # the member at q0 (TrackerSettings checks there is one), whose covariance "nominal-member" predicts with
+        self._nominal_member = int(np.argmin(np.abs(np.log2(bank_factors(*s.q_bank_factors))))) if k else -1
         self._xb, self._Pb, self._log_w = np.zeros((n, k, 4)), np.zeros((n, k, 4, 4)), np.zeros((n, k))
         self._order: list[int] = []
         self._next_id = 0
@@ -649,7 +651,8 @@ class EkfTracker(ObstacleEstimator):
         the horizon for CV, step by step for the unicycle; :func:`predict_filter_paths` does the same for filters);
         IMM tracks by the IMM's mixture prediction, whose covariances ``imm_prediction_covariance="cv"`` (and means
         ``imm_prediction_means="cv"``) replaces by those of the CV prediction (``accel_psd_m2ps3``) of each track's
-        combined [x, y, vx, vy] and covariance.
+        combined [x, y, vx, vy] and covariance. A bank track with ``adaptive_q_predictions="nominal-member"`` is
+        predicted from the mixture's mean with the covariance of its member at q0.
         """
         if horizon_steps < 1:
             raise ValueError(f"horizon_steps must be >= 1, got {horizon_steps}")
@@ -675,7 +678,10 @@ class EkfTracker(ObstacleEstimator):
                 sl = slots[part]
                 if sl.size:
                     q = (self._q_psd[sl],) if not is_uni and _adapted_predictions(self.settings) else ()
-                    means[part], covs[part] = predict(self.x[sl, :n, 0], self.P[sl, :n, :n], first[part],
+                    p_sl = self.P[sl, :n, :n]
+                    if not is_uni and self._bank and self.settings.adaptive_q_predictions == "nominal-member":
+                        p_sl = self._Pb[sl, self._nominal_member]
+                    means[part], covs[part] = predict(self.x[sl, :n, 0], p_sl, first[part],
                                                       horizon_steps, dt_s, self.settings, *q)  # fmt: skip
             covs = 0.5 * (covs + covs.swapaxes(-1, -2))
             for n, k in enumerate(held):

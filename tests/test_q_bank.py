@@ -201,3 +201,48 @@ def test_nominal_predictions_extrapolate_the_adapted_state_with_q0(method):
 def test_a_bad_prediction_choice_raises():
     with pytest.raises(ValueError, match="adaptive_q_predictions"):
         TrackerSettings(adaptive_q_predictions="wide")
+
+
+def test_nominal_member_predictions_take_the_q0_members_covariance_around_the_mixtures_mean():
+    from estimation.kalman import _cv_paths
+
+    _, straight = line(100)
+    z = noisy(straight, 4)
+    paths, trackers = {}, {}
+    for how in ("nominal", "nominal-member"):
+        tracker = EkfTracker(TrackerSettings(adaptive_q="bank", adaptive_q_predictions=how))
+        for k in range(len(straight)):
+            tracks = tracker.step(EstimatorInput(0.1 * k, z[k][None], np.zeros(2), SIGMA_M))
+        paths[how], trackers[how] = tracker.predict_paths(tracks, 20, 0.1, 9.9)[0], tracker
+    tracker = trackers["nominal-member"]
+    slot = tracker._order[0]
+    member = int(np.flatnonzero(bank_factors(*tracker.settings.q_bank_factors) == 1.0)[0])
+    x, p = tracker.x[slot, :4, 0][None], tracker._Pb[slot, member][None]
+    expected = _cv_paths(x, p, np.array([0.1]), 20, 0.1, TrackerSettings())[1][0]
+    np.testing.assert_allclose(paths["nominal-member"].covariances, expected, rtol=1e-12)
+    np.testing.assert_array_equal(paths["nominal-member"].means_m, paths["nominal"].means_m)  # the same mixture
+    # on a straight line the weight sits on low-q members: the mixture is tighter than the q0 member
+    assert np.trace(paths["nominal"].covariances[0]) < 0.8 * np.trace(paths["nominal-member"].covariances[0])
+    # the q0 member is an ordinary q0 filter of the same measurements and R (while both gate the same detections)
+    bank, plain = EkfTracker(TrackerSettings(adaptive_q="bank")), EkfTracker(TrackerSettings())
+    compared = 0
+    for k in range(len(straight)):
+        for flt in (bank, plain):
+            flt.step(EstimatorInput(0.1 * k, z[k][None], np.zeros(2), SIGMA_M))
+        b, p = bank._order[0], plain._order[0]
+        if bank._n_updates[b] != plain._n_updates[p]:
+            break
+        np.testing.assert_allclose(bank._Pb[b, member], plain.P[p, :4, :4], rtol=1e-9)
+        np.testing.assert_allclose(bank._xb[b, member], plain.x[p, :4, 0], rtol=1e-9)
+        compared += 1
+    assert compared >= 50
+
+
+@pytest.mark.parametrize(
+    "fields", [{}, {"adaptive_q": "whiteness"}, {"adaptive_q": "bank", "q_bank_factors": (0.3, 4.0)},
+               {"adaptive_q": "bank", "q_bank_factors": (2.0, 8.0)},
+               {"adaptive_q": "bank", "q_bank_factors": (0.25, 0.5)}],
+)  # fmt: skip
+def test_nominal_member_predictions_need_a_bank_with_a_member_at_q0(fields):
+    with pytest.raises(ValueError, match="nominal-member"):
+        TrackerSettings(adaptive_q_predictions="nominal-member", **fields)
