@@ -9,7 +9,7 @@ paper's, then issue 7's against the hindsight limit), the CPU time per experimen
 reported.
 
 Timing: one :class:`estimation.tracker.EkfTracker` tick with 8 confirmed tracks, for ``fixed``, ``sdae`` and the
-default estimator (``sdae-aq``; median over 500 ticks after 50 warm-up ticks; the bar, < 1 ms per tick, is on the
+default estimator (``sdae-bank``; median over 500 ticks after 50 warm-up ticks; the bar, < 1 ms per tick, is on the
 default; ``benchmarks/bench_tracker.py`` has issue 7's finer bars), and the
 wall time of training the paper's SDAE configuration once (``train_sdae(TrainingConfig())``).
 """

@@ -1,6 +1,6 @@
 """Why episodes fail: run a block of ``random_mixed`` seeds and describe every collision and timeout.
 
-Run: ``.venv/bin/python benchmarks/planning_failures.py [--seeds 1000:160] [--estimator sdae-aq] [--planner mpc]
+Run: ``.venv/bin/python benchmarks/planning_failures.py [--seeds 1000:160] [--estimator sdae-bank] [--planner mpc]
 [--estimator-settings JSON] [--planner-settings JSON] [--workers 2]``. This is the tool the MPC's settings were
 chosen with. Use it on selection seeds (1000 and up), never on the benchmark's report seeds 0-99.
 ``--seeds`` also takes a list (``--seeds 1023,1054,1057``), e.g. the failed seeds of a run. Re-running those with

@@ -4,14 +4,15 @@ Two experiments, every episode a full closed loop (``sim.episode.run_episode``: 
 the predictor, the planner) that goes on after a contact (``end_on_collision=False``), so an episode ends at the
 goal or at the scenario's time limit:
 
-* ``paper``: every planner with the default predictor (``estimation.DEFAULT_ESTIMATOR``, ``sdae-aq``) on
+* ``paper``: every planner with the default predictor (``estimation.DEFAULT_ESTIMATOR``, ``sdae-bank``) on
   ``paper_scenario1/2/3`` (``paper_seeds`` seeds each) and on ``narrow_passage`` (``narrow_seeds`` seeds:
   "robustness in narrow passages" is k of n reached without a collision). Reported beside the paper's Table 4
   (computation time in MATLAB, robustness yes/no).
 * ``random``: ``episodes`` scenarios of ``random_mixed`` (``sim.generate``, kind ``mixed``), episode seeds
   0..episodes-1 (planner tuning uses seeds 1000-1999, so the two never meet). Grid: the sweep planner (``mpc``) with
-  every predictor (``ground-truth-future``, ``ground-truth``, ``sdae-aq``, ``sdae`` (the paper's SDAE-EKF, fixed q),
-  ``fixed``, ``raw-cv``), and every other planner with ``sdae-aq``. Every cell of a seed runs the same scenario,
+  every predictor (``ground-truth-future``, ``ground-truth``, ``sdae-bank``, ``sdae-aq`` (the earlier default),
+  ``sdae`` (the paper's SDAE-EKF, fixed q), ``fixed``, ``raw-cv``), and every other planner with ``sdae-bank``.
+  Every cell of a seed runs the same scenario,
   so cells are compared pairwise (McNemar's exact test on the discordant seeds).
 
 An episode is a pure function of its :class:`Trial` (scenario file, seed, planner, predictor, duration), run in
@@ -58,7 +59,8 @@ RANDOM_SCENARIO = "random_mixed"
 #: planners the benchmark knows how to label, in table order (any other registered planner follows them)
 KNOWN_PLANNERS = ("mpc", "prm", "hybrid-astar", "apf", "decision", "dwa", "go-to-goal")
 #: predictors of the sweep, best information first
-PREDICTORS = ("ground-truth-future", "ground-truth", DEFAULT_ESTIMATOR, "sdae", "fixed", "raw-cv")
+PREDICTORS = tuple(dict.fromkeys(("ground-truth-future", "ground-truth", DEFAULT_ESTIMATOR, "sdae-aq", "sdae", "fixed",
+                                  "raw-cv")))  # fmt: skip
 TUNING_SEEDS = (1000, 1999)  # planner tuning uses these episode seeds (inclusive); the benchmark never does
 CONFIDENCE = 0.95  # of every interval
 TIMING_COLUMNS = ("planner_ms_median", "planner_ms_p95", "planner_ms_max", "planner_total_s", "wall_time_s")
@@ -76,7 +78,8 @@ PLANNER_LABELS = {
 PREDICTOR_LABELS = {
     "ground-truth-future": "true future (the limit)",
     "ground-truth": "true state, CV prediction",
-    "sdae-aq": "SDAE-EKF, adaptive Q (default)",
+    "sdae-bank": "SDAE-EKF, bank of filters over q (default)",
+    "sdae-aq": "SDAE-EKF, whiteness-adapted Q",
     "sdae": "SDAE-EKF (paper: fixed q)",
     "fixed": "conventional KF (fixed R)",
     "raw-cv": "raw detections, CV",

@@ -1,6 +1,6 @@
 """Open-loop prediction check: record the detections of closed-loop episodes once, replay estimators on them.
 
-Run: ``.venv/bin/python benchmarks/prediction_coverage.py [--seeds 1000:40] [--recorder sdae-aq]
+Run: ``.venv/bin/python benchmarks/prediction_coverage.py [--seeds 1000:40] [--recorder sdae-bank]
 [--planner mpc] [--candidate NAME[ JSON]] ... [--by-motion] [--workers 2]``, e.g.
 ``--candidate sdae-aq --candidate 'sdae-bank {"adaptive_q_predictions": "nominal-member"}'``.
 

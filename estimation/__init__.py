@@ -1,14 +1,15 @@
 """Obstacle tracking: motion models, EKF tracker, R estimators, SDAE/DAE, metrics (pure numpy/torch)."""
 
-#: The estimator of the shipped scenarios, ``sdaenav track``, sweeps and the benchmarks' default rows: the SDAE R
-#: with adaptive process noise (``estimation.registry``: ``sdae`` with ``adaptive_q="whiteness"``). Over the
-#: tracking benchmark's cells it is 5 % closer to the hindsight limit than ``sdae`` and ahead of every classical
-#: adaptive peer; in closed loop the two plan alike within the loop's noise on unreported seeds (README, "Which
-#: tracker is the default"). ``sdae`` stays the paper's SDAE-EKF (fixed process noise). Here, not in the registry,
-#: so the command line reads it without numpy.
-DEFAULT_ESTIMATOR = "sdae-aq"
-#: The estimator ``sdaenav track`` runs unless told: the SDAE R with a bank of filters over q per track
-#: (``adaptive_q="bank"``). It is the best tracker of the tracking benchmark's CV filters (1.205 x the hindsight limit
-#: against 1.288), but in closed loop the planner did worse with it (README, "Which tracker is the default"), so
-#: episodes keep ``DEFAULT_ESTIMATOR``.
-DEFAULT_TRACK_ESTIMATOR = "sdae-bank"
+#: The estimator of the shipped scenarios, ``sdaenav run`` and ``sdaenav track``, sweeps and the benchmarks' default
+#: rows: the SDAE R with a bank of constant-velocity filters over the process noise q per track
+#: (``estimation.registry``: ``sdae`` with ``adaptive_q="bank"``, ``estimation.q_bank``), whose predicted paths
+#: take the mixture's mean with the covariance of the bank's q0 member (``adaptive_q_predictions =
+#: "nominal-member"``). Over the tracking benchmark's cells it is the closest CV tracker to the hindsight limit
+#: (1.205 x, against 1.288 for the whiteness-adapted ``sdae-aq`` and 1.352 for ``sdae``) and ahead of every classical
+#: adaptive peer; in closed loop it plans as ``sdae-aq`` does within the loop's noise on unreported seeds (README,
+#: "Which tracker is the default"). ``sdae`` stays the paper's SDAE-EKF (fixed process noise). Here, not in the
+#: registry, so the command line reads it without numpy.
+DEFAULT_ESTIMATOR = "sdae-bank"
+#: The estimator ``sdaenav track`` runs unless told: the same as the episodes' since the bank's predictions were made
+#: safe for the planner (session 15); kept as its own name for code that imports it.
+DEFAULT_TRACK_ESTIMATOR = DEFAULT_ESTIMATOR

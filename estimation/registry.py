@@ -8,7 +8,8 @@ filter). Every other name is the EKF tracker of :mod:`estimation.tracker` with t
 literal eq. 15, ...). ``sdae-imm`` is the SDAE-tuned tracker whose tracks run the interacting multiple model of
 :mod:`estimation.imm` (``motion_model="imm"``; any tracker takes that setting too); ``sdae-aq`` the SDAE-tuned
 tracker whose tracks adapt their process noise (``adaptive_q="whiteness"``, :mod:`estimation.kalman`), ``sdae-bank``
-the same tracker with a bank of filters over q per track instead (``adaptive_q="bank"``, :mod:`estimation.q_bank`).
+the same tracker with a bank of filters over q per track instead (``adaptive_q="bank"``, :mod:`estimation.q_bank`;
+its predicted paths ``adaptive_q_predictions="nominal-member"``), the default (``DEFAULT_ESTIMATOR``).
 Factories import their modules on first use, so listing names does not load torch.
 """
 
@@ -40,6 +41,9 @@ VARIANT_SETTINGS: dict[str, dict[str, Any]] = {
     **{n: {"motion_model": "imm"} for n in IMM_TRACKER_NAMES},
     **{n: {"adaptive_q": ADAPTIVE_Q_TRACKER_METHODS[n]} for n in ADAPTIVE_Q_TRACKER_NAMES},
 }
+# the bank predicts the planner's paths with its q0 member's covariance: its mixture's own is too tight for the MPC's
+# margins (README, "Which tracker is the default")
+VARIANT_SETTINGS["sdae-bank"]["adaptive_q_predictions"] = "nominal-member"
 
 
 def network_r_name(name: str) -> str | None:

@@ -393,7 +393,7 @@ class PaperDaeR(PaperSdaeR):
 
 
 class SdaeR(_WindowedR):
-    """Calibrated, time-averaged SDAE estimate of R (``sdae``; the R of the default estimator ``sdae-aq`` too).
+    """Calibrated, time-averaged SDAE estimate of R (``sdae``; the R of the default ``sdae-bank`` too).
 
     Why not eq. 15: one squared difference is a one-sample variance estimate (chi-square with 1 dof, spread
     ~140 % of its mean), and the denoiser's residual is biased: low where the net fits part of the noise,

@@ -176,7 +176,7 @@ def _parser() -> argparse.ArgumentParser:
                        help="the sensor's datasheet sigma [m] (default: the --noise sigma, or 0.1)")  # fmt: skip
     track.add_argument("--estimator", default=DEFAULT_TRACK_ESTIMATOR,
                        help=f"R estimator name, sdae-bank (SDAE R, a bank of filters over q), sdae-aq (SDAE R, "
-                       f"adaptive Q) or pf (default: {DEFAULT_TRACK_ESTIMATOR})",
+                       f"whiteness-adapted Q) or pf (default: {DEFAULT_TRACK_ESTIMATOR})",
                        )  # fmt: skip
     track.add_argument("--model", choices=("cv", "unicycle"), default="cv", help="filter motion model")
     track.add_argument("--accel-psd", type=float, default=None, metavar="Q",
@@ -204,7 +204,7 @@ def _parser() -> argparse.ArgumentParser:
                        help="planning: planners to run (default: every registered one)")  # fmt: skip
     bench.add_argument("--predictors", default=None, metavar="A,B",
                        help="planning: predictors of the mpc sweep (default: ground-truth-future, ground-truth, "
-                       f"{DEFAULT_ESTIMATOR}, sdae, fixed, raw-cv)")  # fmt: skip
+                       f"{DEFAULT_ESTIMATOR}, sdae-aq, sdae, fixed, raw-cv)")  # fmt: skip
     bench.add_argument("--out", type=Path, default=None, metavar="DIR",
                        help="output folder (default: out/bench_tracking, or bench_out/planning)")  # fmt: skip
     bench.add_argument("--data-dir", type=Path, default=None, metavar="DIR",

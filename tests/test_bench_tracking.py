@@ -185,7 +185,7 @@ def test_a_bar_names_the_worst_cells_first_and_says_when_there_are_more():
 
 
 def test_issue_7_bars_judge_the_default_estimator_not_the_papers_sdae():
-    """The limit bars read the row of ``DEFAULT_ESTIMATOR`` (``sdae-aq``): here it is at the limit, ``sdae`` far off."""
+    """The limit bars read the row of ``DEFAULT_ESTIMATOR``: here it is at the limit, ``sdae`` far off."""
     from estimation import DEFAULT_ESTIMATOR
 
     rmse = {"hindsight": 1.0, DEFAULT_ESTIMATOR: 1.01, "fixed": 1.02, "sdae": 1.5}  # every other row 1.2

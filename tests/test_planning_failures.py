@@ -6,6 +6,8 @@ from pathlib import Path
 
 import pytest
 
+from estimation import DEFAULT_ESTIMATOR
+
 SCRIPT = Path(__file__).resolve().parents[1] / "benchmarks" / "planning_failures.py"
 
 
@@ -49,7 +51,7 @@ def test_a_collision_is_described_with_the_ticks_before_it():
     assert lines[0].startswith("1000: collision: t=")
     ticks = [line for line in lines if line.startswith("    t=")]
     assert len(ticks) == 3 and all("from the robot centre" in line for line in ticks)
-    assert lines[-1].startswith("sdae-aq + go-to-goal, seeds 1000-1000: reached 0/1, collisions 1")
+    assert lines[-1].startswith(f"{DEFAULT_ESTIMATOR} + go-to-goal, seeds 1000-1000: reached 0/1, collisions 1")
 
 
 def test_a_seed_list_runs_those_seeds_and_names_them():
@@ -57,4 +59,4 @@ def test_a_seed_list_runs_those_seeds_and_names_them():
     assert out.returncode == 0, out.stderr
     lines = out.stdout.splitlines()
     assert [line.split(":")[0] for line in lines[:-1]] == ["1001", "1000"]  # both collide, in the order given
-    assert lines[-1].startswith("sdae-aq + go-to-goal, seeds 1001,1000: reached 0/2, collisions 2")
+    assert lines[-1].startswith(f"{DEFAULT_ESTIMATOR} + go-to-goal, seeds 1001,1000: reached 0/2, collisions 2")

@@ -7,6 +7,8 @@ from pathlib import Path
 
 import pytest
 
+from estimation import DEFAULT_ESTIMATOR
+
 SCRIPT = Path(__file__).resolve().parents[1] / "benchmarks" / "prediction_coverage.py"
 
 
@@ -40,7 +42,7 @@ def test_one_episode_is_replayed_for_each_candidate():
                "--candidate", "fixed", "--candidate", bank)  # fmt: skip
     assert out.returncode == 0, out.stderr
     lines = out.stdout.splitlines()
-    assert lines[0].startswith("1 random_mixed episodes recorded with sdae-aq + go-to-goal")
+    assert lines[0].startswith(f"1 random_mixed episodes recorded with {DEFAULT_ESTIMATOR} + go-to-goal")
     assert lines[1] == "fixed" and lines[4] == 'sdae-bank {"adaptive_q_predictions": "nominal-member"}'
     rows = [line for line in lines if line.strip().startswith("all")]
     assert len(rows) == 4 and [r.split()[1] for r in rows] == ["0.5", "1.0"] * 2

@@ -165,7 +165,9 @@ def test_the_selection_script_runs_bank_rows_and_the_default_is_one_of_them(caps
 
     (row,) = sel.bank_rows(["1/256:4:10"])
     assert row.key == "bank1/256-4-10s" and row.r_name == "sdae"
-    assert replace(TrackerSettings(), **dict(row.tracker_overrides)) == TrackerSettings(**VARIANT_SETTINGS["sdae-bank"])
+    # the same filter (the selection scores tracking; the registered variant also sets how the planner's paths are made)
+    chosen = replace(TrackerSettings(), **dict(row.tracker_overrides), adaptive_q_predictions="nominal-member")
+    assert chosen == TrackerSettings(**VARIANT_SETTINGS["sdae-bank"])
     for spec in ("1/256:4", "4:1/256:10", "0:4:10", "1/0:4:10", "a:b:c"):
         assert sel.main(["--banks", spec]) == 2
         assert len(capsys.readouterr().err.strip().splitlines()) == 1
