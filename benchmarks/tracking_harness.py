@@ -57,7 +57,7 @@ import numpy as np
 from scipy import stats
 
 from benchmarks.markdown import markdown_document, markdown_table
-from estimation import DEFAULT_ESTIMATOR, DEFAULT_TRACK_ESTIMATOR, models
+from estimation import DEFAULT_ESTIMATOR, models
 from estimation.metrics import chi2_average_bounds, pcrb_position_rmse, tracking_metrics
 from estimation.noise import (
     CLUTTER_PROBABILITY,
@@ -1319,8 +1319,7 @@ def bar_eth_native(
 def limit_bars_of(table: ResultTable, rows, settings: BenchmarkSettings, subject: str) -> list[BarVerdict]:
     """Issue 7's three bars for ``subject``: the hindsight limit per cell, the peers, ETH/UCY at 0.4 s.
 
-    The benchmark reports them for both defaults: ``sdaenav track``'s (``DEFAULT_TRACK_ESTIMATOR``) and the
-    episodes' (``DEFAULT_ESTIMATOR``).
+    The benchmark reports them for the default (``DEFAULT_ESTIMATOR``, episodes' and ``sdaenav track``'s alike).
     """
     return [bar_hindsight(table, subject=subject), bar_limit_peers(table, rows, subject),
             bar_eth_native(table, settings, subject=subject)]  # fmt: skip
@@ -1679,7 +1678,7 @@ def run_tracking_benchmark(
     table = ResultTable(results)
     bars = [bar_oracle_match(table, settings), bar_fixed_gain(table, settings), bar_drift(table, settings)]
     ran = {r.key for r in rows}
-    subjects = [k for k in dict.fromkeys((DEFAULT_TRACK_ESTIMATOR, DEFAULT_ESTIMATOR)) if k in ran]
+    subjects = [DEFAULT_ESTIMATOR] if DEFAULT_ESTIMATOR in ran else []
     limit_bars = [bar for k in subjects for bar in limit_bars_of(table, rows, settings, k)]
     paths = {"csv": write_results_csv(out / "results.csv", results, settings)}
     sdae_dae = [k for k in ("sdae", "dae", "sdae-paper", "dae-paper") if k in ran]
