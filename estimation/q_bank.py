@@ -36,7 +36,7 @@ import math
 
 import numpy as np
 
-from estimation.kalman import _cv_f_q_batch, _inv_2x2, kalman_update
+from estimation.kalman import _cv_f_q_batch, kalman_update
 
 
 def bank_factors(lowest: float, highest: float) -> np.ndarray:
@@ -66,10 +66,10 @@ def bank_update(xb, pb, z, r, h, eye, settings):
     p = pb.reshape(u * k, 4, 4)
     zz = np.repeat(z, k, axis=0).reshape(u * k, 2, 1)
     rr = np.repeat(r, k, axis=0)
-    y, s, _, _, x_post, p_post, _ = kalman_update(x, p, zz, rr, h, eye, settings)
+    y, s, s_inv, _, x_post, p_post, _ = kalman_update(x, p, zz, rr, h, eye, settings)
     p_post = 0.5 * (p_post + np.swapaxes(p_post, -1, -2))
     det = s[:, 0, 0] * s[:, 1, 1] - s[:, 0, 1] * s[:, 1, 0]
-    d2 = (np.swapaxes(y, -1, -2) @ _inv_2x2(s) @ y)[:, 0, 0]
+    d2 = (np.swapaxes(y, -1, -2) @ s_inv @ y)[:, 0, 0]
     with np.errstate(invalid="ignore", divide="ignore"):
         loglik = (-0.5 * (np.log(det) + d2)).reshape(u, k)
     x_post, p_post = x_post.reshape(u, k, 4), p_post.reshape(u, k, 4, 4)

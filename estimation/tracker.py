@@ -296,9 +296,9 @@ class EkfTracker(ObstacleEstimator):
         cv = slots[~uni] if any_uni else slots
         if cv.size and self._bank:  # every member by its own q, the track the mixture (weights unchanged)
             q = np.broadcast_to(self._bank_q, (len(cv), len(self._bank_q)))
-            self._xb[cv], self._Pb[cv] = bank_predict(self._xb[cv], self._Pb[cv], t - self._t[cv], q)
-            self.x[cv, :4, 0], self.P[cv, :4, :4], self._q_psd[cv], _ = bank_mixture(self._xb[cv], self._Pb[cv],
-                                                                                     self._log_w[cv], q)  # fmt: skip
+            xb, pb = bank_predict(self._xb[cv], self._Pb[cv], t - self._t[cv], q)
+            self._xb[cv], self._Pb[cv] = xb, pb
+            self.x[cv, :4, 0], self.P[cv, :4, :4], self._q_psd[cv], _ = bank_mixture(xb, pb, self._log_w[cv], q)
         elif cv.size:
             psd = self._q_psd[cv] if s.adaptive_q != "off" else s.accel_psd_m2ps3  # each track's own q, adapted
             dts = (t - self._t[cv]).tolist()
