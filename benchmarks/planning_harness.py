@@ -12,8 +12,8 @@ goal or at the scenario's time limit:
   0..episodes-1 (planner tuning uses seeds 1000-1999, so the two never meet). Grid: the sweep planner (``mpc``) with
   every predictor (``ground-truth-future``, ``ground-truth``, ``sdae-bank``, ``sdae-aq`` (the earlier default),
   ``sdae`` (the paper's SDAE-EKF, fixed q), ``fixed``, ``raw-cv``), and every other planner with ``sdae-bank``.
-  Every cell of a seed runs the same scenario,
-  so cells are compared pairwise (McNemar's exact test on the discordant seeds).
+  Every cell of a seed runs the same scenario, so cells are compared pairwise (McNemar's exact test on the
+  discordant seeds).
 
 An episode is a pure function of its :class:`Trial` (scenario file, seed, planner, predictor, duration), run in
 worker processes; an episode that raises becomes a ``failed`` row with its error text and the benchmark goes on.
