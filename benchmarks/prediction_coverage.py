@@ -67,6 +67,8 @@ def record(job: tuple[int, str, dict, str]) -> Stream:
     seed, recorder, recorder_settings, planner = job
     base = pf.episode_scenario(seed, recorder, planner, {}, {})[0].estimator.settings
     s, seed = pf.episode_scenario(seed, recorder, planner, recorder_settings, {})
+    if s.control_period_s != STEP_S:  # the scoring pairs tick k + lead with the path's point lead - 1
+        raise ValueError(f"{pf.SCENARIO}: control period {s.control_period_s} s, this script scores {STEP_S} s ticks")
     r = run_episode(s, EpisodeSettings(seed=seed, end_on_collision=False))
     ticks = [(t.t_s, t.detections_m, t.pose[:2].copy(), t.obstacle_xy_m, t.obstacle_radii_m) for t in r.ticks]
     true_sigma = None if s.noise.kind == "none" else s.noise.sigma_m

@@ -1678,8 +1678,7 @@ def run_tracking_benchmark(
     table = ResultTable(results)
     bars = [bar_oracle_match(table, settings), bar_fixed_gain(table, settings), bar_drift(table, settings)]
     ran = {r.key for r in rows}
-    subjects = [DEFAULT_ESTIMATOR] if DEFAULT_ESTIMATOR in ran else []
-    limit_bars = [bar for k in subjects for bar in limit_bars_of(table, rows, settings, k)]
+    limit_bars = limit_bars_of(table, rows, settings, DEFAULT_ESTIMATOR) if DEFAULT_ESTIMATOR in ran else []
     paths = {"csv": write_results_csv(out / "results.csv", results, settings)}
     sdae_dae = [k for k in ("sdae", "dae", "sdae-paper", "dae-paper") if k in ran]
     adam_sgd = [k for k in ("sdae", "sdae-sgd", "fixed") if k in ran]

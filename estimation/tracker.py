@@ -679,7 +679,7 @@ class EkfTracker(ObstacleEstimator):
                 if sl.size:
                     q = (self._q_psd[sl],) if not is_uni and _adapted_predictions(self.settings) else ()
                     p_sl = self.P[sl, :n, :n]
-                    if not is_uni and self._bank and self.settings.adaptive_q_predictions == "nominal-member":
+                    if not is_uni and self.settings.adaptive_q_predictions == "nominal-member":  # bank only (settings)
                         p_sl = self._Pb[sl, self._nominal_member]
                     means[part], covs[part] = predict(self.x[sl, :n, 0], p_sl, first[part],
                                                       horizon_steps, dt_s, self.settings, *q)  # fmt: skip
