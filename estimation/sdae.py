@@ -34,12 +34,12 @@ Everything random comes from ``config.seed`` through a ``numpy.random.Generator`
 training on CPU is deterministic for a seed (at a fixed torch thread count).
 
 Sample periods. A network is trained on windows sampled every ``config.data.dt_s`` and serves tracks sampled at
-about that period (:mod:`estimation.sdae_r` picks one per track). The shipped networks, 0.1 s and 0.4 s for each
-kind (:func:`default_training_configs`), are rewritten, bit for bit, by::
+about that period (:mod:`estimation.sdae_r` picks one per track). The shipped networks, at 0.1, 0.14, 0.2, 0.28,
+0.4, 0.57 and 0.8 s for each kind (:func:`default_training_configs`), are rewritten, bit for bit, by::
 
     python -c "import torch; torch.set_num_threads(1); from estimation import sdae; sdae.train_default_checkpoints()"
 
-(about 1.5 minutes on one core; ``periods_s=(0.4,)`` trains only the 0.4 s ones).
+(about 12 minutes on one core, under 2 minutes per period; ``periods_s=(0.4,)`` trains only the 0.4 s ones).
 """
 
 from __future__ import annotations
@@ -698,9 +698,10 @@ def default_training_configs(period_s: float = REFERENCE_PERIOD_S) -> dict[str, 
     in seconds), sampled every ``period_s``; no ETH/UCY track goes into a shipped network, so every benchmark cell
     on them is unseen data. At 0.1 s these are the paper's settings (Table 1). Away from it a window spans more
     motion and Table 1's budget leaves a larger motion residual (3.9 cm at 0.4 s, against 1 cm at 0.1 s), so those
-    networks train on twice the windows for three times the epochs (2.2 cm; about 25 s per network), and SGD at a
-    third of the step (at 0.1 it stalls there, with a 14 cm residual). Chosen on the odd ETH/UCY tracks of the
-    ``eth-ucy-0.4`` benchmark cell (selection); the even ones are the report.
+    networks train on twice the windows for three times the epochs (2.2 cm at 0.4 s; 25-45 s per network), and SGD
+    at a third of the step (at 0.1 it stalls there, with a 14 cm residual). Chosen at 0.4 s on the odd ETH/UCY
+    tracks of the ``eth-ucy-0.4`` benchmark cell (selection; the even ones are the report) and used unchanged at
+    every other period off 0.1 s (0.14-0.8 s).
     """
     data = TrainingDataConfig(dt_s=period_s)
     budget = {} if period_s == REFERENCE_PERIOD_S else {"epochs": 300, "n_samples": 10_000}

@@ -33,7 +33,11 @@ DEFAULT_CHECKPOINT_FILES: dict[str, str] = {
     "sdae-sgd": "sdae_sgd_default.safetensors",
 }
 REFERENCE_PERIOD_S = 0.1  # sample period of the DEFAULT_CHECKPOINT_FILES (the 10 Hz control tick) [s]
-OTHER_PERIODS_S = (0.4,)  # sample periods of the other shipped networks, file "<kind>_<period>s.safetensors" [s]
+#: sample periods of the other shipped networks, file "<kind>_<period>s.safetensors" [s]: with 0.1 s a grid a factor
+#: of about sqrt(2) apart, so no period from 0.085 to 0.95 s is more than 2^(1/4) from its network (README, "Sample
+#: periods": a network 1.4x from a track's period already gave an R 1.5x too large, and the bank of filters over q
+#: weighs its q under that R)
+OTHER_PERIODS_S = (0.14, 0.2, 0.28, 0.4, 0.57, 0.8)
 #: checkpoint kind -> {sample period it was trained at [s]: file name}: every shipped network, one per period
 PERIOD_CHECKPOINT_FILES: dict[str, dict[float, str]] = {
     kind: {REFERENCE_PERIOD_S: name, **{p: name.replace("_default", f"_{p:g}s") for p in OTHER_PERIODS_S}}
@@ -297,8 +301,8 @@ def default_checkpoint_paths(kind: str = "sdae") -> dict[float, Path]:
 def nearest_period(periods: tuple[float, ...], period_s: float) -> int:
     """Index of the period of ``periods`` nearest to ``period_s`` on a log scale (the smaller one on a tie).
 
-    This is how a track picks its network: with networks at 0.1 and 0.4 s, tracks sampled faster than every
-    0.2 s (their geometric mean) get the 0.1 s one. ``periods`` are increasing. A period that is not a positive
+    This is how a track picks its network: with networks at 0.1 and 0.4 s only, tracks sampled faster than every
+    0.2 s (their geometric mean) would get the 0.1 s one. ``periods`` are increasing. A period that is not a positive
     number (times that do not advance) counts as :data:`REFERENCE_PERIOD_S`.
     """
     if not (np.isfinite(period_s) and period_s > 0):

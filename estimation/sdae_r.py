@@ -7,12 +7,13 @@ window with the network (S_nf = net(S_n), Algorithm 2) and turns the residual d 
 - ``sdae`` / ``dae``: a calibrated, time-averaged estimate (see :class:`SdaeR`); ``sdae`` is the project default.
 
 Sample period. A network trained on windows sampled every 0.1 s reads the 4x larger motion between samples
-0.4 s apart as noise (its R comes out about 20x too large on ETH/UCY pedestrians). So every estimator holds one
-network per training period (:data:`estimation.sdae_checkpoint.PERIOD_CHECKPOINT_FILES`: 0.1 s and 0.4 s), and
+0.4 s apart as noise (its R comes out about 20x too large on ETH/UCY pedestrians), and even a network 1.4x from a
+track's period gives an R up to 1.5x off at low noise. So every estimator holds one network per training period
+(:data:`estimation.sdae_checkpoint.PERIOD_CHECKPOINT_FILES`: 0.1, 0.14, 0.2, 0.28, 0.4, 0.57 and 0.8 s), and
 each track picks its own when its first window is full: the network whose period is nearest, on a log scale, to
-the median spacing of that window's measurement times (0.1 s below 0.2 s, 0.4 s above; a warning, once, for a
-period more than ``MAX_PERIOD_RATIO`` = 2x from every network). An explicit ``checkpoint`` is the one network of
-the estimator, used at every period (with the same warning). The 0.1 s path runs exactly as it did before.
+the median spacing of that window's measurement times (a warning, once, for a period more than
+``MAX_PERIOD_RATIO`` = 2x from every network: below 0.05 s or above 1.6 s). An explicit ``checkpoint`` is the one
+network of the estimator, used at every period (with the same warning).
 
 The network runs in numpy from weights copied out of the checkpoint once: a forward pass of a 20-wide MLP on a
 single window costs a few microseconds in numpy against tens in torch, whose per-call overhead dominates at
@@ -157,6 +158,23 @@ class WindowDenoiser:
         q = math.log(max(mean_sq_m2, 1e-30))
         return q if self._log_g is None else self._log_variance(q)
 
+    def log_variance_and_weight(self, mean_sq_m2: float, min_noise_share: float) -> tuple[float, float]:
+        """Calibrated log sigma^2 for one mean squared residual, and the weight in (0, 1] that residual deserves.
+
+        The calibration curve starts at E[d^2] = m^2 for a tiny noise: the motion the network leaves in its
+        residual (about 1 cm at 0.1 s, 6 cm at 0.8 s). Of a residual E, the share that is noise's is then
+        1 - m^2 / E, which is also the local slope d ln E / d ln sigma^2 of a curve m^2 + c sigma^2; the delta
+        method makes the spread of the inverted ln sigma^2 grow as 1 / slope^2. So a residual counts fully while
+        noise is at least ``min_noise_share`` of it and with weight (share / min_noise_share)^2 below (0 at or
+        under m^2, where the network cannot tell noise from its own motion floor). Uncalibrated: weight 1.
+        """
+        q = math.log(max(mean_sq_m2, 1e-30))
+        if self._log_g is None:
+            return q, 1.0
+        share = -math.expm1(self._log_g[0] - q) if q > self._log_g[0] else 0.0
+        weight = 1.0 if share >= min_noise_share else (share / min_noise_share) ** 2
+        return self._log_variance(q), weight
+
     def _log_variance(self, q: float) -> float:
         """Piecewise-linear log-log calibration curve, inverted at one log residual ``q``."""
         g, v = self._log_g, self._log_var
@@ -168,7 +186,7 @@ class WindowDenoiser:
         return v[i - 1] + (v[i] - v[i - 1]) * (q - g[i - 1]) / (g[i] - g[i - 1])
 
 
-@functools.lru_cache(maxsize=16)
+@functools.lru_cache(maxsize=64)  # 3 kinds x 7 periods are shipped; room for users' own files
 def _cached_denoiser(path: str, mtime_ns: int) -> WindowDenoiser:
     """Load a checkpoint into a :class:`WindowDenoiser` (cached per file path and modification time)."""
     ckpt = read_inference_checkpoint(path)
@@ -392,6 +410,19 @@ class PaperDaeR(PaperSdaeR):
     default_kind = "dae"
 
 
+MIN_NOISE_SHARE = 0.5  # SdaeR's default: a residual counts fully while noise is at least half of it
+
+
+def _fused_variance(log_prior: float, w0: float, n: float, log_variance: float, weight: float, floor: float) -> float:
+    """exp((w0 ln nominal^2 + w N ln sigma2) / (w0 + w N)), floored: the prior and N windows of weight w each.
+
+    With weight 1 (or no prior) the arithmetic is the unweighted rule's, operation for operation.
+    """
+    if weight != 1.0 and w0 > 0.0:
+        n = n * weight
+    return max(math.exp((log_prior + n * log_variance) / (w0 + n)), floor)
+
+
 class SdaeR(_WindowedR):
     """Calibrated, time-averaged SDAE estimate of R (``sdae``; the R of the default ``sdae-bank`` too).
 
@@ -418,6 +449,10 @@ class SdaeR(_WindowedR):
         prior_weight: weight of the nominal sigma, in windows (0 = no prior).
         isotropic: one variance for both axes.
         floor_m2: smallest diagonal entry of R [m^2].
+        min_noise_share: the windows' weight N_t counts in full while noise is at least this share of the
+            residual, and less below (:meth:`WindowDenoiser.log_variance_and_weight`), so a network whose
+            residual is mostly its own motion floor (long sample periods, low noise) yields to the prior instead
+            of inverting a flat curve to an R at the floor. 0 turns it off.
     """
 
     name = "sdae"
@@ -432,16 +467,20 @@ class SdaeR(_WindowedR):
         prior_weight: float = 1.0,
         isotropic: bool = False,
         floor_m2: float = R_FLOOR_M2,
+        min_noise_share: float = MIN_NOISE_SHARE,
     ):
         if not 0.0 < forgetting < 1.0:
             raise ValueError(f"forgetting must be in (0, 1), got {forgetting}")
         if prior_weight < 0:
             raise ValueError(f"prior_weight must be >= 0 windows, got {prior_weight}")
+        if not 0.0 <= min_noise_share <= 1.0:
+            raise ValueError(f"min_noise_share must be in [0, 1], got {min_noise_share}")
         super().__init__(checkpoint)
         self.forgetting = forgetting
         self.prior_weight = prior_weight
         self.isotropic = isotropic
         self.floor_m2 = floor_m2
+        self.min_noise_share = min_noise_share
         self._sum = np.zeros(2)
         self._weight = 0.0
 
@@ -465,15 +504,14 @@ class SdaeR(_WindowedR):
         self._weight = n = self.forgetting * self._weight + 1.0
         w0 = self.prior_weight
         log_prior = w0 * math.log(max(nominal_var, self.floor_m2))
-        var = [
-            max(math.exp((log_prior + n * self.denoiser.log_variance(s / n)) / (w0 + n)), self.floor_m2)
-            for s in self._sum.tolist()
-        ]
+        var = [_fused_variance(log_prior, w0, n, *self.denoiser.log_variance_and_weight(s / n, self.min_noise_share),
+                               self.floor_m2) for s in self._sum.tolist()]  # fmt: skip
         return np.array([[var[0], 0.0], [0.0, var[1]]])
 
     def batched(self) -> BatchSdaeR:
         """The batched twin (same network and settings)."""
-        return BatchSdaeR(self.networks, self.forgetting, self.prior_weight, self.isotropic, self.floor_m2)
+        return BatchSdaeR(self.networks, self.forgetting, self.prior_weight, self.isotropic, self.floor_m2,
+                          self.min_noise_share)  # fmt: skip
 
 
 class BatchSdaeR(_BatchWindowedR):
@@ -486,12 +524,14 @@ class BatchSdaeR(_BatchWindowedR):
         prior_weight: float = 1.0,
         isotropic: bool = False,
         floor_m2: float = R_FLOOR_M2,
+        min_noise_share: float = MIN_NOISE_SHARE,
     ):
         super().__init__(networks)
         self.forgetting = forgetting
         self.prior_weight = prior_weight
         self.isotropic = isotropic
         self.floor_m2 = floor_m2
+        self.min_noise_share = min_noise_share
 
     def _fresh_state(self, n_tracks: int) -> dict[str, np.ndarray]:
         """Empty windows and time averages."""
@@ -516,13 +556,13 @@ class BatchSdaeR(_BatchWindowedR):
         self._sum[ready], self._weight[ready] = total, n
         # the calibration and the log-space prior per number, with math.log / math.exp as SdaeR does: numpy's
         # vectorised log and exp differ from the C library's in the last bit, and the two paths must agree
-        w0, floor = self.prior_weight, self.floor_m2
+        w0, floor, share = self.prior_weight, self.floor_m2, self.min_noise_share
         var = []
         rows_data = zip(nominal_var[full].tolist(), n.tolist(), total.tolist(), denoisers, strict=True)
         for nominal, n_u, sums, denoiser in rows_data:
             log_prior = w0 * math.log(max(nominal, floor))
-            log_variance = denoiser.log_variance
-            var.append([max(math.exp((log_prior + n_u * log_variance(s / n_u)) / (w0 + n_u)), floor) for s in sums])
+            weighed = denoiser.log_variance_and_weight
+            var.append([_fused_variance(log_prior, w0, n_u, *weighed(s / n_u, share), floor) for s in sums])
         var = np.array(var)
         out[full, 0, 0], out[full, 1, 1] = var[:, 0], var[:, 1]
         return out

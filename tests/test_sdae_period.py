@@ -29,6 +29,8 @@ from estimation.sdae_r import (
 )
 from estimation.training_data import Normalisation, clean_trajectories
 
+SHIPPED_PERIODS_S = (0.1, 0.14, 0.2, 0.28, 0.4, 0.57, 0.8)  # a factor of about sqrt(2) apart
+
 
 def _ctx(t_s: float, z: np.ndarray, nominal: float = 0.1) -> RContext:
     return RContext(t_s=t_s, z=np.asarray(z, float), z_pred=np.asarray(z, float), hph=np.eye(2) * 0.01,
@@ -50,7 +52,7 @@ def test_every_kind_ships_a_network_per_period_trained_at_that_period(kind):
     from estimation.sdae import config_from_dict, default_training_configs
 
     paths = default_checkpoint_paths(kind)
-    assert set(paths) == {0.1, 0.4}
+    assert set(paths) == set(SHIPPED_PERIODS_S)
     assert paths[REFERENCE_PERIOD_S] == default_checkpoint_path(kind)
     for period, path in paths.items():
         ckpt = read_inference_checkpoint(path, kind)
@@ -77,8 +79,8 @@ def test_the_nearest_period_rule():
 
 def test_a_track_picks_its_network_from_its_sample_period():
     networks = load_networks()
-    assert networks.periods_s == (0.1, 0.4) and networks.reference is load_denoiser()
-    for dt_s, expected in ((0.1, 0.1), (0.4, 0.4), (0.667, 0.4)):
+    assert networks.periods_s == SHIPPED_PERIODS_S and networks.reference is load_denoiser()
+    for dt_s, expected in ((0.1, 0.1), (0.25, 0.28), (0.4, 0.4), (0.667, 0.57), (1.0, 0.8)):
         est = SdaeR()
         for k, z in enumerate(_measured(dt_s, 0.1, 12, 0)):
             est.estimate(_ctx(k * dt_s, z))
@@ -100,6 +102,25 @@ def test_sdae_r_at_0p4_s_tracks_the_true_variance_where_the_0p1_s_network_does_n
     ratio_old = np.median(r_old[30:]) / sigma**2
     assert 0.5 < ratio_aware < 2.0, ratio_aware
     assert ratio_old > old_factor * ratio_aware, (ratio_old, ratio_aware)  # measured: 41x, 18x, 1.9x
+
+
+@pytest.mark.parametrize(("dt_s", "coarse_s", "sigma"), [(0.2, 0.1, 0.05), (0.57, 0.4, 0.1), (0.8, 0.4, 0.1)])
+def test_between_0p1_and_0p4_s_and_beyond_them_a_track_gets_an_r_near_the_truth(dt_s, coarse_s, sigma):
+    """The bug this fixes: with networks at 0.1 and 0.4 s only, a track at 0.2 s took the 0.1 s network and one at
+    0.57 or 0.8 s the 0.4 s one, whose R came out 1.6-5.4x (sigma 0.05 m), 1.6-2.6x and 5-16x (0.1 m) too large
+    over 5 seeds. With the grid of networks: 1.1-1.3x, 0.9-1.3x and 0.7-1.6x on the same seeds. At 0.05 m the
+    0.8 s network is less sure (0-3.4x: its training motions leave a 5.7 cm residual, as large as that noise)."""
+    measured = _measured(dt_s, sigma, 200, int(dt_s * 1000))
+    aware, coarse = SdaeR(), SdaeR(default_checkpoint_paths("sdae")[coarse_s])
+    r_aware = np.array([np.diag(aware.estimate(_ctx(dt_s * k, z))) for k, z in enumerate(measured)])
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # 0.8 s is 2x from the 0.4 s network: it may say so
+        r_coarse = np.array([np.diag(coarse.estimate(_ctx(dt_s * k, z))) for k, z in enumerate(measured)])
+    assert aware.denoiser.sample_period_s == dt_s
+    ratio_aware = np.median(r_aware[30:]) / sigma**2
+    ratio_coarse = np.median(r_coarse[30:]) / sigma**2
+    assert 0.6 < ratio_aware < 1.7, ratio_aware
+    assert ratio_coarse > 1.3 * ratio_aware, (ratio_coarse, ratio_aware)
 
 
 def test_the_0p1_s_path_is_the_single_0p1_s_network():
@@ -174,3 +195,43 @@ def test_a_checkpoint_with_a_bad_training_period_is_refused(tmp_path):
     path = write_payload(payload, tmp_path / "bad.safetensors")
     with pytest.raises(CheckpointError, match="invalid training sample period"):
         read_inference_checkpoint(path)
+
+
+# --- a residual the network cannot tell from its own motion floor ----------------------------------------------------
+
+
+def test_a_residual_below_the_networks_motion_floor_yields_to_the_prior_instead_of_collapsing_r():
+    """Real pedestrians (zara01, every second row: 0.8 s) with 5 cm of white noise, the 0.8 s network.
+
+    Its training motions leave a 5.7 cm residual at no noise; these walkers leave less, so the residual falls
+    below the calibration's low end, which inverts to an R at the floor (the geometric mean of R / sigma^2 over
+    these 7 tracks: 0.004 with ``min_noise_share`` 0). Weighted by the share of noise in it, the windows count
+    for little there and R stays near the nominal sigma, here the true one (1.01 with the default 0.5).
+    """
+    from conftest import ETH_UCY_DIR
+
+    from estimation.training_data import read_eth_ucy
+
+    sigma = 0.05
+    tracks = [(t[::2], xy[::2]) for t, xy in read_eth_ucy(ETH_UCY_DIR / "crowds_zara01.txt").values() if len(t) >= 60]
+    ratios = {}
+    for share in (0.0, 0.5):
+        logs = []
+        for t, xy in tracks[:12]:
+            est = SdaeR(min_noise_share=share)
+            z = xy + sigma * np.random.default_rng(len(logs)).standard_normal(xy.shape)
+            r = [est.estimate(_ctx(float(tk), zk, nominal=sigma))[0, 0] for tk, zk in zip(t, z, strict=True)]
+            assert est.denoiser.sample_period_s == 0.8
+            logs.extend(np.log(np.array(r[10:]) / sigma**2))
+        ratios[share] = float(np.exp(np.mean(logs)))
+    assert ratios[0.0] < 0.2, ratios
+    assert 0.7 < ratios[0.5] < 1.5, ratios
+
+
+def test_min_noise_share_is_checked_and_zero_is_the_unweighted_rule():
+    with pytest.raises(ValueError, match="min_noise_share"):
+        SdaeR(min_noise_share=1.5)
+    measured = _measured(0.1, 0.05, 60, 4)
+    weighted, plain = SdaeR(), SdaeR(min_noise_share=0.0)
+    for k, z in enumerate(measured):  # at 0.1 s and 5 cm, noise is most of every residual: the same numbers
+        np.testing.assert_array_equal(weighted.estimate(_ctx(0.1 * k, z, 0.05)), plain.estimate(_ctx(0.1 * k, z, 0.05)))
