@@ -704,13 +704,26 @@ def default_training_configs(period_s: float = REFERENCE_PERIOD_S) -> dict[str, 
     every other period off 0.1 s (0.14-0.8 s).
     """
     data = TrainingDataConfig(dt_s=period_s)
-    budget = {} if period_s == REFERENCE_PERIOD_S else {"epochs": 300, "n_samples": 10_000}
-    sgd_lr = {} if period_s == REFERENCE_PERIOD_S else {"sgd_lr": 0.03}
     return {
-        "sdae": TrainingConfig(data=data, **budget),
-        "dae": TrainingConfig(hidden=(20,), data=data, **budget),
-        "sdae-sgd": TrainingConfig(optimizer="sgd", data=data, **budget, **sgd_lr),
+        "sdae": TrainingConfig(data=data, **period_budget(period_s, "adam")),
+        "dae": TrainingConfig(hidden=(20,), data=data, **period_budget(period_s, "adam")),
+        "sdae-sgd": TrainingConfig(optimizer="sgd", data=data, **period_budget(period_s, "sgd")),
     }
+
+
+def period_budget(period_s: float, optimizer: str) -> dict[str, float]:
+    """The training budget of the shipped networks at ``period_s`` beyond :class:`TrainingConfig`'s defaults.
+
+    Table 1's at 0.1 s (nothing changed); at any other period twice the windows for three times the epochs, and
+    for SGD a third of the step (:func:`default_training_configs` says why). ``sdaenav train --period`` starts
+    from it too.
+    """
+    if period_s == REFERENCE_PERIOD_S:
+        return {}
+    budget: dict[str, float] = {"epochs": 300, "n_samples": 10_000}
+    if optimizer == "sgd":
+        budget["sgd_lr"] = 0.03
+    return budget
 
 
 def train_default_checkpoints(

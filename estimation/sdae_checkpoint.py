@@ -43,7 +43,10 @@ PERIOD_CHECKPOINT_FILES: dict[str, dict[float, str]] = {
     kind: {REFERENCE_PERIOD_S: name, **{p: name.replace("_default", f"_{p:g}s") for p in OTHER_PERIODS_S}}
     for kind, name in DEFAULT_CHECKPOINT_FILES.items()
 }
-MAX_PERIOD_RATIO = 2.0  # farthest a track's sample period may be from its network's, as a factor, unwarned [-]
+MAX_PERIOD_RATIO = 2.0  # how much faster than its network a track may be sampled, as a factor, unwarned [-]
+#: how much slower than its network a track may be sampled, unwarned [-]: just above the grid's half step, so only
+#: periods beyond the longest network warn (at 1.4x above 0.8 s the R came out 3-6x too large at 5-10 cm noise)
+MAX_LONGER_PERIOD_RATIO = 1.2
 METADATA_KEY = "sdaenav"  # the safetensors metadata entry that holds the JSON payload
 REQUIRED = ("architecture", "state_dict", "normalisation", "config")
 #: estimator name -> the checkpoint kinds it runs under that name (a DAE is not run as ``sdae``, nor the reverse)

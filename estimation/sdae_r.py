@@ -12,7 +12,8 @@ track's period gives an R up to 1.5x off at low noise. So every estimator holds 
 (:data:`estimation.sdae_checkpoint.PERIOD_CHECKPOINT_FILES`: 0.1, 0.14, 0.2, 0.28, 0.4, 0.57 and 0.8 s), and
 each track picks its own when its first window is full: the network whose period is nearest, on a log scale, to
 the median spacing of that window's measurement times (a warning, once, for a period more than
-``MAX_PERIOD_RATIO`` = 2x from every network: below 0.05 s or above 1.6 s). An explicit ``checkpoint`` is the one
+``MAX_LONGER_PERIOD_RATIO`` = 1.2x longer than its network's, above 0.96 s, or ``MAX_PERIOD_RATIO`` = 2x
+shorter, below 0.05 s). An explicit ``checkpoint`` is the one
 network of the estimator, used at every period (with the same warning).
 
 The network runs in numpy from weights copied out of the checkpoint once: a forward pass of a 20-wide MLP on a
@@ -37,6 +38,7 @@ import numpy as np
 from estimation.r_base import BatchNoiseEstimator, BatchRContext, MeasurementNoiseEstimator, RContext
 from estimation.r_estimators import register_r_estimator
 from estimation.sdae_checkpoint import (  # no torch needed
+    MAX_LONGER_PERIOD_RATIO,
     MAX_PERIOD_RATIO,
     REFERENCE_PERIOD_S,
     CheckpointError,
@@ -247,12 +249,14 @@ class PeriodNetworks:
         period = window_period_s(times_s)
         index = nearest_period(self.periods_s, period)
         ratio = period / self.periods_s[index] if period > 0 else 1.0
-        if max(ratio, 1.0 / ratio) > MAX_PERIOD_RATIO * (1.0 + 1e-9) and index not in self._warned:
+        limit = MAX_LONGER_PERIOD_RATIO if ratio > 1.0 else MAX_PERIOD_RATIO
+        if max(ratio, 1.0 / ratio) > limit * (1.0 + 1e-9) and index not in self._warned:
             self._warned.add(index)
             warnings.warn(
-                f"SDAE: tracks sampled every {period:.3g} s are more than {MAX_PERIOD_RATIO:g}x from every network "
-                f"(trained at {', '.join(f'{p:g}' for p in self.periods_s)} s); using the {self.periods_s[index]:g} "
-                "s one, whose R may be far off",
+                f"SDAE: tracks sampled every {period:.3g} s are {max(ratio, 1.0 / ratio):.3g}x from the nearest "
+                f"network (trained at {', '.join(f'{p:g}' for p in self.periods_s)} s); using the "
+                f"{self.periods_s[index]:g} s one, whose R may be far off (`sdaenav train --period {period:.3g}` "
+                "trains a network at that period, `--checkpoint FILE` runs it)",
                 stacklevel=3,
             )
         return index

@@ -160,6 +160,9 @@ def _parser() -> argparse.ArgumentParser:
     train.add_argument("--init", choices=("random", "ga"), default="random",
                        help="initial weights: random or genetic-algorithm optimised (Fig. 7)")  # fmt: skip
     train.add_argument("--seed", type=int, default=None, help="seed of data, weights and batches")
+    train.add_argument("--period", type=float, default=None, metavar="S",
+                       help="sample period of the training windows [s] (default 0.1; away from it the shipped "
+                            "networks' longer budget, unless --epochs / --samples say otherwise)")  # fmt: skip
     train.set_defaults(handler=cmd_train)
 
     track = sub.add_parser("track", help="track the obstacles of a trajectory or sensor log with any estimator")
@@ -219,7 +222,8 @@ def _parser() -> argparse.ArgumentParser:
 
 def cmd_train(args: argparse.Namespace) -> int:
     """``sdaenav train``: train with progress and write a checkpoint."""
-    from estimation.sdae import TrainingConfig, save_checkpoint, train_sdae
+    from estimation.sdae import TrainingConfig, period_budget, save_checkpoint, train_sdae
+    from estimation.training_data import TrainingDataConfig
     from sim.outputs import atomic_output
 
     try:
@@ -232,7 +236,12 @@ def cmd_train(args: argparse.Namespace) -> int:
     check_count(args.epochs, "--epochs", 1, 10_000)
     check_count(args.samples, "--samples", 10, 1_000_000)
     output_file(args.out)
-    changes = {"optimizer": args.optimizer, "hidden": hidden, "init": args.init}
+    changes: dict = {"optimizer": args.optimizer, "hidden": hidden, "init": args.init}
+    if args.period is not None:
+        if not (math.isfinite(args.period) and 0.01 <= args.period <= 5.0):
+            raise CliError(f"--period: expected a sample period in [0.01, 5] s, got {args.period}")
+        changes["data"] = TrainingDataConfig(dt_s=args.period)
+        changes.update(period_budget(args.period, args.optimizer))
     for key, value in (("epochs", args.epochs), ("n_samples", args.samples), ("seed", args.seed)):
         if value is not None:
             changes[key] = value

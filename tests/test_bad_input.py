@@ -175,6 +175,8 @@ FLAGS = [
     ("train-hidden-zero", ["train", "--hidden", "0", "--out", "{tmp}/c.pt"], "--hidden"),
     ("train-hidden-huge", ["train", "--hidden", "100000", "--out", "{tmp}/c.pt"], "--hidden"),
     ("train-hidden-text", ["train", "--hidden", "wide", "--out", "{tmp}/c.pt"], "--hidden"),
+    ("train-period-zero", ["train", "--period", "0", "--out", "{tmp}/c.pt"], "--period"),
+    ("train-period-nan", ["train", "--period", "nan", "--out", "{tmp}/c.pt"], "--period"),
     ("bench-seeds-one", ["bench", "tracking", "--seeds", "1", "--out", "{tmp}/b"], "--seeds"),
     ("bench-out-is-a-file", ["bench", "tracking", "--out", "{tmp}/file.txt"], "--out"),
     ("bench-episodes-zero", ["bench", "planning", "--episodes", "0"], "--episodes"),

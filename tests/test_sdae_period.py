@@ -80,7 +80,7 @@ def test_the_nearest_period_rule():
 def test_a_track_picks_its_network_from_its_sample_period():
     networks = load_networks()
     assert networks.periods_s == SHIPPED_PERIODS_S and networks.reference is load_denoiser()
-    for dt_s, expected in ((0.1, 0.1), (0.25, 0.28), (0.4, 0.4), (0.667, 0.57), (1.0, 0.8)):
+    for dt_s, expected in ((0.1, 0.1), (0.25, 0.28), (0.4, 0.4), (0.667, 0.57), (0.9, 0.8)):
         est = SdaeR()
         for k, z in enumerate(_measured(dt_s, 0.1, 12, 0)):
             est.estimate(_ctx(k * dt_s, z))
@@ -161,7 +161,7 @@ def test_an_explicit_checkpoint_is_used_at_every_period_with_a_warning_far_from_
     path.write_bytes(default_checkpoint_path("sdae").read_bytes())
     est = SdaeR(path)
     assert len(est.networks.denoisers) == 1
-    with pytest.warns(UserWarning, match="more than 2x from every network"):
+    with pytest.warns(UserWarning, match=r"are 4x from the nearest network .*`sdaenav train --period 0.4`"):
         for k, z in enumerate(_measured(0.4, 0.1, 12, 1)):
             est.estimate(_ctx(0.4 * k, z))
     assert est.denoiser.path == path.resolve()
@@ -235,3 +235,15 @@ def test_min_noise_share_is_checked_and_zero_is_the_unweighted_rule():
     weighted, plain = SdaeR(), SdaeR(min_noise_share=0.0)
     for k, z in enumerate(measured):  # at 0.1 s and 5 cm, noise is most of every residual: the same numbers
         np.testing.assert_array_equal(weighted.estimate(_ctx(0.1 * k, z, 0.05)), plain.estimate(_ctx(0.1 * k, z, 0.05)))
+
+
+@pytest.mark.parametrize(("dt_s", "warns"), [(0.04, True), (0.06, False), (0.95, False), (1.0, True)])
+def test_only_periods_beyond_the_grid_warn(dt_s, warns):
+    """Below the 0.1 s network up to 2x is fine (R 0.93-0.97 at 0.05 s); above the 0.8 s one only 1.2x is."""
+    est = SdaeR()
+    est.networks._warned.clear()
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        for k, z in enumerate(_measured(dt_s, 0.1, 12, 5)):
+            est.estimate(_ctx(dt_s * k, z))
+    assert any("from the nearest network" in str(w.message) for w in caught) == warns
