@@ -34,7 +34,7 @@ DEFAULT_CHECKPOINT_FILES: dict[str, str] = {
 }
 REFERENCE_PERIOD_S = 0.1  # sample period of the DEFAULT_CHECKPOINT_FILES (the 10 Hz control tick) [s]
 #: sample periods of the other shipped networks, file "<kind>_<period>s.safetensors" [s]: with 0.1 s a grid a factor
-#: of about sqrt(2) apart, so no period from 0.085 to 0.95 s is more than 2^(1/4) from its network (README, "Sample
+#: of about sqrt(2) apart, so no period from 0.085 to 0.95 s is more than about 1.2x from its network (README, "Sample
 #: periods": a network 1.4x from a track's period already gave an R 1.5x too large, and the bank of filters over q
 #: weighs its q under that R)
 OTHER_PERIODS_S = (0.14, 0.2, 0.28, 0.4, 0.57, 0.8)

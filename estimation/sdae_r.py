@@ -13,8 +13,8 @@ track's period gives an R up to 1.5x off at low noise. So every estimator holds 
 each track picks its own when its first window is full: the network whose period is nearest, on a log scale, to
 the median spacing of that window's measurement times (a warning, once, for a period more than
 ``MAX_LONGER_PERIOD_RATIO`` = 1.2x longer than its network's, above 0.96 s, or ``MAX_PERIOD_RATIO`` = 2x
-shorter, below 0.05 s). An explicit ``checkpoint`` is the one
-network of the estimator, used at every period (with the same warning).
+shorter, below 0.05 s). An explicit ``checkpoint`` is the one network of the estimator, used at every period
+(with the same warning).
 
 The network runs in numpy from weights copied out of the checkpoint once: a forward pass of a 20-wide MLP on a
 single window costs a few microseconds in numpy against tens in torch, whose per-call overhead dominates at
@@ -161,7 +161,7 @@ class WindowDenoiser:
         return q if self._log_g is None else self._log_variance(q)
 
     def log_variance_and_weight(self, mean_sq_m2: float, min_noise_share: float) -> tuple[float, float]:
-        """Calibrated log sigma^2 for one mean squared residual, and the weight in (0, 1] that residual deserves.
+        """Calibrated log sigma^2 for one mean squared residual, and the weight in [0, 1] that residual deserves.
 
         The calibration curve starts at E[d^2] = m^2 for a tiny noise: the motion the network leaves in its
         residual (about 1 cm at 0.1 s, 6 cm at 0.8 s). Of a residual E, the share that is noise's is then
@@ -442,7 +442,9 @@ class SdaeR(_WindowedR):
     4. a weak prior at the nominal sigma, worth ``prior_weight`` windows, combined in log space (a variance is
        a scale, its uncertainty multiplicative): log R = (w0 log nominal^2 + N_t log sigma2_t) / (w0 + N_t),
        N_t = sum_i lambda^(t-i) (<= 1 / (1 - lambda)). An arithmetic blend would let a nominal sigma 5x too
-       large double R at steady state; here it moves R by a factor (nominal^2 / sigma^2)^(w0 / (w0 + N)).
+       large double R at steady state; here it moves R by a factor (nominal^2 / sigma^2)^(w0 / (w0 + N));
+    5. N_t counts less where the averaged residual is mostly the network's own motion floor (its share of noise
+       under ``min_noise_share``), so the prior takes over where the network cannot resolve the noise.
 
     While fewer than W measurements are known, R = nominal_sigma^2 I. ``isotropic`` pools both axes (the
     noise of a rangefinder's obstacle centre is rarely isotropic, so by default each axis has its own R).
