@@ -69,19 +69,30 @@ def walkers(n: int, period_s: float, duration_s: float, rng: np.random.Generator
 
 
 def eth_rows(eth_dir: Path, rng: np.random.Generator) -> list[tuple[str, float, dict]]:
-    """(label, period, tracks) of the real-pedestrian rows: 0.4 s files as recorded and halved, biwi_eth at 0.667 s."""
-    from estimation.training_data import eth_ucy_frame_period_s, read_eth_ucy
+    """(label, period, tracks) of the real-pedestrian rows: 0.4 s files as recorded and halved, biwi_eth at 0.667 s.
 
-    files = sorted((eth_dir / "eth_ucy").glob("*.txt")) or sorted(eth_dir.glob("*.txt"))
-    if not files:
-        raise SystemExit(f"sample_periods: no ETH/UCY files (*.txt) in {eth_dir} or {eth_dir / 'eth_ucy'}")
-    at_04 = [f for f in files if abs(eth_ucy_frame_period_s(f) - 0.4) < 1e-9]
+    ``eth_dir`` is the folder holding ``eth_ucy/`` or that folder itself; the files are found as the tracking
+    benchmark finds them (its one-line message when there are none).
+    """
+    from estimation.training_data import read_eth_ucy
+    from sim.checkout import benchmark_module
+
+    harness = benchmark_module("tracking_harness")
+    settings = harness.BenchmarkSettings(eth_dir=eth_dir / "eth_ucy" if (eth_dir / "eth_ucy").is_dir() else eth_dir)
+    try:
+        files, at_04 = harness.eth_ucy_files(settings), harness.eth_ucy_files(settings, 0.4)
+    except FileNotFoundError as exc:
+        raise SystemExit(f"sample_periods: {exc} (this script's option: --eth-dir)") from None
     other = [f for f in files if f not in at_04]
     rows = []
     for label, chosen, drop in (("ETH/UCY", at_04, 1), ("ETH/UCY halved", at_04, 2), ("biwi_eth", other, 1)):
         pool = []
         for path in chosen:
-            for t, xy in read_eth_ucy(path).values():
+            try:
+                tracks = read_eth_ucy(path)
+            except ValueError as exc:  # names the file and the line
+                raise SystemExit(f"sample_periods: {exc}") from None
+            for t, xy in tracks.values():
                 t, xy = t[::drop], xy[::drop]
                 if len(t) >= ETH_MIN_SAMPLES:
                     pool.append((t - t[0], xy))
@@ -121,6 +132,16 @@ def _floats(text: str) -> list[float]:
     return values
 
 
+def _json_object(text: str) -> dict:
+    try:
+        value = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise argparse.ArgumentTypeError(f"not JSON ({exc.msg}): {text!r}") from None
+    if not isinstance(value, dict):
+        raise argparse.ArgumentTypeError(f"expected a JSON object of settings, got {text!r}")
+    return value
+
+
 def _line(label: str, period: float, scores: list[tuple[float, float]], estimators: list[str]) -> str:
     base = scores[estimators.index("fixed")][0]
     cells = []
@@ -142,7 +163,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=7000, help="seed of the walkers and the noise")
     ap.add_argument("--eth-dir", type=Path, default=os.environ.get("SDAENAV_DATA"),
                     help="folder holding eth_ucy/, for the real-pedestrian rows (default: $SDAENAV_DATA)")  # fmt: skip
-    ap.add_argument("--r-settings", type=json.loads, default=None, help="JSON settings of the network estimators' R")
+    ap.add_argument("--r-settings", type=_json_object, default=None, help="JSON settings of the network estimators' R")
     ap.add_argument("--quick", action="store_true", help="10 walkers of 15 s, one sigma (0.1 m), no real rows")
     args = ap.parse_args(argv)
     estimators = [e.strip() for e in args.estimators.split(",") if e.strip()]
@@ -151,6 +172,12 @@ def main(argv: list[str] | None = None) -> int:
     unknown = sorted(set(estimators) - set(offline_estimator_names()) | ({"pf"} & set(estimators)))
     if unknown:
         ap.error(f"unknown or unsupported estimators: {', '.join(unknown)} (pf is not supported here)")
+    for name in estimators:  # bad settings fail here, in one line, before any work (track_all checks them first)
+        if args.r_settings is not None and VARIANT_R_NAMES.get(name, name) in NETWORK_R_NAMES:
+            try:
+                track_all({}, name, 0.1, r_settings=args.r_settings)
+            except (TypeError, ValueError) as exc:
+                ap.error(f"--r-settings: {exc}")
     if args.tracks < 1 or not (args.duration > 0.0):
         ap.error("--tracks must be at least 1 and --duration positive")
     if args.quick:

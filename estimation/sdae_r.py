@@ -155,11 +155,6 @@ class WindowDenoiser:
             return np.asarray(log_mean_sq, float)
         return np.array([self._log_variance(float(q)) for q in np.ravel(log_mean_sq)]).reshape(np.shape(log_mean_sq))
 
-    def log_variance(self, mean_sq_m2: float) -> float:
-        """Calibrated log sigma^2 [log m^2] for one mean squared residual (uncalibrated: its log)."""
-        q = math.log(max(mean_sq_m2, 1e-30))
-        return q if self._log_g is None else self._log_variance(q)
-
     def log_variance_and_weight(self, mean_sq_m2: float, min_noise_share: float) -> tuple[float, float]:
         """Calibrated log sigma^2 for one mean squared residual, and the weight in [0, 1] that residual deserves.
 
@@ -249,11 +244,12 @@ class PeriodNetworks:
         period = window_period_s(times_s)
         index = nearest_period(self.periods_s, period)
         ratio = period / self.periods_s[index] if period > 0 else 1.0
+        off = max(ratio, 1.0 / ratio)
         limit = MAX_LONGER_PERIOD_RATIO if ratio > 1.0 else MAX_PERIOD_RATIO
-        if max(ratio, 1.0 / ratio) > limit * (1.0 + 1e-9) and index not in self._warned:
+        if off > limit * (1.0 + 1e-9) and index not in self._warned:
             self._warned.add(index)
             warnings.warn(
-                f"SDAE: tracks sampled every {period:.3g} s are {max(ratio, 1.0 / ratio):.3g}x from the nearest "
+                f"SDAE: tracks sampled every {period:.3g} s are {off:.3g}x from the nearest "
                 f"network (trained at {', '.join(f'{p:g}' for p in self.periods_s)} s); using the "
                 f"{self.periods_s[index]:g} s one, whose R may be far off (`sdaenav train --period {period:.3g}` "
                 "trains a network at that period, `--checkpoint FILE` runs it)",

@@ -27,6 +27,10 @@ def _run(*args: str) -> subprocess.CompletedProcess:
         (("--estimators", "pf"), "pf is not supported"),
         (("--tracks", "0"), "--tracks"),
         (("--periods", "20", "--duration", "30"), "a third of --duration"),
+        (("--r-settings", "{bad"), "not JSON"),
+        (("--r-settings", "[1]"), "a JSON object"),
+        (("--r-settings", '{"nope": 1}'), "unexpected keyword argument 'nope'"),
+        (("--r-settings", '{"min_noise_share": 2}'), "min_noise_share must be in [0, 1]"),
     ],
 )
 def test_usage_errors_are_one_line(args, message):
@@ -56,3 +60,14 @@ def test_walkers_are_seeded_and_sampled_at_the_period():
         np.testing.assert_allclose(np.diff(ta), 0.4)
         speed = np.linalg.norm(np.diff(xa, axis=0), axis=1) / 0.4
         assert 0.2 < np.median(speed) < 2.5
+
+
+def test_a_folder_without_eth_ucy_tables_is_one_line(tmp_path):
+    out = _run("--quick", "--eth-dir", str(tmp_path))  # --quick drops the real rows: nothing to read
+    assert out.returncode == 0
+    out = _run("--periods", "1", "--sigmas", "0.1", "--tracks", "1", "--duration", "15", "--eth-dir", str(tmp_path))
+    assert out.returncode == 1 and "no ETH/UCY track files" in out.stderr and "--eth-dir" in out.stderr
+    assert "Traceback" not in out.stderr
+    (tmp_path / "notes.txt").write_text("not a table\n")
+    out = _run("--periods", "1", "--sigmas", "0.1", "--tracks", "1", "--duration", "15", "--eth-dir", str(tmp_path))
+    assert out.returncode == 1 and "notes.txt" in out.stderr and "Traceback" not in out.stderr
