@@ -21,7 +21,7 @@ from typing import Any
 
 import numpy as np
 
-from estimation.training_data import Normalisation
+from estimation.training_data import CENTERS, Normalisation
 
 CHECKPOINT_FORMAT = "sdaenav-sdae-checkpoint"  # marker stored in every checkpoint
 CHECKPOINT_FORMAT_VERSION = 2  # bump when the stored layout changes (2: safetensors + JSON; 1: torch pickle)
@@ -220,9 +220,10 @@ def normalisation_and_calibration(path: Path, payload: dict[str, Any]) -> tuple[
     except (TypeError, ValueError) as exc:
         raise CheckpointError(f"checkpoint {path}: invalid settings ({exc})") from None
     scale = norm.scale_m if isinstance(norm.scale_m, int | float) else np.nan
-    if not (np.isfinite(scale) and scale > 0) or norm.center not in ("mean", "last"):
+    if not (np.isfinite(scale) and scale > 0) or norm.center not in CENTERS:
         raise CheckpointError(f"checkpoint {path}: invalid normalisation (center {norm.center!r}, scale_m "
-                              f"{norm.scale_m!r}; expected 'mean' or 'last' and a positive finite scale)")  # fmt: skip
+                              f"{norm.scale_m!r}; expected one of {', '.join(map(repr, CENTERS))} and a positive "
+                              "finite scale)")  # fmt: skip
     if calib is None:
         return norm, None
     curves = (calib.sigma_m, calib.mean_sq_residual_m2, calib.newest_sq_residual_m2)

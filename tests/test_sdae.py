@@ -84,6 +84,19 @@ def test_windows_are_float32_labelled_and_translation_invariant():
     np.testing.assert_allclose(a, b, atol=1e-5)
 
 
+def test_the_line_centring_makes_every_constant_velocity_the_same_input():
+    noisy = np.random.default_rng(2).normal(size=(3, 10, 2))
+    trend = np.arange(10)[:, None] * np.array([0.35, -0.2])  # 3.5 and 2 m/s at 0.1 s
+    norm = Normalisation("line", 0.3)
+    a, _ = normalise_windows(noisy, None, norm)
+    b, _ = normalise_windows(noisy + trend + np.array([5.0, -2.0]), None, norm)
+    np.testing.assert_allclose(a, b, atol=1e-5)
+    line, _ = normalise_windows(trend[None], None, norm)
+    np.testing.assert_allclose(line, 0.0, atol=1e-6)  # a straight line is all offset
+    with pytest.raises(ValueError, match="center must be one of"):
+        TrainingDataConfig(center="median")
+
+
 def test_eth_ucy_reader(tmp_path):
     path = tmp_path / "biwi_eth.txt"
     path.write_text("10\t1\t0.0\t1.0\n0\t1\t0.5\t0.5\n0\t2\t3.0\t3.0\n")
@@ -115,7 +128,7 @@ def test_shipped_sdae_lowers_the_error_of_held_out_noisy_windows(shipped, kind, 
 def test_numpy_inference_matches_torch(shipped):
     window = np.cumsum(np.random.default_rng(3).normal(0.05, 0.1, size=(10, 2)), axis=0) + 4.0
     norm = shipped.normalisation
-    x = ((window - window.mean(axis=0)) / norm.scale_m).ravel()
+    x = ((window - norm.offsets(window)) / norm.scale_m).ravel()
     with torch.no_grad():
         ref = shipped.model(torch.from_numpy(x.astype(np.float32))).numpy()
     np.testing.assert_allclose(numpy_forward(shipped.model.numpy_layers(), x), ref, atol=1e-5)
@@ -232,9 +245,9 @@ def test_sdae_paper_is_eq_15_on_a_hand_made_window(shipped):
         np.testing.assert_allclose(est.estimate(_ctx(z, nominal=0.2)), 0.04 * np.eye(2))
     r = est.estimate(_ctx(window[-1]))
     norm = shipped.normalisation
-    x = ((window - window.mean(axis=0)) / norm.scale_m).ravel().astype(np.float32)
+    x = ((window - norm.offsets(window)) / norm.scale_m).ravel().astype(np.float32)
     with torch.no_grad():
-        s_nf = shipped.model(torch.from_numpy(x)).numpy().reshape(10, 2) * norm.scale_m + window.mean(axis=0)
+        s_nf = shipped.model(torch.from_numpy(x)).numpy().reshape(10, 2) * norm.scale_m + norm.offsets(window)
     d = s_nf[-1] - window[-1]
     np.testing.assert_allclose(r, np.diag(d**2), rtol=1e-4, atol=1e-9)
     est.reset()

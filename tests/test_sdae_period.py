@@ -89,9 +89,11 @@ def test_a_track_picks_its_network_from_its_sample_period():
         assert est.denoiser is networks.reference
 
 
-@pytest.mark.parametrize(("sigma", "old_factor"), [(0.05, 10.0), (0.1, 5.0), (0.2, 1.4)])
+@pytest.mark.parametrize(("sigma", "old_factor"), [(0.05, 3.0), (0.1, 1.8), (0.2, 1.1)])
 def test_sdae_r_at_0p4_s_tracks_the_true_variance_where_the_0p1_s_network_does_not(sigma, old_factor):
-    """The bug this fixes: at 0.4 s the 0.1 s network reads the motion as noise (R many times too large)."""
+    """The bug this fixes: at 0.4 s the 0.1 s network reads the motion as noise (R several times too large at low
+    noise). Since the windows' straight line is taken out before the network, only the turning part of the motion
+    is left to misread (measured: 5.5x, 2.7x, 1.3x the period-aware R; 41x, 18x, 1.9x with mean-centred windows)."""
     measured = _measured(0.4, sigma, 200, int(sigma * 1000))
     aware, old = SdaeR(), SdaeR(default_checkpoint_path("sdae"))
     r_aware = np.array([np.diag(aware.estimate(_ctx(0.4 * k, z))) for k, z in enumerate(measured)])
@@ -101,15 +103,17 @@ def test_sdae_r_at_0p4_s_tracks_the_true_variance_where_the_0p1_s_network_does_n
     ratio_aware = np.median(r_aware[30:]) / sigma**2  # both axes pooled (measured 0.73-1.51 over 8 seeds)
     ratio_old = np.median(r_old[30:]) / sigma**2
     assert 0.5 < ratio_aware < 2.0, ratio_aware
-    assert ratio_old > old_factor * ratio_aware, (ratio_old, ratio_aware)  # measured: 41x, 18x, 1.9x
+    assert ratio_old > old_factor * ratio_aware, (ratio_old, ratio_aware)
 
 
 @pytest.mark.parametrize(("dt_s", "coarse_s", "sigma"), [(0.2, 0.1, 0.05), (0.57, 0.4, 0.1), (0.8, 0.4, 0.1)])
 def test_between_0p1_and_0p4_s_and_beyond_them_a_track_gets_an_r_near_the_truth(dt_s, coarse_s, sigma):
     """The bug this fixes: with networks at 0.1 and 0.4 s only, a track at 0.2 s took the 0.1 s network and one at
     0.57 or 0.8 s the 0.4 s one, whose R came out 1.6-5.4x (sigma 0.05 m), 1.6-2.6x and 5-16x (0.1 m) too large
-    over 5 seeds. With the grid of networks: 1.1-1.3x, 0.9-1.3x and 0.7-1.6x on the same seeds. At 0.05 m the
-    0.8 s network is less sure (0-3.4x: its training motions leave a 5.7 cm residual, as large as that noise)."""
+    over 5 seeds (mean-centred windows). With the grid of networks: 1.1-1.3x, 0.9-1.3x and 0.7-1.6x on the same
+    seeds. The line-centred networks misread less at the wrong period (here the coarse network's R is 1.28x, 1.45x
+    and 2.5x the period-aware one's), and the 0.8 s one is the least sure (1.0-2.2x over 8 unicycle walkers at
+    0.1 m; its training motions leave a 4.2 cm residual)."""
     measured = _measured(dt_s, sigma, 200, int(dt_s * 1000))
     aware, coarse = SdaeR(), SdaeR(default_checkpoint_paths("sdae")[coarse_s])
     r_aware = np.array([np.diag(aware.estimate(_ctx(dt_s * k, z))) for k, z in enumerate(measured)])
@@ -119,8 +123,27 @@ def test_between_0p1_and_0p4_s_and_beyond_them_a_track_gets_an_r_near_the_truth(
     assert aware.denoiser.sample_period_s == dt_s
     ratio_aware = np.median(r_aware[30:]) / sigma**2
     ratio_coarse = np.median(r_coarse[30:]) / sigma**2
-    assert 0.6 < ratio_aware < 1.7, ratio_aware
-    assert ratio_coarse > 1.3 * ratio_aware, (ratio_coarse, ratio_aware)
+    assert 0.6 < ratio_aware < 2.0, ratio_aware
+    assert ratio_coarse > 1.15 * ratio_aware, (ratio_coarse, ratio_aware)
+
+
+@pytest.mark.parametrize(("dt_s", "sigma"), [(0.1, 0.02), (0.1, 0.05), (0.4, 0.1)])
+def test_r_does_not_grow_with_the_speed_of_a_straight_line(dt_s, sigma):
+    """The bug this fixes: networks fed mean-centred windows read speed beyond their training range (1.5 m/s) as
+    noise: on a straight line at 2 m/s the 0.1 s network's R was 2.8x the truth at 5 cm of noise and 12x at 2 cm,
+    at 3 m/s 25x and 155x, the 0.4 s one's 14-156x at 10 cm from 2 to 3 m/s. With the window's least-squares line
+    taken out before the network (``center = "line"``) every constant velocity is the same input."""
+    rng = np.random.default_rng(int(1000 * dt_s + 100 * sigma))
+    noise, heading = sigma * rng.standard_normal((150, 2)), rng.uniform(0.0, 2.0 * np.pi)
+    ratios = []
+    for speed in (0.2, 1.5, 3.0, 6.0):  # the same noise on every line: only the speed differs
+        truth = speed * dt_s * np.arange(150)[:, None] * np.array([np.cos(heading), np.sin(heading)])
+        measured = truth + noise
+        est = SdaeR()
+        r = np.array([np.diag(est.estimate(_ctx(dt_s * k, z, nominal=sigma))) for k, z in enumerate(measured)])
+        ratios.append(np.median(r[30:]) / sigma**2)
+    assert est.denoiser.normalisation.center == "line"
+    assert max(ratios) < 1.02 * min(ratios) and 0.5 < min(ratios) and max(ratios) < 2.0, ratios
 
 
 def test_the_0p1_s_path_is_the_single_0p1_s_network():
