@@ -47,7 +47,7 @@ from estimation.sdae_checkpoint import (  # no torch needed
     nearest_period,
     read_inference_checkpoint,
 )
-from estimation.training_data import Normalisation, line_projection
+from estimation.training_data import POLYNOMIAL_DEGREE, Normalisation, polynomial_projection
 
 R_FLOOR_M2 = 1e-6  # smallest variance put on the diagonal of R, keeps it positive definite [m^2] (1 mm std)
 
@@ -56,7 +56,7 @@ class WindowDenoiser:
     """A trained denoiser ready for single-window inference in numpy, with its residual calibration.
 
     The normalisation is folded into the weights once, so a residual costs three small matrix products:
-    with c = M s (s the flattened window, M subtracting the window's mean, newest sample or least-squares line:
+    with c = M s (s the flattened window, M subtracting the window's mean, newest sample or least-squares curve:
     :class:`estimation.training_data.Normalisation`) and the identity
     sigmoid(a) = (1 + tanh(a / 2)) / 2, every hidden layer becomes t_k = tanh(A_k t_{k-1} + a_k) and the
     residual d = scale * net(c / scale) - c = A_out t_last + a_out - M s (same numbers as the torch model).
@@ -100,8 +100,8 @@ class WindowDenoiser:
         pick = np.zeros((n, n))
         if normalisation.center == "last":
             pick[:, -2:] = np.tile(np.eye(2), (window, 1))
-        elif normalisation.center == "line":
-            pick[:] = np.kron(line_projection(window), np.eye(2))  # s interleaves x and y per sample
+        elif normalisation.center in POLYNOMIAL_DEGREE:  # s interleaves x and y per sample
+            pick[:] = np.kron(polynomial_projection(window, POLYNOMIAL_DEGREE[normalisation.center]), np.eye(2))
         else:
             pick[:] = np.tile(np.eye(2), (window, window)) / window
         self._center = np.eye(n) - pick

@@ -26,7 +26,7 @@ from estimation.noise import NOISE_ALPHA, colored_noise
 
 DT_S = 0.1  # default sample period of the generated trajectories [s] (the 10 Hz control tick)
 SPEED_RANGE_MPS = (0.2, 1.5)  # speeds of the generated obstacles [m/s]
-CENTERS = ("mean", "last", "line")  # window centrings a network can be trained with (Normalisation.center)
+CENTERS = ("mean", "last", "line", "quadratic")  # window centrings a network can be trained with (Normalisation.center)
 ETH_FRAME_PERIOD_S = 0.4  # frame period of the ETH/UCY text files [s] ...
 BIWI_ETH_FRAME_PERIOD_S = 0.667  # ... except biwi_eth.txt, whose rows are really ~0.667 s apart [s]
 
@@ -49,8 +49,8 @@ class TrainingDataConfig:
         eth_ucy_files: ETH/UCY text files (paths) whose pedestrian tracks are added to the clean motion.
         eth_ucy_fraction: fraction of the windows taken from the ETH/UCY tracks (when files are given).
         center: ``"mean"`` subtracts the noisy window's mean, ``"last"`` its newest sample, ``"line"`` its
-            least-squares straight line (per axis, over the sample index: constant-velocity motion at any speed
-            becomes the same input).
+            least-squares straight line and ``"quadratic"`` (the default) its least-squares parabola (per axis,
+            over the sample index: motion at any constant velocity, or acceleration, becomes the same input).
         scale_m: divisor applied after centring [m]; ``None`` = the RMS of the centred noisy inputs.
     """
 
@@ -63,7 +63,7 @@ class TrainingDataConfig:
     windows_per_trajectory: int = 4
     eth_ucy_files: tuple[str, ...] = ()
     eth_ucy_fraction: float = 0.25
-    center: str = "line"
+    center: str = "quadratic"
     scale_m: float | None = None
 
     def __post_init__(self):
@@ -90,8 +90,8 @@ class Normalisation:
     """Input normalisation of a denoiser: centre each window, then divide by ``scale_m``.
 
     Attributes:
-        center: ``"mean"`` (the noisy window's mean), ``"last"`` (its newest sample) or ``"line"`` (its
-            least-squares straight line per axis).
+        center: ``"mean"`` (the noisy window's mean), ``"last"`` (its newest sample), ``"line"`` or
+            ``"quadratic"`` (its least-squares straight line or parabola per axis).
         scale_m: divisor after centring [m].
     """
 
@@ -99,18 +99,23 @@ class Normalisation:
     scale_m: float
 
     def offsets(self, noisy: np.ndarray) -> np.ndarray:
-        """Per-window offset [m] of noisy windows shaped (..., W, 2): (..., 1, 2), or (..., W, 2) for ``"line"``."""
+        """Per-window offset [m] of noisy windows shaped (..., W, 2): (..., 1, 2), or (..., W, 2) for a fitted curve."""
         if self.center == "last":
             return noisy[..., -1:, :]
-        if self.center == "line":
-            return np.einsum("ij,...jk->...ik", line_projection(noisy.shape[-2]), noisy)
+        if self.center in POLYNOMIAL_DEGREE:
+            return np.einsum("ij,...jk->...ik", polynomial_projection(noisy.shape[-2], POLYNOMIAL_DEGREE[self.center]),
+                             noisy)  # fmt: skip
         return noisy.mean(axis=-2, keepdims=True)
 
 
-def line_projection(window: int) -> np.ndarray:
-    """(W, W) projection onto the straight lines a + b k over the sample index k = 0..W-1 (least squares)."""
-    basis = np.column_stack([np.ones(window), np.arange(window) - (window - 1) / 2.0])  # orthogonal columns
-    return basis @ np.diag(1.0 / np.sum(basis**2, axis=0)) @ basis.T
+POLYNOMIAL_DEGREE = {"line": 1, "quadratic": 2}  # centrings that take out a least-squares polynomial
+
+
+def polynomial_projection(window: int, degree: int) -> np.ndarray:
+    """(W, W) least-squares projection onto the polynomials of ``degree`` in the sample index k = 0..W-1."""
+    k = np.arange(window) - (window - 1) / 2.0  # centred, for a well-conditioned basis
+    basis = np.vander(k, degree + 1, increasing=True)
+    return basis @ np.linalg.solve(basis.T @ basis, basis.T)
 
 
 @dataclass(frozen=True)

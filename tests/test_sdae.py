@@ -84,15 +84,24 @@ def test_windows_are_float32_labelled_and_translation_invariant():
     np.testing.assert_allclose(a, b, atol=1e-5)
 
 
-def test_the_line_centring_makes_every_constant_velocity_the_same_input():
+@pytest.mark.parametrize("center", ["line", "quadratic"])
+def test_a_polynomial_centring_makes_every_constant_velocity_the_same_input(center):
     noisy = np.random.default_rng(2).normal(size=(3, 10, 2))
-    trend = np.arange(10)[:, None] * np.array([0.35, -0.2])  # 3.5 and 2 m/s at 0.1 s
-    norm = Normalisation("line", 0.3)
+    k = np.arange(10)[:, None]
+    trend = k * np.array([0.35, -0.2])  # 3.5 and 2 m/s at 0.1 s
+    norm = Normalisation(center, 0.3)
     a, _ = normalise_windows(noisy, None, norm)
     b, _ = normalise_windows(noisy + trend + np.array([5.0, -2.0]), None, norm)
     np.testing.assert_allclose(a, b, atol=1e-5)
     line, _ = normalise_windows(trend[None], None, norm)
     np.testing.assert_allclose(line, 0.0, atol=1e-6)  # a straight line is all offset
+    bend, _ = normalise_windows((trend + 0.01 * k**2 * np.array([1.0, 0.5]))[None], None, norm)  # 2 m/s^2
+    assert (np.abs(bend).max() < 1e-6) == (center == "quadratic")  # a parabola only for the quadratic one
+
+
+def test_the_shipped_networks_take_out_a_parabola_and_a_bad_centring_is_refused():
+    assert TrainingDataConfig().center == "quadratic"
+    assert load_denoiser().normalisation.center == "quadratic"
     with pytest.raises(ValueError, match="center must be one of"):
         TrainingDataConfig(center="median")
 

@@ -89,11 +89,11 @@ def test_a_track_picks_its_network_from_its_sample_period():
         assert est.denoiser is networks.reference
 
 
-@pytest.mark.parametrize(("sigma", "old_factor"), [(0.05, 3.0), (0.1, 1.8), (0.2, 1.1)])
+@pytest.mark.parametrize(("sigma", "old_factor"), [(0.05, 2.0), (0.1, 1.25), (0.2, 1.0)])
 def test_sdae_r_at_0p4_s_tracks_the_true_variance_where_the_0p1_s_network_does_not(sigma, old_factor):
-    """The bug this fixes: at 0.4 s the 0.1 s network reads the motion as noise (R several times too large at low
-    noise). Since the windows' straight line is taken out before the network, only the turning part of the motion
-    is left to misread (measured: 5.5x, 2.7x, 1.3x the period-aware R; 41x, 18x, 1.9x with mean-centred windows)."""
+    """The bug this fixes: at 0.4 s the 0.1 s network reads the motion as noise (R too large at low noise). Since
+    the windows' least-squares parabola is taken out before the network, only what a parabola does not follow is
+    left to misread (measured: 2.5x, 1.4x, 1.1x the period-aware R; 41x, 18x, 1.9x with mean-centred windows)."""
     measured = _measured(0.4, sigma, 200, int(sigma * 1000))
     aware, old = SdaeR(), SdaeR(default_checkpoint_path("sdae"))
     r_aware = np.array([np.diag(aware.estimate(_ctx(0.4 * k, z))) for k, z in enumerate(measured)])
@@ -111,9 +111,9 @@ def test_between_0p1_and_0p4_s_and_beyond_them_a_track_gets_an_r_near_the_truth(
     """The bug this fixes: with networks at 0.1 and 0.4 s only, a track at 0.2 s took the 0.1 s network and one at
     0.57 or 0.8 s the 0.4 s one, whose R came out 1.6-5.4x (sigma 0.05 m), 1.6-2.6x and 5-16x (0.1 m) too large
     over 5 seeds (mean-centred windows). With the grid of networks: 1.1-1.3x, 0.9-1.3x and 0.7-1.6x on the same
-    seeds. The line-centred networks misread less at the wrong period (here the coarse network's R is 1.28x, 1.45x
-    and 2.5x the period-aware one's), and the 0.8 s one is the least sure (1.0-2.2x over 8 unicycle walkers at
-    0.1 m; its training motions leave a 4.2 cm residual)."""
+    seeds. The networks that take out each window's parabola misread less at the wrong period (here the coarse
+    network's R is 1.16x, 1.24x and 2.1x the period-aware one's), and the 0.8 s one is the least sure (0.96-1.7x
+    over 8 unicycle walkers at 0.1 m; its training motions leave a 2.8 cm residual)."""
     measured = _measured(dt_s, sigma, 200, int(dt_s * 1000))
     aware, coarse = SdaeR(), SdaeR(default_checkpoint_paths("sdae")[coarse_s])
     r_aware = np.array([np.diag(aware.estimate(_ctx(dt_s * k, z))) for k, z in enumerate(measured)])
@@ -124,15 +124,15 @@ def test_between_0p1_and_0p4_s_and_beyond_them_a_track_gets_an_r_near_the_truth(
     ratio_aware = np.median(r_aware[30:]) / sigma**2
     ratio_coarse = np.median(r_coarse[30:]) / sigma**2
     assert 0.6 < ratio_aware < 2.0, ratio_aware
-    assert ratio_coarse > 1.15 * ratio_aware, (ratio_coarse, ratio_aware)
+    assert ratio_coarse > 1.1 * ratio_aware, (ratio_coarse, ratio_aware)
 
 
 @pytest.mark.parametrize(("dt_s", "sigma"), [(0.1, 0.02), (0.1, 0.05), (0.4, 0.1)])
 def test_r_does_not_grow_with_the_speed_of_a_straight_line(dt_s, sigma):
     """The bug this fixes: networks fed mean-centred windows read speed beyond their training range (1.5 m/s) as
     noise: on a straight line at 2 m/s the 0.1 s network's R was 2.8x the truth at 5 cm of noise and 12x at 2 cm,
-    at 3 m/s 25x and 155x, the 0.4 s one's 14-156x at 10 cm from 2 to 3 m/s. With the window's least-squares line
-    taken out before the network (``center = "line"``) every constant velocity is the same input."""
+    at 3 m/s 25x and 155x, the 0.4 s one's 14-156x at 10 cm from 2 to 3 m/s. With the window's least-squares
+    parabola taken out before the network (``center = "quadratic"``) every constant velocity is the same input."""
     rng = np.random.default_rng(int(1000 * dt_s + 100 * sigma))
     noise, heading = sigma * rng.standard_normal((150, 2)), rng.uniform(0.0, 2.0 * np.pi)
     ratios = []
@@ -142,8 +142,22 @@ def test_r_does_not_grow_with_the_speed_of_a_straight_line(dt_s, sigma):
         est = SdaeR()
         r = np.array([np.diag(est.estimate(_ctx(dt_s * k, z, nominal=sigma))) for k, z in enumerate(measured)])
         ratios.append(np.median(r[30:]) / sigma**2)
-    assert est.denoiser.normalisation.center == "line"
+    assert est.denoiser.normalisation.center == "quadratic"
     assert max(ratios) < 1.02 * min(ratios) and 0.5 < min(ratios) and max(ratios) < 2.0, ratios
+
+
+@pytest.mark.parametrize(("speed", "radius", "bound"), [(2.0, 1.0, 1.3), (3.0, 1.5, 1.5), (4.0, 2.0, 1.7)])
+def test_r_stays_near_the_truth_on_circles_turned_harder_than_the_training_motions(speed, radius, bound):
+    """The bug this fixes: a turn with more centripetal acceleration than the training motions (at most 2.25 m/s^2)
+    was read as noise: on circles at 4, 6 and 8 m/s^2 with 5 cm of noise the mean-centred 0.1 s network's R was 4.1x,
+    21x and 55x the truth. With the window's parabola taken out: 1.03x, 1.17x and 1.35x."""
+    sigma, dt_s = 0.05, 0.1
+    phase = speed / radius * dt_s * np.arange(200)
+    truth = radius * np.column_stack([np.cos(phase), np.sin(phase)])
+    measured = truth + sigma * np.random.default_rng(5).standard_normal(truth.shape)
+    est = SdaeR()
+    r = np.array([np.diag(est.estimate(_ctx(dt_s * k, z, nominal=sigma))) for k, z in enumerate(measured)])
+    assert 0.7 < np.median(r[30:]) / sigma**2 < bound, np.median(r[30:]) / sigma**2
 
 
 def test_the_0p1_s_path_is_the_single_0p1_s_network():
