@@ -163,6 +163,9 @@ def _parser() -> argparse.ArgumentParser:
     train.add_argument("--period", type=float, default=None, metavar="S",
                        help="sample period of the training windows [s] (default 0.1; away from it the shipped "
                             "networks' longer budget, unless --epochs / --samples say otherwise)")  # fmt: skip
+    train.add_argument("--center", choices=("quadratic", "line", "mean", "last"), default="quadratic",
+                       help="what is taken out of each window before the network: its least-squares parabola "
+                            "(default), straight line, mean or newest sample")  # fmt: skip
     train.set_defaults(handler=cmd_train)
 
     track = sub.add_parser("track", help="track the obstacles of a trajectory or sensor log with any estimator")
@@ -237,11 +240,13 @@ def cmd_train(args: argparse.Namespace) -> int:
     check_count(args.samples, "--samples", 10, 1_000_000)
     output_file(args.out)
     changes: dict = {"optimizer": args.optimizer, "hidden": hidden, "init": args.init}
+    data = TrainingDataConfig(center=args.center)
     if args.period is not None:
         if not (math.isfinite(args.period) and 0.01 <= args.period <= 5.0):
             raise CliError(f"--period: expected a sample period in [0.01, 5] s, got {args.period}")
-        changes["data"] = TrainingDataConfig(dt_s=args.period)
+        data = TrainingDataConfig(dt_s=args.period, center=args.center)
         changes.update(period_budget(args.period, args.optimizer))
+    changes["data"] = data
     for key, value in (("epochs", args.epochs), ("n_samples", args.samples), ("seed", args.seed)):
         if value is not None:
             changes[key] = value

@@ -89,12 +89,21 @@ def test_train_at_another_period_writes_a_network_of_that_period(tmp_path, capsy
     assert read_inference_checkpoint(ckpt, "sdae").sample_period_s == 1.2
     config = read_payload(ckpt)["config"]
     assert config["epochs"] == 2 and config["n_samples"] == 300  # the options win over the period's budget
+    assert read_inference_checkpoint(ckpt, "sdae").normalisation.center == "quadratic"  # the default centring
     traj = tmp_path / "traj.csv"  # a walker sampled every 1.2 s: the network is used without a warning
     traj.write_text("t,id,x,y\n" + "\n".join(f"{1.2 * k:.1f},0,{1.2 * k:.3f},0" for k in range(40)) + "\n")
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         assert main(["track", "--trajectory", str(traj), "--estimator", "sdae", "--checkpoint", str(ckpt), "--out",
                      str(tmp_path / "t")]) == 0  # fmt: skip
+
+
+def test_train_takes_the_windows_centring(tmp_path, capsys):
+    from estimation.sdae_checkpoint import read_inference_checkpoint
+
+    ckpt = tmp_path / "mean.safetensors"
+    assert main(["train", "--center", "mean", "--epochs", "2", "--samples", "300", "--out", str(ckpt)]) == 0
+    assert read_inference_checkpoint(ckpt, "sdae").normalisation.center == "mean"
 
 
 def test_train_writes_a_checkpoint_that_run_and_track_accept(tmp_path, capsys):
