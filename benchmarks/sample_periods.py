@@ -26,7 +26,6 @@ report).
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 import warnings
@@ -37,6 +36,7 @@ import numpy as np
 from estimation import DEFAULT_ESTIMATOR
 from estimation.offline import add_noise, offline_estimator_names, track_all
 from estimation.registry import NETWORK_R_NAMES, VARIANT_R_NAMES
+from sim.checkout import benchmark_module
 
 PERIODS_S = (0.05, 0.1, 0.14, 0.2, 0.28, 0.4, 0.57, 0.8)
 SIGMAS_M = (0.05, 0.1, 0.3)
@@ -75,7 +75,6 @@ def eth_rows(eth_dir: Path, rng: np.random.Generator) -> list[tuple[str, float, 
     benchmark finds them (its one-line message when there are none).
     """
     from estimation.training_data import read_eth_ucy
-    from sim.checkout import benchmark_module
 
     harness = benchmark_module("tracking_harness")
     settings = harness.BenchmarkSettings(eth_dir=eth_dir / "eth_ucy" if (eth_dir / "eth_ucy").is_dir() else eth_dir)
@@ -132,16 +131,6 @@ def _floats(text: str) -> list[float]:
     return values
 
 
-def _json_object(text: str) -> dict:
-    try:
-        value = json.loads(text)
-    except json.JSONDecodeError as exc:
-        raise argparse.ArgumentTypeError(f"not JSON ({exc.msg}): {text!r}") from None
-    if not isinstance(value, dict):
-        raise argparse.ArgumentTypeError(f"expected a JSON object of settings, got {text!r}")
-    return value
-
-
 def _line(label: str, period: float, scores: list[tuple[float, float]], estimators: list[str]) -> str:
     base = scores[estimators.index("fixed")][0]
     cells = []
@@ -163,7 +152,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=7000, help="seed of the walkers and the noise")
     ap.add_argument("--eth-dir", type=Path, default=os.environ.get("SDAENAV_DATA"),
                     help="folder holding eth_ucy/, for the real-pedestrian rows (default: $SDAENAV_DATA)")  # fmt: skip
-    ap.add_argument("--r-settings", type=_json_object, default=None, help="JSON settings of the network estimators' R")
+    settings_table = benchmark_module("planning_failures")._settings_table  # a JSON object, or a usage error
+    ap.add_argument("--r-settings", type=settings_table, default=None,
+                    help="JSON settings of the network estimators' R")  # fmt: skip
     ap.add_argument("--quick", action="store_true", help="10 walkers of 15 s, one sigma (0.1 m), no real rows")
     args = ap.parse_args(argv)
     estimators = [e.strip() for e in args.estimators.split(",") if e.strip()]

@@ -240,13 +240,13 @@ def cmd_train(args: argparse.Namespace) -> int:
     check_count(args.samples, "--samples", 10, 1_000_000)
     output_file(args.out)
     changes: dict = {"optimizer": args.optimizer, "hidden": hidden, "init": args.init}
-    data = TrainingDataConfig(center=args.center)
+    data: dict = {"center": args.center}
     if args.period is not None:
         if not (math.isfinite(args.period) and 0.01 <= args.period <= 5.0):
             raise CliError(f"--period: expected a sample period in [0.01, 5] s, got {args.period}")
-        data = TrainingDataConfig(dt_s=args.period, center=args.center)
+        data["dt_s"] = args.period
         changes.update(period_budget(args.period, args.optimizer))
-    changes["data"] = data
+    changes["data"] = TrainingDataConfig(**data)
     for key, value in (("epochs", args.epochs), ("n_samples", args.samples), ("seed", args.seed)):
         if value is not None:
             changes[key] = value

@@ -100,10 +100,15 @@ def test_train_at_another_period_writes_a_network_of_that_period(tmp_path, capsy
 
 def test_train_takes_the_windows_centring(tmp_path, capsys):
     from estimation.sdae_checkpoint import read_inference_checkpoint
+    from estimation.training_data import CENTERS
 
     ckpt = tmp_path / "mean.safetensors"
     assert main(["train", "--center", "mean", "--epochs", "2", "--samples", "300", "--out", str(ckpt)]) == 0
     assert read_inference_checkpoint(ckpt, "sdae").normalisation.center == "mean"
+    capsys.readouterr()
+    assert main(["train", "--help"]) == 0
+    listed = capsys.readouterr().out.split("--center {", 1)[1].split("}", 1)[0]
+    assert set(listed.split(",")) == set(CENTERS)  # the CLI lists its choices without importing the training code
 
 
 def test_train_writes_a_checkpoint_that_run_and_track_accept(tmp_path, capsys):
