@@ -10,8 +10,9 @@ and the floor were chosen"). It runs only on seeds and tracks the benchmark does
 100 up (the report uses 0-19) and ETH/UCY tracks that are not among the benchmark's reported ones.
 
 Each grid point is an ``sdae-aq`` row (SDAE R, ``adaptive_q="whiteness"``) with that gain and floor, and each
-``--banks`` entry LOW:HIGH:MEMORY an ``sdae-bank`` row (``adaptive_q="bank"``, ``q_bank_factors`` = (LOW, HIGH),
-``q_bank_memory_s`` = MEMORY; LOW and HIGH may be fractions such as 1/256; how the bank's default was chosen),
+``--banks`` entry LOW:HIGH:MEMORY[:RATIO] an ``sdae-bank`` row (``adaptive_q="bank"``, ``q_bank_factors`` = (LOW,
+HIGH), ``q_bank_memory_s`` = MEMORY, ``q_bank_ratio`` = RATIO, default 2; LOW and HIGH may be fractions such as
+1/256; how the bank's default was chosen),
 run beside ``fixed``, ``sdae``, ``sdae-aq`` (the current defaults) and ``hindsight`` through the tracking harness's
 ``run_cell``. Prints, per cell, RMSE / hindsight RMSE of every row; then per row the geometric mean over the
 cells, the worst cell against ``sdae-aq`` and the geometric mean of the 2 s FDE against ``sdae-aq``. Asserts
@@ -43,15 +44,18 @@ REFERENCE_KEYS = ("fixed", "sdae", "sdae-aq", "hindsight")
 
 
 def bank_rows(specs: list[str]) -> list:
-    """One ``sdae-bank`` row per LOW:HIGH:MEMORY spec, keyed ``bank<LOW>-<HIGH>-<MEMORY>s``."""
+    """One ``sdae-bank`` row per LOW:HIGH:MEMORY[:RATIO] spec, keyed ``bank<LOW>-<HIGH>-<MEMORY>s[-x<RATIO>]``."""
     from fractions import Fraction
 
     rows = []
     for spec in specs:
-        low, high, memory = spec.split(":")
+        low, high, memory, *ratio = spec.split(":")
+        if len(ratio) > 1:
+            raise ValueError(f"--banks: {spec!r} is not LOW:HIGH:MEMORY[:RATIO]")
         factors = (float(Fraction(low)), float(Fraction(high)))
-        key = f"bank{low}-{high}-{memory}s"
-        overrides = (("adaptive_q", "bank"), ("q_bank_factors", factors), ("q_bank_memory_s", float(memory)))
+        key = f"bank{low}-{high}-{memory}s" + (f"-x{ratio[0]}" if ratio else "")
+        overrides = (("adaptive_q", "bank"), ("q_bank_factors", factors), ("q_bank_memory_s", float(memory)),
+                     ("q_bank_ratio", float(ratio[0]) if ratio else 2.0))  # fmt: skip
         rows.append(th.EstimatorRow(key, key, "sdae", tracker_overrides=overrides))
     return rows
 
@@ -127,7 +131,8 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--gains", default="1,1.5,2,2.5,3", help="whiteness gains kappa (comma-separated)")
     ap.add_argument("--floors", default="0.25,0.1,0.05", help="floors of q as multiples of q0 (comma-separated)")
-    ap.add_argument("--banks", default="", help="bank rows LOW:HIGH:MEMORY (comma-separated; e.g. 1/256:4:10)")
+    ap.add_argument("--banks", default="", help="bank rows LOW:HIGH:MEMORY[:RATIO] (comma-separated; e.g. "
+                    "1/256:4:10, 1/4096:4:10:4)")  # fmt: skip
     ap.add_argument("--groups", default=",".join(GROUPS[:4]), help=f"cell groups, of {', '.join(GROUPS)}")
     ap.add_argument("--seeds", default="100:8", help="simulated seeds START:COUNT (the report uses 0-19)")
     ap.add_argument("--eth-tracks", type=int, default=80, help="selection ETH/UCY tracks per experiment")
@@ -146,7 +151,8 @@ def main(argv: list[str] | None = None) -> int:
         unknown = unknown or ["a number"]
     if unknown or not groups:
         print(f"select_adaptive_q: unknown or missing group or number: {', '.join(unknown) or '(none)'}; groups are "
-              f"{', '.join(GROUPS)}, --seeds START:COUNT, --banks LOW:HIGH:MEMORY,...", file=sys.stderr)  # fmt: skip
+              f"{', '.join(GROUPS)}, --seeds START:COUNT, --banks LOW:HIGH:MEMORY[:RATIO],...",
+              file=sys.stderr)  # fmt: skip
         return 2
     if min(seeds, default=0) < 20:
         print("select_adaptive_q: seeds below 20 are the benchmark's report seeds; use 20 and up (the defaults were "

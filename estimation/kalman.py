@@ -87,7 +87,9 @@ class TrackerSettings:
         adaptive_q_whiteness_gain: gain kappa of the ``"whiteness"`` law: ln q moves by kappa per time constant at a
             lag-1 correlation of one [-].
         q_bank_factors: the lowest and highest q of the ``"bank"`` members, as multiples of ``accel_psd_m2ps3``;
-            the members lie a factor 2 apart between them [-] (chosen on selection cells, see the README).
+            the members lie a factor ``q_bank_ratio`` apart between them [-] (chosen on selection cells, see the
+            README).
+        q_bank_ratio: the factor between neighbouring members' q in the ``"bank"`` [-].
         q_bank_memory_s: time constant of the fading of the members' log-likelihoods in the ``"bank"`` [s].
         adaptive_q_predictions: the q of an adaptive track's predicted paths (``predict_paths``, the planner's
             input): ``"adapted"``, the track's own (adapted, or the bank's weighted) q; or ``"nominal"``,
@@ -127,6 +129,7 @@ class TrackerSettings:
     adaptive_q_whiteness_gain: float = 2.0
     q_bank_factors: tuple[float, float] = (2.0**-8, 4.0)
     q_bank_memory_s: float = 10.0
+    q_bank_ratio: float = 2.0
     adaptive_q_predictions: str = "adapted"
     robust_update: str = "off"
     robust_huber_threshold: float = 2.5
@@ -160,20 +163,7 @@ class TrackerSettings:
         if not (self.adaptive_q_time_constant_s > 0.0 and 0.0 < self.adaptive_q_min_factor <= 1.0
                 <= self.adaptive_q_max_factor):  # fmt: skip
             raise ValueError("need adaptive_q_time_constant_s > 0 and 0 < adaptive_q_min_factor <= 1 <= max_factor")
-        object.__setattr__(self, "q_bank_factors", tuple(float(f) for f in self.q_bank_factors))  # a TOML list too
-        lo, hi = self.q_bank_factors
-        if not (math.isfinite(hi) and 0.0 < lo <= hi <= 2.0**20 * lo and self.q_bank_memory_s > 0.0):
-            raise ValueError(f"need 0 < q_bank_factors[0] <= q_bank_factors[1] <= 2^20 q_bank_factors[0] and "
-                             f"q_bank_memory_s > 0, got {self.q_bank_factors} and {self.q_bank_memory_s}")  # fmt: skip
-        if self.adaptive_q_predictions not in ADAPTIVE_Q_PREDICTIONS:
-            raise ValueError(f"adaptive_q_predictions must be one of {ADAPTIVE_Q_PREDICTIONS}, "
-                             f"got {self.adaptive_q_predictions!r}")  # fmt: skip
-        if self.adaptive_q_predictions == "nominal-member" and (
-            self.adaptive_q != "bank" or not (lo <= 1.0 <= hi and abs(math.log2(lo) - round(math.log2(lo))) < 1e-9)
-        ):
-            raise ValueError(f"adaptive_q_predictions 'nominal-member' needs adaptive_q 'bank' with a member at q0 "
-                             f"(q_bank_factors[0] a power of 2 at most 1, [1] at least 1), got adaptive_q "
-                             f"{self.adaptive_q!r}, q_bank_factors {self.q_bank_factors}")  # fmt: skip
+        self._check_bank()
         if self.robust_update not in ROBUST_UPDATES:
             raise ValueError(f"robust_update must be one of {ROBUST_UPDATES}, got {self.robust_update!r}")
         if not (self.robust_huber_threshold > 0.0 and self.robust_student_dof > 0.0):
@@ -184,6 +174,27 @@ class TrackerSettings:
         if self.imm_prediction_means not in IMM_PREDICTION_MEANS:
             raise ValueError(f"imm_prediction_means must be one of {IMM_PREDICTION_MEANS}, "
                              f"got {self.imm_prediction_means!r}")  # fmt: skip
+
+    def _check_bank(self) -> None:
+        """Validate the ``"bank"`` settings and what ``adaptive_q_predictions`` asks of them."""
+        object.__setattr__(self, "q_bank_factors", tuple(float(f) for f in self.q_bank_factors))  # a TOML list too
+        lo, hi = self.q_bank_factors
+        if not (math.isfinite(hi) and 0.0 < lo <= hi <= 2.0**20 * lo and self.q_bank_memory_s > 0.0):
+            raise ValueError(f"need 0 < q_bank_factors[0] <= q_bank_factors[1] <= 2^20 q_bank_factors[0] and "
+                             f"q_bank_memory_s > 0, got {self.q_bank_factors} and {self.q_bank_memory_s}")  # fmt: skip
+        if not (math.isfinite(self.q_bank_ratio) and 1.0 < self.q_bank_ratio <= 2.0**10):
+            raise ValueError(f"need 1 < q_bank_ratio <= 1024, got {self.q_bank_ratio}")
+        steps_to_q0 = -math.log(lo) / math.log(self.q_bank_ratio)  # the member at q0 is this many ratios above lo
+        if self.adaptive_q_predictions not in ADAPTIVE_Q_PREDICTIONS:
+            raise ValueError(f"adaptive_q_predictions must be one of {ADAPTIVE_Q_PREDICTIONS}, "
+                             f"got {self.adaptive_q_predictions!r}")  # fmt: skip
+        if self.adaptive_q_predictions == "nominal-member" and (
+            self.adaptive_q != "bank" or not (lo <= 1.0 <= hi and abs(steps_to_q0 - round(steps_to_q0)) < 1e-9)
+        ):
+            raise ValueError(f"adaptive_q_predictions 'nominal-member' needs adaptive_q 'bank' with a member at q0 "
+                             f"(q_bank_factors[0] a power of q_bank_ratio at most 1, [1] at least 1), got adaptive_q "
+                             f"{self.adaptive_q!r}, q_bank_factors {self.q_bank_factors}, q_bank_ratio "
+                             f"{self.q_bank_ratio}")  # fmt: skip
 
 
 def _imm_settings_from_table(table: dict) -> ImmSettings:

@@ -3,8 +3,8 @@
 Multiple-model adaptive estimation (Magill 1965; the static multiple-model estimator of Bar-Shalom, Li &
 Kirubarajan 2001, Sec. 11.6) over the one unknown of the CV model, its white-acceleration PSD q: each track
 carries K Kalman filters that share its measurements and R and differ only in q, q_j = q0 f_j with factors
-f_j = f_lo, 2 f_lo, 4 f_lo, ..., f_hi (``q_bank_factors``). Filter j scores each update by its innovation
-log-likelihood
+f_j = f_lo, rho f_lo, rho^2 f_lo, ..., f_hi (``q_bank_factors``; the ratio rho is ``q_bank_ratio``). Filter j
+scores each update by its innovation log-likelihood
 
     l_j = -1/2 (ln det S_j + y_j^T S_j^-1 y_j),
 
@@ -39,10 +39,10 @@ import numpy as np
 from estimation.kalman import _cv_f_q_batch, kalman_update
 
 
-def bank_factors(lowest: float, highest: float) -> np.ndarray:
-    """The members' q as multiples of q0 (K,): ``lowest``, 2 ``lowest``, ... up to ``highest`` (a factor 2 apart)."""
-    k = int(round(math.log2(highest / lowest)))
-    return lowest * 2.0 ** np.arange(k + 1)
+def bank_factors(lowest: float, highest: float, ratio: float = 2.0) -> np.ndarray:
+    """The members' q as multiples of q0 (K,): ``lowest``, ``ratio`` ``lowest``, ... up to ``highest``."""
+    k = int(round(math.log(highest / lowest) / math.log(ratio)))
+    return lowest * float(ratio) ** np.arange(k + 1)
 
 
 def bank_predict(xb: np.ndarray, pb: np.ndarray, dt_s: np.ndarray, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

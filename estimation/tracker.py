@@ -204,10 +204,11 @@ class EkfTracker(ObstacleEstimator):
         # adaptive_q "bank" per slot: members (K of them, 0 otherwise) and their faded log-likelihoods
         s = self.settings
         self._bank = s.adaptive_q == "bank"
-        self._bank_q = s.accel_psd_m2ps3 * bank_factors(*s.q_bank_factors) if self._bank else np.zeros(0)
+        factors = bank_factors(*s.q_bank_factors, s.q_bank_ratio)
+        self._bank_q = s.accel_psd_m2ps3 * factors if self._bank else np.zeros(0)
         k = len(self._bank_q)
         # the member at q0 (TrackerSettings checks there is one), whose covariance "nominal-member" predicts with
-        self._nominal_member = int(np.argmin(np.abs(np.log2(bank_factors(*s.q_bank_factors))))) if k else -1
+        self._nominal_member = int(np.argmin(np.abs(np.log2(factors)))) if k else -1
         self._xb, self._Pb, self._log_w = np.zeros((n, k, 4)), np.zeros((n, k, 4, 4)), np.zeros((n, k))
         self._order: list[int] = []
         self._next_id = 0

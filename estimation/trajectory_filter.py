@@ -359,7 +359,8 @@ class _Lockstep:
             self.u_prev = np.zeros((n, 2))  # whitened innovation of each filter's last update
         self.bank = settings.adaptive_q == "bank"  # then each CV filter is the mixture of a bank over q
         if self.bank:  # members' q (N, K), states (N, K, 4), (N, K, 4, 4) and faded log-likelihoods (N, K)
-            self.bank_q = self.accel_psd0[:, None] * bank_factors(*settings.q_bank_factors)[None, :]
+            factors = bank_factors(*settings.q_bank_factors, settings.q_bank_ratio)
+            self.bank_q = self.accel_psd0[:, None] * factors[None, :]
             k = self.bank_q.shape[1]
             self.xb, self.pb, self.log_w = np.zeros((n, k, 4)), np.zeros((n, k, 4, 4)), np.zeros((n, k))
         self.t_update = np.zeros(n)  # time of each filter's last update (or start) [s]
