@@ -77,9 +77,10 @@ class TrackerSettings:
             corrections (:func:`matched_accel_psd`), by driving the lag-1 correlation of its whitened innovations
             to zero (:func:`whiteness_accel_psd`), or by a bank of CV filters over q weighted by their faded
             innovation likelihoods (:mod:`estimation.q_bank`; the track is the bank's mixture); the predicted paths
-            use each track's q. Unicycle tracks keep the fixed PSDs. ``"bank"`` runs in the tracker and in
-            :func:`~estimation.trajectory_filter.filter_trajectories` (and ``filter_trajectory``, through it), not
-            in a lone :class:`KalmanTrackFilter`.
+            use each track's q. Unicycle tracks keep the fixed PSDs, but for the ``"bank"``, whose members scale
+            both unicycle PSDs by their factor (their predicted paths use the fixed PSDs). ``"bank"`` runs in the
+            tracker and in :func:`~estimation.trajectory_filter.filter_trajectories` (and ``filter_trajectory``,
+            through it), not in a lone :class:`KalmanTrackFilter`.
         adaptive_q_time_constant_s: time constant of the fading-memory average of the matching [s].
         adaptive_q_min_factor: lower bound of the adapted q, as a multiple of ``accel_psd_m2ps3`` [-] (0.05 and
             the gain 2 were chosen on selection seeds and tracks, see the README; before, 0.25 and 1).
@@ -127,9 +128,9 @@ class TrackerSettings:
     adaptive_q_min_factor: float = 0.05
     adaptive_q_max_factor: float = 16.0
     adaptive_q_whiteness_gain: float = 2.0
-    q_bank_factors: tuple[float, float] = (2.0**-8, 4.0)
+    q_bank_factors: tuple[float, float] = (4.0**-6, 4.0)
     q_bank_memory_s: float = 10.0
-    q_bank_ratio: float = 2.0
+    q_bank_ratio: float = 4.0
     adaptive_q_predictions: str = "adapted"
     robust_update: str = "off"
     robust_huber_threshold: float = 2.5
@@ -179,8 +180,8 @@ class TrackerSettings:
         """Validate the ``"bank"`` settings and what ``adaptive_q_predictions`` asks of them."""
         object.__setattr__(self, "q_bank_factors", tuple(float(f) for f in self.q_bank_factors))  # a TOML list too
         lo, hi = self.q_bank_factors
-        if not (math.isfinite(hi) and 0.0 < lo <= hi <= 2.0**20 * lo and self.q_bank_memory_s > 0.0):
-            raise ValueError(f"need 0 < q_bank_factors[0] <= q_bank_factors[1] <= 2^20 q_bank_factors[0] and "
+        if not (math.isfinite(hi) and 0.0 < lo <= hi <= 2.0**30 * lo and self.q_bank_memory_s > 0.0):
+            raise ValueError(f"need 0 < q_bank_factors[0] <= q_bank_factors[1] <= 2^30 q_bank_factors[0] and "
                              f"q_bank_memory_s > 0, got {self.q_bank_factors} and {self.q_bank_memory_s}")  # fmt: skip
         if not (math.isfinite(self.q_bank_ratio) and 1.0 < self.q_bank_ratio <= 2.0**10):
             raise ValueError(f"need 1 < q_bank_ratio <= 1024, got {self.q_bank_ratio}")

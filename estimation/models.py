@@ -274,6 +274,43 @@ def unicycle_predict_batch(
     return vals[:, :5], f.reshape(n, 5, 5), q.reshape(n, 5, 5)
 
 
+def unicycle_process_noise_rows(
+    theta: np.ndarray, dt_s, qa: np.ndarray, qy: np.ndarray, heading_cos_sin=None
+) -> np.ndarray:
+    """:func:`unicycle_process_noise` (U, 5, 5) of U rows with their own heading, dt and PSDs.
+
+    ``dt_s``: one dt for all rows or one per row (U,); ``heading_cos_sin``: (cos, sin) of the headings when known.
+
+    Written with the same products in the same order, and the powers of dt and the cos / sin of the heading taken
+    in scalar Python as there (numpy's ``dt**3`` rounds differently), so every entry is the per-track filter's.
+    """
+    if np.ndim(dt_s) == 0:
+        dt2, dt3 = float(dt_s) ** 2, float(dt_s) ** 3
+    else:
+        dts, inverse = np.unique(dt_s, return_inverse=True)
+        dt2 = np.array([dt**2 for dt in dts.tolist()])[inverse]
+        dt3 = np.array([dt**3 for dt in dts.tolist()])[inverse]
+    ux, uy = cos_sin(theta) if heading_cos_sin is None else heading_cos_sin
+    a3, a2, y2 = qa * dt3 / 3.0, qa * dt2 / 2.0, qy * dt2 / 2.0
+    q = np.zeros((len(theta), 5, 5))
+    q[:, 0, 0], q[:, 1, 1] = a3 * (ux * ux), a3 * (uy * uy)
+    q[:, 0, 1] = q[:, 1, 0] = a3 * (ux * uy)
+    q[:, 0, 3] = q[:, 3, 0] = a2 * ux
+    q[:, 1, 3] = q[:, 3, 1] = a2 * uy
+    q[:, 3, 3] = qa * dt_s
+    q[:, 2, 2] = qy * dt3 / 3.0
+    q[:, 2, 4] = q[:, 4, 2] = y2
+    q[:, 4, 4] = qy * dt_s
+    return q
+
+
+def cos_sin(angle_rad: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The cos and sin of each angle from ``math`` (the per-track filter's functions, whatever numpy's SIMD does)."""
+    values = [(math.cos(a), math.sin(a)) for a in angle_rad.tolist()]
+    both = np.array(values).reshape(len(values), 2)
+    return both[:, 0], both[:, 1]
+
+
 # --------------------------------------------------------------------------------------------------------------
 # Dispatch on the model name
 # --------------------------------------------------------------------------------------------------------------

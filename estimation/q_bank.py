@@ -1,10 +1,13 @@
-"""Adaptive process noise by a bank of constant-velocity filters over q (``TrackerSettings.adaptive_q = "bank"``).
+"""Adaptive process noise by a bank of filters over q (``TrackerSettings.adaptive_q = "bank"``).
 
 Multiple-model adaptive estimation (Magill 1965; the static multiple-model estimator of Bar-Shalom, Li &
-Kirubarajan 2001, Sec. 11.6) over the one unknown of the CV model, its white-acceleration PSD q: each track
-carries K Kalman filters that share its measurements and R and differ only in q, q_j = q0 f_j with factors
-f_j = f_lo, rho f_lo, rho^2 f_lo, ..., f_hi (``q_bank_factors``; the ratio rho is ``q_bank_ratio``). Filter j
-scores each update by its innovation log-likelihood
+Kirubarajan 2001, Sec. 11.6) over the one unknown scale of the motion model's process noise: each track carries K
+Kalman filters that share its measurements and R and differ only in that scale, q_j = q0 f_j with factors
+f_j = f_lo, rho f_lo, rho^2 f_lo, ..., f_hi (``q_bank_factors``; the ratio rho is ``q_bank_ratio``). For the CV
+model q is the white-acceleration PSD; for the unicycle EKF both of its PSDs (longitudinal and yaw acceleration)
+take the factor, as the hindsight limit scales them (:mod:`estimation.hindsight`). A unicycle track starts as a CV
+bank; when it becomes a unicycle filter, each member is converted on its own (``models.cv_to_unicycle``) and keeps
+its weight. Filter j scores each update by its innovation log-likelihood
 
     l_j = -1/2 (ln det S_j + y_j^T S_j^-1 y_j),
 
@@ -14,8 +17,9 @@ The weights w_j = exp(L_j) / sum exp(L) make the track's estimate the moments of
 
     x = sum_j w_j x_j,   P = sum_j w_j (P_j + (x_j - x)(x_j - x)^T),
 
-which is what association, the R estimators and the outputs see, and its q for predicted paths is
-sum_j w_j q_j (the mixture's process-noise growth: the q-weighted white-acceleration covariance is linear in q).
+(the unicycle heading: its weighted circular mean, and the offsets x_j - x wrapped), which is what association, the
+R estimators and the outputs see, and its q for predicted paths is sum_j w_j q_j (the mixture's process-noise
+growth: the q-weighted white-acceleration covariance is linear in q).
 
 Why a bank and not a recursive law (``"matching"``, ``"whiteness"``): the likelihood weighs every innovation's size
 and direction against each candidate's own S at once, and its optimum is that of one-step prediction under the
@@ -36,6 +40,7 @@ import math
 
 import numpy as np
 
+from estimation import models
 from estimation.kalman import _cv_f_q_batch, kalman_update
 
 
@@ -55,24 +60,41 @@ def bank_predict(xb: np.ndarray, pb: np.ndarray, dt_s: np.ndarray, q: np.ndarray
     return x, p
 
 
-def bank_update(xb, pb, z, r, h, eye, settings):
-    """Joseph-form update of every member with its track's z (U, 2) and R (U, 2, 2).
+def bank_unicycle_predict(xb, pb, dt_s, accel_psd, yaw_psd) -> tuple[np.ndarray, np.ndarray]:
+    """Unicycle members (U, K, 5), (U, K, 5, 5) predicted over each track's dt (U,) with PSDs (U, K) each.
 
-    Returns the posterior members (U, K, 4), (U, K, 4, 4) (P symmetrised), each member's innovation
-    log-likelihood l (U, K) (constant dropped) and ok (U,): every member of the track finite.
+    The EKF prediction of every member (``models.unicycle_predict_batch``'s f(x) and Jacobian F), Q from the
+    member's own PSDs (``models.unicycle_process_noise_rows``).
     """
-    u, k = xb.shape[:2]
-    x = xb.reshape(u * k, 4, 1)
-    p = pb.reshape(u * k, 4, 4)
+    u, k = accel_psd.shape
+    x = xb.reshape(u * k, 5)
+    dts = np.repeat(np.asarray(dt_s, dtype=float), k)
+    x_next, f, _ = models.unicycle_predict_batch(x, dts, 0.0, 0.0)  # f(x) and F do not depend on the PSDs
+    q = models.unicycle_process_noise_rows(x[:, 2], dts, accel_psd.reshape(-1), yaw_psd.reshape(-1))
+    p = f @ pb.reshape(u * k, 5, 5) @ np.swapaxes(f, -1, -2) + q
+    return x_next.reshape(u, k, 5), p.reshape(u, k, 5, 5)
+
+
+def bank_update(xb, pb, z, r, h, eye, settings):
+    """Joseph-form update of every member (CV (U, K, 4) or unicycle (U, K, 5)) with its track's z (U, 2), R (U, 2, 2).
+
+    Returns the posterior members (P symmetrised; a unicycle member's heading wrapped to [-pi, pi)), each member's
+    innovation log-likelihood l (U, K) (constant dropped) and ok (U,): every member of the track finite.
+    """
+    u, k, n = xb.shape
+    x = xb.reshape(u * k, n, 1)
+    p = pb.reshape(u * k, n, n)
     zz = np.repeat(z, k, axis=0).reshape(u * k, 2, 1)
     rr = np.repeat(r, k, axis=0)
     y, s, s_inv, _, x_post, p_post, _ = kalman_update(x, p, zz, rr, h, eye, settings)
     p_post = 0.5 * (p_post + np.swapaxes(p_post, -1, -2))
+    if n == 5:
+        x_post[:, 2, 0] = models.wrap_angle(x_post[:, 2, 0])
     det = s[:, 0, 0] * s[:, 1, 1] - s[:, 0, 1] * s[:, 1, 0]
     d2 = (np.swapaxes(y, -1, -2) @ s_inv @ y)[:, 0, 0]
     with np.errstate(invalid="ignore", divide="ignore"):
         loglik = (-0.5 * (np.log(det) + d2)).reshape(u, k)
-    x_post, p_post = x_post.reshape(u, k, 4), p_post.reshape(u, k, 4, 4)
+    x_post, p_post = x_post.reshape(u, k, n), p_post.reshape(u, k, n, n)
     ok = np.isfinite(x_post).all(axis=(1, 2)) & np.isfinite(p_post).all(axis=(1, 2, 3)) & np.isfinite(loglik).all(1)
     return x_post, p_post, loglik, ok
 
@@ -85,13 +107,22 @@ def faded_log_weights(log_w: np.ndarray, loglik: np.ndarray, dt_s: np.ndarray, m
 
 
 def bank_mixture(xb: np.ndarray, pb: np.ndarray, log_w: np.ndarray, q: np.ndarray):
-    """Mixture moments of each track's members: x (U, 4), P (U, 4, 4), the weighted q (U,) and the weights (U, K)."""
+    """Mixture moments of each track's members: x (U, n), P (U, n, n), the weighted q (U,) and the weights (U, K).
+
+    CV members (n = 4) mix linearly; unicycle members (n = 5) too, but for the heading: its mean is the weighted
+    circular mean and the spread term takes each member's heading offset from it wrapped to [-pi, pi).
+    """
     w = np.exp(log_w - log_w.max(axis=1, keepdims=True))
     w /= w.sum(axis=1, keepdims=True)
+    u, k, n = xb.shape
     x = (w[:, None, :] @ xb)[:, 0, :]
+    if n == 5:
+        theta = xb[:, :, 2]
+        x[:, 2] = np.arctan2((w * np.sin(theta)).sum(axis=1), (w * np.cos(theta)).sum(axis=1))
     d = xb - x[:, None, :]
-    u, k = w.shape
-    p = (w[:, None, :] @ pb.reshape(u, k, 16))[:, 0]
-    p = p.reshape(u, 4, 4) + np.swapaxes(d * w[:, :, None], 1, 2) @ d
+    if n == 5:
+        d[:, :, 2] = models.wrap_angle(d[:, :, 2])
+    p = (w[:, None, :] @ pb.reshape(u, k, n * n))[:, 0]
+    p = p.reshape(u, n, n) + np.swapaxes(d * w[:, :, None], 1, 2) @ d
     p = 0.5 * (p + np.swapaxes(p, -1, -2))
     return x, p, (w * q).sum(axis=1), w

@@ -82,7 +82,14 @@ from estimation.kalman import (  # noqa: F401 - re-exported
     safe_r_batch,
     update_filters,
 )
-from estimation.q_bank import bank_factors, bank_mixture, bank_predict, bank_update, faded_log_weights
+from estimation.q_bank import (
+    bank_factors,
+    bank_mixture,
+    bank_predict,
+    bank_unicycle_predict,
+    bank_update,
+    faded_log_weights,
+)
 from estimation.r_base import BatchNoiseEstimator, BatchRContext, MeasurementNoiseEstimator, batch_estimator
 from estimation.r_estimators import DEFAULT_FLOOR_M2, R_ESTIMATORS, make_r_estimator
 from estimation.trajectory_filter import (  # noqa: F401 - re-exported
@@ -206,10 +213,13 @@ class EkfTracker(ObstacleEstimator):
         self._bank = s.adaptive_q == "bank"
         factors = bank_factors(*s.q_bank_factors, s.q_bank_ratio)
         self._bank_q = s.accel_psd_m2ps3 * factors if self._bank else np.zeros(0)
+        self._bank_yaw_q = s.yaw_accel_psd_rad2ps3 * factors if self._bank else np.zeros(0)
         k = len(self._bank_q)
         # the member at q0 (TrackerSettings checks there is one), whose covariance "nominal-member" predicts with
         self._nominal_member = int(np.argmin(np.abs(np.log2(factors)))) if k else -1
         self._xb, self._Pb, self._log_w = np.zeros((n, k, 4)), np.zeros((n, k, 4, 4)), np.zeros((n, k))
+        ku = k if s.motion_model == "unicycle" else 0  # a unicycle track's members after its CV start
+        self._xu, self._Pu = np.zeros((n, ku, 5)), np.zeros((n, ku, 5, 5))
         self._order: list[int] = []
         self._next_id = 0
         self.r_batch.reset(n)
@@ -222,7 +232,7 @@ class EkfTracker(ObstacleEstimator):
             grow = max(old, 1)
             for name in ("x", "P", "_unicycle", "_t", "_n_updates", "_q_psd", "_u_prev", "last_r", "_last_update",
                          "_born", "_hits", "_n_hits", "_track_id", "_used", "_xm", "_Pm", "_mu", "_cbar",
-                         "_M", "_xb", "_Pb", "_log_w"):  # fmt: skip
+                         "_M", "_xb", "_Pb", "_log_w", "_xu", "_Pu"):  # fmt: skip
                 arr = getattr(self, name)
                 pad = np.full((grow, *arr.shape[1:]), -1 if name == "_track_id" else 0, dtype=arr.dtype)
                 setattr(self, name, np.concatenate([arr, pad]))
@@ -306,7 +316,16 @@ class EkfTracker(ObstacleEstimator):
             F, Q = _cv_f_q_batch(dts, psd)  # noqa: N806 - filterpy's names
             self.x[cv, :4] = F @ self.x[cv, :4]
             self.P[cv, :4, :4] = F @ self.P[cv, :4, :4] @ F.swapaxes(-1, -2) + Q
-        if any_uni:
+        if any_uni and self._bank:
+            un = slots[uni]
+            n = len(un)
+            xu, pu = bank_unicycle_predict(self._xu[un], self._Pu[un], t - self._t[un],
+                                           np.broadcast_to(self._bank_q, (n, len(self._bank_q))),
+                                           np.broadcast_to(self._bank_yaw_q, (n, len(self._bank_q))))  # fmt: skip
+            self._xu[un], self._Pu[un] = xu, pu
+            q = np.broadcast_to(self._bank_q, (n, len(self._bank_q)))
+            self.x[un, :, 0], self.P[un], _, _ = bank_mixture(xu, pu, self._log_w[un], q)
+        elif any_uni:
             un = slots[uni]
             dts = (t - self._t[un]).tolist()
             x, F, Q = models.unicycle_predict_batch(self.x[un, :, 0], dts, s.accel_psd_m2ps3, s.yaw_accel_psd_rad2ps3)
@@ -410,8 +429,8 @@ class EkfTracker(ObstacleEstimator):
 
     def _joseph(self, slots: np.ndarray, z: np.ndarray, r: np.ndarray, model: str) -> np.ndarray:
         """Joseph-form update of ``slots`` (one motion model); a non-finite result keeps the prior. Returns ok (U,)."""
-        if self._bank and model == "cv":
-            return self._bank_update(slots, z, r)
+        if self._bank:
+            return self._bank_update(slots, z, r, model)
         n = models.STATE_DIM[model]
         H, I = _H_I[model]  # noqa: N806, E741 - filterpy's names
         x, P = self.x[slots, :n], self.P[slots, :n, :n]  # noqa: N806
@@ -432,16 +451,18 @@ class EkfTracker(ObstacleEstimator):
         self.x[slots[ok], :n], self.P[slots[ok], :n, :n] = x_post[ok], P_post[ok]
         return ok
 
-    def _bank_update(self, slots: np.ndarray, z: np.ndarray, r: np.ndarray) -> np.ndarray:
-        """The ``"bank"`` update of CV ``slots`` (:mod:`estimation.q_bank`): every member, then the mixture."""
-        H, I = _H_I["cv"]  # noqa: N806, E741 - filterpy's names
-        xb, pb, loglik, ok = bank_update(self._xb[slots], self._Pb[slots], z, r, H, I, self.settings)
+    def _bank_update(self, slots: np.ndarray, z: np.ndarray, r: np.ndarray, model: str) -> np.ndarray:
+        """The ``"bank"`` update of ``slots`` of one model (:mod:`estimation.q_bank`): every member, the mixture."""
+        H, I = _H_I[model]  # noqa: N806, E741 - filterpy's names
+        xs, ps = (self._xb, self._Pb) if model == "cv" else (self._xu, self._Pu)
+        n = models.STATE_DIM[model]
+        xb, pb, loglik, ok = bank_update(xs[slots], ps[slots], z, r, H, I, self.settings)
         good = slots[ok]
         log_w = faded_log_weights(self._log_w[good], loglik[ok], self._t[good] - self._last_update[good],
                                   self.settings.q_bank_memory_s)  # fmt: skip
-        self._xb[good], self._Pb[good], self._log_w[good] = xb[ok], pb[ok], log_w
+        xs[good], ps[good], self._log_w[good] = xb[ok], pb[ok], log_w
         q = np.broadcast_to(self._bank_q, (len(good), len(self._bank_q)))
-        self.x[good, :4, 0], self.P[good, :4, :4], self._q_psd[good], _ = bank_mixture(xb[ok], pb[ok], log_w, q)
+        self.x[good, :n, 0], self.P[good, :n, :n], self._q_psd[good], _ = bank_mixture(xb[ok], pb[ok], log_w, q)
         return ok
 
     def _start_unicycles(self, slots: np.ndarray) -> None:
@@ -449,7 +470,15 @@ class EkfTracker(ObstacleEstimator):
         s = self.settings
         due = ~self._unicycle[slots] & (self._n_updates[slots] >= s.unicycle_init_updates)
         for slot in slots[due].tolist():
-            x5, p5 = models.cv_to_unicycle(self.x[slot, :4, 0], self.P[slot, :4, :4], s.init_yaw_rate_sigma_radps)
+            if self._bank:  # every member converted on its own; the track is their mixture
+                for j in range(len(self._bank_q)):
+                    self._xu[slot, j], self._Pu[slot, j] = models.cv_to_unicycle(
+                        self._xb[slot, j], self._Pb[slot, j], s.init_yaw_rate_sigma_radps)  # fmt: skip
+                x5, p5, _, _ = bank_mixture(self._xu[slot, None], self._Pu[slot, None], self._log_w[slot, None],
+                                            self._bank_q[None])  # fmt: skip
+                x5, p5 = x5[0], p5[0]
+            else:
+                x5, p5 = models.cv_to_unicycle(self.x[slot, :4, 0], self.P[slot, :4, :4], s.init_yaw_rate_sigma_radps)
             self.x[slot, :, 0], self.P[slot] = x5, p5
             self._unicycle[slot] = True
 
@@ -680,8 +709,8 @@ class EkfTracker(ObstacleEstimator):
                 if sl.size:
                     q = (self._q_psd[sl],) if not is_uni and _adapted_predictions(self.settings) else ()
                     p_sl = self.P[sl, :n, :n]
-                    if not is_uni and self.settings.adaptive_q_predictions == "nominal-member":  # bank only (settings)
-                        p_sl = self._Pb[sl, self._nominal_member]
+                    if self.settings.adaptive_q_predictions == "nominal-member":  # bank only (settings)
+                        p_sl = (self._Pu if is_uni else self._Pb)[sl, self._nominal_member]
                     means[part], covs[part] = predict(self.x[sl, :n, 0], p_sl, first[part],
                                                       horizon_steps, dt_s, self.settings, *q)  # fmt: skip
             covs = 0.5 * (covs + covs.swapaxes(-1, -2))

@@ -27,7 +27,6 @@ hindsight search (:mod:`estimation.hindsight`).
 
 from __future__ import annotations
 
-import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
 
@@ -48,7 +47,14 @@ from estimation.kalman import (
     safe_r_batch,
 )
 from estimation.pf import ParticleFilter, PfSettings
-from estimation.q_bank import bank_factors, bank_mixture, bank_predict, bank_update, faded_log_weights
+from estimation.q_bank import (
+    bank_factors,
+    bank_mixture,
+    bank_predict,
+    bank_unicycle_predict,
+    bank_update,
+    faded_log_weights,
+)
 from estimation.r_base import BatchNoiseEstimator, BatchRContext, MeasurementNoiseEstimator, RContext, batch_estimator
 from estimation.r_estimators import DEFAULT_FLOOR_M2, make_r_estimator
 
@@ -301,42 +307,7 @@ def _unicycle_predict(x: np.ndarray, dt_s: np.ndarray, accel_psd, yaw_psd) -> tu
     if np.ndim(accel_psd) == 0:
         return models.unicycle_predict_batch(x, dt_s, accel_psd, yaw_psd)
     x_next, f, _ = models.unicycle_predict_batch(x, dt_s, 0.0, 0.0)  # f(x) and F do not depend on the PSDs
-    return x_next, f, _unicycle_process_noise_rows(x[:, 2], dt_s, np.asarray(accel_psd), np.asarray(yaw_psd))
-
-
-def _unicycle_process_noise_rows(theta: np.ndarray, dt_s, qa: np.ndarray, qy: np.ndarray, cos_sin=None) -> np.ndarray:
-    """:func:`estimation.models.unicycle_process_noise` (U, 5, 5) of U rows with their own heading, dt and PSDs.
-
-    ``dt_s``: one dt for all rows or one per row (U,); ``cos_sin``: (cos, sin) of the headings when known.
-
-    Written with the same products in the same order, and the powers of dt and the cos / sin of the heading taken
-    in scalar Python as there (numpy's ``dt**3`` rounds differently), so every entry is the per-track filter's.
-    """
-    if np.ndim(dt_s) == 0:
-        dt2, dt3 = float(dt_s) ** 2, float(dt_s) ** 3
-    else:
-        dts, inverse = np.unique(dt_s, return_inverse=True)
-        dt2 = np.array([dt**2 for dt in dts.tolist()])[inverse]
-        dt3 = np.array([dt**3 for dt in dts.tolist()])[inverse]
-    ux, uy = _cos_sin(theta) if cos_sin is None else cos_sin
-    a3, a2, y2 = qa * dt3 / 3.0, qa * dt2 / 2.0, qy * dt2 / 2.0
-    q = np.zeros((len(theta), 5, 5))
-    q[:, 0, 0], q[:, 1, 1] = a3 * (ux * ux), a3 * (uy * uy)
-    q[:, 0, 1] = q[:, 1, 0] = a3 * (ux * uy)
-    q[:, 0, 3] = q[:, 3, 0] = a2 * ux
-    q[:, 1, 3] = q[:, 3, 1] = a2 * uy
-    q[:, 3, 3] = qa * dt_s
-    q[:, 2, 2] = qy * dt3 / 3.0
-    q[:, 2, 4] = q[:, 4, 2] = y2
-    q[:, 4, 4] = qy * dt_s
-    return q
-
-
-def _cos_sin(angle_rad: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """The cos and sin of each angle from ``math`` (the per-track filter's functions, whatever numpy's SIMD does)."""
-    values = [(math.cos(a), math.sin(a)) for a in angle_rad.tolist()]
-    both = np.array(values).reshape(len(values), 2)
-    return both[:, 0], both[:, 1]
+    return x_next, f, models.unicycle_process_noise_rows(x[:, 2], dt_s, np.asarray(accel_psd), np.asarray(yaw_psd))
 
 
 class _Lockstep:
@@ -361,8 +332,11 @@ class _Lockstep:
         if self.bank:  # members' q (N, K), states (N, K, 4), (N, K, 4, 4) and faded log-likelihoods (N, K)
             factors = bank_factors(*settings.q_bank_factors, settings.q_bank_ratio)
             self.bank_q = self.accel_psd0[:, None] * factors[None, :]
+            self.bank_yaw_q = np.broadcast_to(np.asarray(self.yaw_psd, dtype=float), (n,))[:, None] * factors[None, :]
             k = self.bank_q.shape[1]
             self.xb, self.pb, self.log_w = np.zeros((n, k, 4)), np.zeros((n, k, 4, 4)), np.zeros((n, k))
+            # the members of unicycle filters (after their CV start), each member converted on its own
+            self.xu, self.pu = np.zeros((n, k, 5)), np.zeros((n, k, 5, 5))
         self.t_update = np.zeros(n)  # time of each filter's last update (or start) [s]
         self.x, self.P = np.zeros((n, 5)), np.zeros((n, 5, 5))
         self.unicycle = np.zeros(n, dtype=bool)
@@ -411,9 +385,14 @@ class _Lockstep:
         elif cv.size:
             self.x[cv, :4], self.P[cv, :4, :4] = _cv_predict(self.x[cv, :4], self.P[cv, :4, :4], dt_cv,
                                                              self._psd(self.accel_psd, cv))  # fmt: skip
-        if uni.any():
+        if uni.any() and self.bank:
             un = idx[uni]
-            accel = self.accel_psd0 if self.adaptive else self.accel_psd  # unicycle filters are not adapted
+            self.xu[un], self.pu[un] = bank_unicycle_predict(self.xu[un], self.pu[un], dt[uni], self.bank_q[un],
+                                                             self.bank_yaw_q[un])  # fmt: skip
+            self.x[un], self.P[un], _, _ = bank_mixture(self.xu[un], self.pu[un], self.log_w[un], self.bank_q[un])
+        elif uni.any():
+            un = idx[uni]
+            accel = self.accel_psd0 if self.adaptive else self.accel_psd  # whiteness / matching: CV filters only
             x, f, q = _unicycle_predict(self.x[un], dt[uni], self._psd(accel, un), self._psd(self.yaw_psd, un))
             self.x[un], self.P[un] = x, f @ self.P[un] @ f.swapaxes(-1, -2) + q
         self.t_s[idx] = t[move]
@@ -437,8 +416,8 @@ class _Lockstep:
 
     def _joseph(self, idx, rows, z, r, model: str) -> np.ndarray:
         """Joseph-form update of filters ``idx`` of one model; records y, S, R at ``rows``; returns ok (U,)."""
-        if self.bank and model == "cv":
-            return self._bank_update(idx, rows, z, r)
+        if self.bank:
+            return self._bank_update(idx, rows, z, r, model)
         n = models.STATE_DIM[model]
         h, eye = _H_I[model]
         y, s, _, k, x_post, p_post, _ = kalman_update(self.x[idx, :n, None], self.P[idx, :n, :n], z[:, :, None], r,
@@ -459,19 +438,21 @@ class _Lockstep:
         self.updated[rows] = True
         return ok
 
-    def _bank_update(self, idx, rows, z, r) -> np.ndarray:
-        """The ``"bank"`` update of CV filters ``idx`` (:mod:`estimation.q_bank`): every member, then the mixture.
+    def _bank_update(self, idx, rows, z, r, model: str) -> np.ndarray:
+        """The ``"bank"`` update of filters ``idx`` of one model (:mod:`estimation.q_bank`): every member, the mixture.
 
         Records the mixture prior's innovation and S at ``rows`` (what the R estimator was given); returns ok (U,).
         """
-        h, eye = _H_I["cv"]
-        xb, pb, loglik, ok = bank_update(self.xb[idx], self.pb[idx], z, r, h, eye, self.settings)
+        h, eye = _H_I[model]
+        xs, ps = (self.xb, self.pb) if model == "cv" else (self.xu, self.pu)
+        n = models.STATE_DIM[model]
+        xb, pb, loglik, ok = bank_update(xs[idx], ps[idx], z, r, h, eye, self.settings)
         good, rows = idx[ok], rows[ok]
         log_w = faded_log_weights(self.log_w[good], loglik[ok], self.t_s[good] - self.t_update[good],
                                   self.settings.q_bank_memory_s)  # fmt: skip
         y, s = z[ok] - self.x[good, :2], self.P[good, :2, :2] + r[ok]
-        self.xb[good], self.pb[good], self.log_w[good] = xb[ok], pb[ok], log_w
-        self.x[good, :4], self.P[good, :4, :4], self.accel_psd[good], _ = bank_mixture(xb[ok], pb[ok], log_w,
+        xs[good], ps[good], self.log_w[good] = xb[ok], pb[ok], log_w
+        self.x[good, :n], self.P[good, :n, :n], self.accel_psd[good], _ = bank_mixture(xb[ok], pb[ok], log_w,
                                                                                       self.bank_q[good])  # fmt: skip
         self.t_update[good] = self.t_s[good]
         self.out_r[rows], self.out_y[rows], self.out_s[rows] = r[ok], y, s
@@ -483,7 +464,15 @@ class _Lockstep:
         s = self.settings
         due = ~self.unicycle[idx] & (self.n_updates[idx] >= s.unicycle_init_updates)
         for n in idx[due].tolist():
-            self.x[n], self.P[n] = models.cv_to_unicycle(self.x[n, :4], self.P[n, :4, :4], s.init_yaw_rate_sigma_radps)
+            if self.bank:  # every member converted on its own; the track is their mixture
+                for j in range(self.xb.shape[1]):
+                    self.xu[n, j], self.pu[n, j] = models.cv_to_unicycle(self.xb[n, j], self.pb[n, j],
+                                                                         s.init_yaw_rate_sigma_radps)  # fmt: skip
+                x, p, _, _ = bank_mixture(self.xu[n, None], self.pu[n, None], self.log_w[n, None], self.bank_q[n, None])
+                self.x[n], self.P[n] = x[0], p[0]
+            else:
+                self.x[n], self.P[n] = models.cv_to_unicycle(self.x[n, :4], self.P[n, :4, :4],
+                                                             s.init_yaw_rate_sigma_radps)  # fmt: skip
             self.unicycle[n] = True
 
     @staticmethod
@@ -718,7 +707,8 @@ def _candidates_predict(x, p, state: dict, t_s: float, qa: np.ndarray, qy: np.nd
         p[:, :4, :4] = f @ p[:, :4, :4] @ f.swapaxes(-1, -2) + qa[:, None, None] * q_unit
     else:
         x_next, f, cos_sin = _unicycle_motion_rows(x, dt)
-        x[:], p[:] = x_next, f @ p @ f.swapaxes(-1, -2) + _unicycle_process_noise_rows(x[:, 2], dt, qa, qy, cos_sin)
+        q = models.unicycle_process_noise_rows(x[:, 2], dt, qa, qy, cos_sin)
+        x[:], p[:] = x_next, f @ p @ f.swapaxes(-1, -2) + q
     state["t_s"] = t_s
 
 
@@ -732,7 +722,7 @@ def _unicycle_motion_rows(x: np.ndarray, dt_s: float) -> tuple[np.ndarray, np.nd
     px, py, theta, v, omega = x.T
     w = omega * dt_s
     s, c, ds, dc = _turn_terms_rows(w)
-    cos_t, sin_t = _cos_sin(theta)
+    cos_t, sin_t = models.cos_sin(theta)
     a = cos_t * s - sin_t * c
     b = sin_t * s + cos_t * c
     vdt, vdt2 = v * dt_s, v * dt_s**2
@@ -751,7 +741,7 @@ def _turn_terms_rows(w: np.ndarray) -> tuple[np.ndarray, ...]:
     exact = series = None
     if not small.all():
         w_safe = np.where(small, 1.0, w)
-        sin_w, cos_w = _cos_sin(w_safe)[::-1]
+        sin_w, cos_w = models.cos_sin(w_safe)[::-1]
         w_w = w_safe * w_safe
         exact = (sin_w / w_safe, (1.0 - cos_w) / w_safe, (w_safe * cos_w - sin_w) / w_w,
                  (w_safe * sin_w - (1.0 - cos_w)) / w_w)  # fmt: skip

@@ -1,4 +1,4 @@
-"""Adaptive process noise by a bank of CV filters over q (``adaptive_q="bank"``, ``estimation.q_bank``)."""
+"""Adaptive process noise by a bank of filters over q (``adaptive_q="bank"``, ``estimation.q_bank``)."""
 
 import numpy as np
 import pytest
@@ -28,6 +28,15 @@ def line(n: int, dt_s: float = 0.1) -> tuple[np.ndarray, np.ndarray]:
 def test_the_members_lie_a_factor_two_apart_between_the_bounds():
     np.testing.assert_allclose(bank_factors(2.0**-8, 4.0), 2.0 ** np.arange(-8, 3))
     assert len(bank_factors(1.0, 1.0)) == 1
+
+
+def test_the_members_lie_the_ratio_apart_and_the_q0_member_is_exactly_one():
+    factors = bank_factors(4.0**-8, 4.0, 4.0)
+    np.testing.assert_allclose(factors, 4.0 ** np.arange(-8, 2), rtol=1e-15)
+    assert 1.0 in factors.tolist()  # the member "nominal-member" predicts with is q0 itself
+    tracker = EkfTracker(TrackerSettings(adaptive_q="bank", q_bank_factors=(4.0**-8, 4.0), q_bank_ratio=4.0,
+                                         adaptive_q_predictions="nominal-member"))  # fmt: skip
+    assert tracker._bank_q[tracker._nominal_member] == tracker.settings.accel_psd_m2ps3
 
 
 def test_a_bank_of_one_is_the_fixed_filter():
@@ -106,7 +115,7 @@ def test_a_straight_walker_takes_the_low_q_members_and_a_maneuvering_one_the_hig
     dt = 0.1
     _, straight = line(200, dt)
     q_line, err_line = run_bank(straight, dt, 0)
-    assert q_line[-50:].max() < 0.05 * 0.5  # measured 0.0026 m^2/s^3 (near the lowest member, q0 / 256)
+    assert q_line[-50:].max() < 0.05 * 0.5  # measured 0.00023 m^2/s^3 (near the lowest member, q0 / 4096)
     agile = cv_white_acceleration_trajectory(200, dt, 4.0, 0.6, np.random.default_rng(2))
     q_agile, _ = run_bank(agile, dt, 0)
     assert np.median(q_agile[-100:]) > 1.0  # measured 1.96: the truth is 8 q0, the highest member 4 q0 = 2
@@ -141,8 +150,9 @@ def test_sdae_bank_is_registered_with_the_bank():
 
 
 @pytest.mark.parametrize(
-    "fields", [{"q_bank_factors": (0.0, 1.0)}, {"q_bank_factors": (2.0, 1.0)}, {"q_bank_factors": (1e-9, 1.0)},
-               {"q_bank_memory_s": 0.0}, {"adaptive_q": "bank", "motion_model": "imm"}],
+    "fields", [{"q_bank_factors": (0.0, 1.0)}, {"q_bank_factors": (2.0, 1.0)}, {"q_bank_factors": (1e-10, 1.0)},
+               {"q_bank_memory_s": 0.0}, {"adaptive_q": "bank", "motion_model": "imm"}, {"q_bank_ratio": 1.0},
+               {"q_bank_ratio": 0.5}, {"q_bank_ratio": float("nan")}, {"q_bank_ratio": float("inf")}],
 )  # fmt: skip
 def test_bad_bank_settings_raise(fields):
     with pytest.raises(ValueError):
@@ -163,12 +173,12 @@ def test_the_selection_script_runs_bank_rows_and_the_default_is_one_of_them(caps
     from benchmarks import select_adaptive_q as sel
     from estimation.registry import VARIANT_SETTINGS
 
-    (row,) = sel.bank_rows(["1/256:4:10"])
-    assert row.key == "bank1/256-4-10s" and row.r_name == "sdae"
+    (row,) = sel.bank_rows(["1/4096:4:10:4"])
+    assert row.key == "bank1/4096-4-10s-x4" and row.r_name == "sdae"
     # the same filter (the selection scores tracking; the registered variant also sets how the planner's paths are made)
     chosen = replace(TrackerSettings(), **dict(row.tracker_overrides), adaptive_q_predictions="nominal-member")
     assert chosen == TrackerSettings(**VARIANT_SETTINGS["sdae-bank"])
-    for spec in ("1/256:4", "4:1/256:10", "0:4:10", "1/0:4:10", "a:b:c"):
+    for spec in ("1/256:4", "4:1/256:10", "0:4:10", "1/0:4:10", "a:b:c", "1/256:4:10:1", "1/256:4:10:4:4"):
         assert sel.main(["--banks", spec]) == 2
         assert len(capsys.readouterr().err.strip().splitlines()) == 1
 
@@ -218,7 +228,8 @@ def test_nominal_member_predictions_take_the_q0_members_covariance_around_the_mi
         paths[how], trackers[how] = tracker.predict_paths(tracks, 20, 0.1, 9.9)[0], tracker
     tracker = trackers["nominal-member"]
     slot = tracker._order[0]
-    member = int(np.flatnonzero(bank_factors(*tracker.settings.q_bank_factors) == 1.0)[0])
+    s = tracker.settings
+    member = int(np.flatnonzero(bank_factors(*s.q_bank_factors, s.q_bank_ratio) == 1.0)[0])
     x, p = tracker.x[slot, :4, 0][None], tracker._Pb[slot, member][None]
     expected = _cv_paths(x, p, np.array([0.1]), 20, 0.1, TrackerSettings())[1][0]
     np.testing.assert_allclose(paths["nominal-member"].covariances, expected, rtol=1e-12)
@@ -243,8 +254,63 @@ def test_nominal_member_predictions_take_the_q0_members_covariance_around_the_mi
 @pytest.mark.parametrize(
     "fields", [{}, {"adaptive_q": "whiteness"}, {"adaptive_q": "bank", "q_bank_factors": (0.3, 4.0)},
                {"adaptive_q": "bank", "q_bank_factors": (2.0, 8.0)},
-               {"adaptive_q": "bank", "q_bank_factors": (0.25, 0.5)}],
+               {"adaptive_q": "bank", "q_bank_factors": (0.25, 0.5)},
+               {"adaptive_q": "bank", "q_bank_factors": (0.125, 4.0), "q_bank_ratio": 4.0}],
 )  # fmt: skip
 def test_nominal_member_predictions_need_a_bank_with_a_member_at_q0(fields):
     with pytest.raises(ValueError, match="nominal-member"):
         TrackerSettings(adaptive_q_predictions="nominal-member", **fields)
+
+
+def circle(n: int, dt_s: float = 0.1, radius_m: float = 2.0, speed_mps: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+    t = dt_s * np.arange(n)
+    a = speed_mps / radius_m * t
+    return t, radius_m * np.column_stack([np.cos(a), np.sin(a)])
+
+
+def test_the_unicycle_mixture_takes_the_circular_mean_of_the_headings():
+    xb = np.zeros((1, 2, 5))
+    xb[0, :, 2] = [np.pi - 0.01, -np.pi + 0.03]  # both headings point west, on either side of the wrap
+    pb = np.broadcast_to(1e-4 * np.eye(5), (1, 2, 5, 5)).copy()
+    x, p, _, _ = bank_mixture(xb, pb, np.zeros((1, 2)), np.ones((1, 2)))
+    assert abs(abs(x[0, 2]) - (np.pi - 0.01)) < 1e-9 or abs(x[0, 2] - (-np.pi + 0.01)) < 1e-9
+    np.testing.assert_allclose(np.cos(x[0, 2]), -np.cos(0.01), rtol=1e-12)  # the mean heading is west, not east
+    assert p[0, 2, 2] == pytest.approx(1e-4 + 0.02**2, rel=1e-9)  # the spread of the wrapped offsets (+-0.02)
+
+
+def test_a_unicycle_track_on_a_constant_turn_takes_the_low_q_members_and_beats_the_fixed_ekf():
+    t, truth = circle(300)
+    z = noisy(truth, 3)
+    err = {}
+    for name, s in (("bank", TrackerSettings(adaptive_q="bank", motion_model="unicycle")),
+                    ("fixed", TrackerSettings(motion_model="unicycle"))):  # fmt: skip
+        out = filter_trajectory(t, z, "unicycle", settings=s, nominal_sigma_m=SIGMA_M)
+        err[name] = np.sqrt(np.mean(np.sum((out.x[100:, :2] - truth[100:]) ** 2, axis=1)))
+    # measured 0.042 against 0.084 m (the CV bank 0.083): a noise-free turn is the unicycle model with q -> 0
+    assert err["bank"] < 0.7 * err["fixed"]
+    tracker = EkfTracker(TrackerSettings(adaptive_q="bank", motion_model="unicycle"))
+    for k in range(len(t)):
+        tracker.step(EstimatorInput(float(t[k]), z[k][None], np.zeros(2), SIGMA_M))
+    slot = tracker._order[0]
+    assert tracker._unicycle[slot]
+    w = np.exp(tracker._log_w[slot] - tracker._log_w[slot].max())
+    w /= w.sum()
+    # the weight sits on the low-q members: measured 0.00015 m^2/s^3, 93 % on the lowest (q0 / 4096)
+    assert w @ tracker._bank_q < 0.01 * tracker.settings.accel_psd_m2ps3
+
+
+def test_nominal_member_predictions_of_a_unicycle_track_take_its_q0_members_covariance():
+    from estimation.kalman import _unicycle_paths
+
+    t, truth = circle(120)
+    z = noisy(truth, 5)
+    s = TrackerSettings(adaptive_q="bank", motion_model="unicycle", adaptive_q_predictions="nominal-member")
+    tracker = EkfTracker(s)
+    for k in range(len(t)):
+        tracks = tracker.step(EstimatorInput(float(t[k]), z[k][None], np.zeros(2), SIGMA_M))
+    path = tracker.predict_paths(tracks, 20, 0.1, float(t[-1]))[0]
+    slot = tracker._order[0]
+    x, p = tracker.x[slot, :5, 0][None], tracker._Pu[slot, tracker._nominal_member][None]
+    means, covs = _unicycle_paths(x, p, np.array([0.1]), 20, 0.1, s)
+    np.testing.assert_allclose(path.means_m, means[0], rtol=1e-12)
+    np.testing.assert_allclose(path.covariances, 0.5 * (covs[0] + covs[0].swapaxes(-1, -2)), rtol=1e-12)
