@@ -336,7 +336,8 @@ class _Lockstep:
             k = self.bank_q.shape[1]
             self.xb, self.pb, self.log_w = np.zeros((n, k, 4)), np.zeros((n, k, 4, 4)), np.zeros((n, k))
             # the members of unicycle filters (after their CV start), each member converted on its own
-            self.xu, self.pu = np.zeros((n, k, 5)), np.zeros((n, k, 5, 5))
+            ku = k if settings.motion_model == "unicycle" else 0
+            self.xu, self.pu = np.zeros((n, ku, 5)), np.zeros((n, ku, 5, 5))
         self.t_update = np.zeros(n)  # time of each filter's last update (or start) [s]
         self.x, self.P = np.zeros((n, 5)), np.zeros((n, 5, 5))
         self.unicycle = np.zeros(n, dtype=bool)
