@@ -91,6 +91,9 @@ class TrackerSettings:
             the members lie a factor ``q_bank_ratio`` apart between them [-] (chosen on selection cells, see the
             README).
         q_bank_ratio: the factor between neighbouring members' q in the ``"bank"`` [-].
+        q_bank_unicycle: whether a unicycle track keeps its ``"bank"`` after its CV start (each member converted to
+            the unicycle EKF, both PSDs scaled by its factor); ``False``: the bank's mixture becomes one unicycle
+            EKF with the fixed PSDs, as before 2026-12-24.
         q_bank_memory_s: time constant of the fading of the members' log-likelihoods in the ``"bank"`` [s].
         adaptive_q_predictions: the q of an adaptive track's predicted paths (``predict_paths``, the planner's
             input): ``"adapted"``, the track's own (adapted, or the bank's weighted) q; or ``"nominal"``,
@@ -131,6 +134,7 @@ class TrackerSettings:
     q_bank_factors: tuple[float, float] = (4.0**-6, 4.0)
     q_bank_memory_s: float = 10.0
     q_bank_ratio: float = 4.0
+    q_bank_unicycle: bool = True
     adaptive_q_predictions: str = "adapted"
     robust_update: str = "off"
     robust_huber_threshold: float = 2.5

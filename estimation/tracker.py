@@ -218,7 +218,9 @@ class EkfTracker(ObstacleEstimator):
         # the member at q0 (TrackerSettings checks there is one), whose covariance "nominal-member" predicts with
         self._nominal_member = int(np.argmin(np.abs(np.log2(factors)))) if k else -1
         self._xb, self._Pb, self._log_w = np.zeros((n, k, 4)), np.zeros((n, k, 4, 4)), np.zeros((n, k))
-        ku = k if s.motion_model == "unicycle" else 0  # a unicycle track's members after its CV start
+        # a unicycle track's members after its CV start (q_bank_unicycle; otherwise it leaves the bank there)
+        self._bank_uni = self._bank and s.q_bank_unicycle and s.motion_model == "unicycle"
+        ku = k if self._bank_uni else 0
         self._xu, self._Pu = np.zeros((n, ku, 5)), np.zeros((n, ku, 5, 5))
         self._order: list[int] = []
         self._next_id = 0
@@ -316,7 +318,7 @@ class EkfTracker(ObstacleEstimator):
             F, Q = _cv_f_q_batch(dts, psd)  # noqa: N806 - filterpy's names
             self.x[cv, :4] = F @ self.x[cv, :4]
             self.P[cv, :4, :4] = F @ self.P[cv, :4, :4] @ F.swapaxes(-1, -2) + Q
-        if any_uni and self._bank:
+        if any_uni and self._bank_uni:
             un = slots[uni]
             n = len(un)
             xu, pu = bank_unicycle_predict(self._xu[un], self._Pu[un], t - self._t[un],
@@ -429,7 +431,7 @@ class EkfTracker(ObstacleEstimator):
 
     def _joseph(self, slots: np.ndarray, z: np.ndarray, r: np.ndarray, model: str) -> np.ndarray:
         """Joseph-form update of ``slots`` (one motion model); a non-finite result keeps the prior. Returns ok (U,)."""
-        if self._bank:
+        if self._bank and (model == "cv" or self._bank_uni):
             return self._bank_update(slots, z, r, model)
         n = models.STATE_DIM[model]
         H, I = _H_I[model]  # noqa: N806, E741 - filterpy's names
@@ -470,7 +472,7 @@ class EkfTracker(ObstacleEstimator):
         s = self.settings
         due = ~self._unicycle[slots] & (self._n_updates[slots] >= s.unicycle_init_updates)
         for slot in slots[due].tolist():
-            if self._bank:  # every member converted on its own; the track is their mixture
+            if self._bank_uni:  # every member converted on its own; the track is their mixture
                 for j in range(len(self._bank_q)):
                     self._xu[slot, j], self._Pu[slot, j] = models.cv_to_unicycle(
                         self._xb[slot, j], self._Pb[slot, j], s.init_yaw_rate_sigma_radps)  # fmt: skip
@@ -709,8 +711,8 @@ class EkfTracker(ObstacleEstimator):
                 if sl.size:
                     q = (self._q_psd[sl],) if not is_uni and _adapted_predictions(self.settings) else ()
                     p_sl = self.P[sl, :n, :n]
-                    if self.settings.adaptive_q_predictions == "nominal-member":  # bank only (settings)
-                        p_sl = (self._Pu if is_uni else self._Pb)[sl, self._nominal_member]
+                    if self.settings.adaptive_q_predictions == "nominal-member" and (self._bank_uni or not is_uni):
+                        p_sl = (self._Pu if is_uni else self._Pb)[sl, self._nominal_member]  # bank only (settings)
                     means[part], covs[part] = predict(self.x[sl, :n, 0], p_sl, first[part],
                                                       horizon_steps, dt_s, self.settings, *q)  # fmt: skip
             covs = 0.5 * (covs + covs.swapaxes(-1, -2))

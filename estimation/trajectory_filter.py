@@ -329,6 +329,7 @@ class _Lockstep:
             self.accel_psd = self.accel_psd0.copy()
             self.u_prev = np.zeros((n, 2))  # whitened innovation of each filter's last update
         self.bank = settings.adaptive_q == "bank"  # then each CV filter is the mixture of a bank over q
+        self.bank_uni = self.bank and settings.q_bank_unicycle and settings.motion_model == "unicycle"  # and unicycle
         if self.bank:  # members' q (N, K), states (N, K, 4), (N, K, 4, 4) and faded log-likelihoods (N, K)
             factors = bank_factors(*settings.q_bank_factors, settings.q_bank_ratio)
             self.bank_q = self.accel_psd0[:, None] * factors[None, :]
@@ -336,7 +337,7 @@ class _Lockstep:
             k = self.bank_q.shape[1]
             self.xb, self.pb, self.log_w = np.zeros((n, k, 4)), np.zeros((n, k, 4, 4)), np.zeros((n, k))
             # the members of unicycle filters (after their CV start), each member converted on its own
-            ku = k if settings.motion_model == "unicycle" else 0
+            ku = k if self.bank_uni else 0
             self.xu, self.pu = np.zeros((n, ku, 5)), np.zeros((n, ku, 5, 5))
         self.t_update = np.zeros(n)  # time of each filter's last update (or start) [s]
         self.x, self.P = np.zeros((n, 5)), np.zeros((n, 5, 5))
@@ -386,7 +387,7 @@ class _Lockstep:
         elif cv.size:
             self.x[cv, :4], self.P[cv, :4, :4] = _cv_predict(self.x[cv, :4], self.P[cv, :4, :4], dt_cv,
                                                              self._psd(self.accel_psd, cv))  # fmt: skip
-        if uni.any() and self.bank:
+        if uni.any() and self.bank_uni:
             un = idx[uni]
             self.xu[un], self.pu[un] = bank_unicycle_predict(self.xu[un], self.pu[un], dt[uni], self.bank_q[un],
                                                              self.bank_yaw_q[un])  # fmt: skip
@@ -417,7 +418,7 @@ class _Lockstep:
 
     def _joseph(self, idx, rows, z, r, model: str) -> np.ndarray:
         """Joseph-form update of filters ``idx`` of one model; records y, S, R at ``rows``; returns ok (U,)."""
-        if self.bank:
+        if self.bank and (model == "cv" or self.bank_uni):
             return self._bank_update(idx, rows, z, r, model)
         n = models.STATE_DIM[model]
         h, eye = _H_I[model]
@@ -465,7 +466,7 @@ class _Lockstep:
         s = self.settings
         due = ~self.unicycle[idx] & (self.n_updates[idx] >= s.unicycle_init_updates)
         for n in idx[due].tolist():
-            if self.bank:  # every member converted on its own; the track is their mixture
+            if self.bank_uni:  # every member converted on its own; the track is their mixture
                 for j in range(self.xb.shape[1]):
                     self.xu[n, j], self.pu[n, j] = models.cv_to_unicycle(self.xb[n, j], self.pb[n, j],
                                                                          s.init_yaw_rate_sigma_radps)  # fmt: skip

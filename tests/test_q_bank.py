@@ -1,5 +1,7 @@
 """Adaptive process noise by a bank of filters over q (``adaptive_q="bank"``, ``estimation.q_bank``)."""
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -81,11 +83,11 @@ def test_batched_series_are_each_the_single_series_filter():
             np.testing.assert_allclose(getattr(batch.track(n), field), getattr(one, field), rtol=1e-12, atol=1e-15)
 
 
-@pytest.mark.parametrize("model", ["cv", "unicycle"])
-def test_the_tracker_filters_a_target_as_the_offline_filter(model):
+@pytest.mark.parametrize(("model", "unicycle_bank"), [("cv", True), ("unicycle", True), ("unicycle", False)])
+def test_the_tracker_filters_a_target_as_the_offline_filter(model, unicycle_bank):
     t = 0.1 * np.arange(60)
     z = noisy(np.column_stack([3.0 * np.sin(0.5 * t), 0.9 * t]), 11)
-    s = TrackerSettings(adaptive_q="bank", motion_model=model)
+    s = TrackerSettings(adaptive_q="bank", motion_model=model, q_bank_unicycle=unicycle_bank)
     tracker = EkfTracker(s)
     for k in range(len(t)):
         tracks = tracker.step(EstimatorInput(float(t[k]), z[k][None], np.zeros(2), SIGMA_M))
@@ -314,3 +316,25 @@ def test_nominal_member_predictions_of_a_unicycle_track_take_its_q0_members_cova
     means, covs = _unicycle_paths(x, p, np.array([0.1]), 20, 0.1, s)
     np.testing.assert_allclose(path.means_m, means[0], rtol=1e-12)
     np.testing.assert_allclose(path.covariances, 0.5 * (covs[0] + covs[0].swapaxes(-1, -2)), rtol=1e-12)
+
+
+def test_without_the_unicycle_bank_a_unicycle_track_leaves_the_bank_after_its_cv_start():
+    t, truth = circle(120)
+    z = noisy(truth, 6)
+    s = TrackerSettings(adaptive_q="bank", motion_model="unicycle", q_bank_unicycle=False)
+    tracker = EkfTracker(s)
+    for k in range(len(t)):
+        tracker.step(EstimatorInput(float(t[k]), z[k][None], np.zeros(2), SIGMA_M))
+    slot = tracker._order[0]
+    assert tracker._unicycle[slot] and tracker._xu.shape[1] == 0  # no unicycle members
+    # after the conversion it is one unicycle EKF with the fixed PSDs: a plain unicycle filter but for its first
+    # three updates (the CV bank's mixture at the conversion), which it forgets
+    with_bank = filter_trajectory(t, z, "unicycle", settings=s, nominal_sigma_m=SIGMA_M)
+    plain = filter_trajectory(t, z, "unicycle", settings=TrackerSettings(motion_model="unicycle"),
+                              nominal_sigma_m=SIGMA_M)  # fmt: skip
+    with_members = filter_trajectory(t, z, "unicycle", settings=replace(s, q_bank_unicycle=True),
+                                     nominal_sigma_m=SIGMA_M)  # fmt: skip
+    err = {name: np.sqrt(np.mean(np.sum((out.x[40:, :2] - truth[40:]) ** 2, axis=1)))
+           for name, out in (("off", with_bank), ("plain", plain), ("on", with_members))}  # fmt: skip
+    assert err["off"] == pytest.approx(err["plain"], rel=0.02)  # measured 0.0955 and 0.0955 (on: 0.0614 m)
+    assert err["on"] < 0.8 * err["off"]
