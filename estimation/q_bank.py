@@ -75,6 +75,19 @@ def bank_unicycle_predict(xb, pb, dt_s, accel_psd, yaw_psd) -> tuple[np.ndarray,
     return x_next.reshape(u, k, 5), p.reshape(u, k, 5, 5)
 
 
+def bank_to_unicycle(xb, pb, log_w, q, yaw_rate_sigma_radps: float):
+    """One track's CV members (K, 4), (K, 4, 4) as unicycle members, each converted on its own, and their mixture.
+
+    Returns the members (K, 5), (K, 5, 5) (``models.cv_to_unicycle`` of each, weights unchanged) and the mixture's
+    x (5,), P (5, 5) under the log-weights ``log_w`` (K,) (``q`` (K,): the members' q, as :func:`bank_mixture`).
+    """
+    pairs = [models.cv_to_unicycle(x4, p4, yaw_rate_sigma_radps) for x4, p4 in zip(xb, pb, strict=True)]
+    xu = np.array([x5 for x5, _ in pairs])
+    pu = np.array([p5 for _, p5 in pairs])
+    x, p, _, _ = bank_mixture(xu[None], pu[None], np.asarray(log_w)[None], np.asarray(q)[None])
+    return xu, pu, x[0], p[0]
+
+
 def bank_update(xb, pb, z, r, h, eye, settings):
     """Joseph-form update of every member (CV (U, K, 4) or unicycle (U, K, 5)) with its track's z (U, 2), R (U, 2, 2).
 

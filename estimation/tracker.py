@@ -86,6 +86,7 @@ from estimation.q_bank import (
     bank_factors,
     bank_mixture,
     bank_predict,
+    bank_to_unicycle,
     bank_unicycle_predict,
     bank_update,
     faded_log_weights,
@@ -320,12 +321,11 @@ class EkfTracker(ObstacleEstimator):
             self.P[cv, :4, :4] = F @ self.P[cv, :4, :4] @ F.swapaxes(-1, -2) + Q
         if any_uni and self._bank_uni:
             un = slots[uni]
-            n = len(un)
-            xu, pu = bank_unicycle_predict(self._xu[un], self._Pu[un], t - self._t[un],
-                                           np.broadcast_to(self._bank_q, (n, len(self._bank_q))),
-                                           np.broadcast_to(self._bank_yaw_q, (n, len(self._bank_q))))  # fmt: skip
+            shape = (len(un), len(self._bank_q))
+            q = np.broadcast_to(self._bank_q, shape)
+            xu, pu = bank_unicycle_predict(self._xu[un], self._Pu[un], t - self._t[un], q,
+                                           np.broadcast_to(self._bank_yaw_q, shape))  # fmt: skip
             self._xu[un], self._Pu[un] = xu, pu
-            q = np.broadcast_to(self._bank_q, (n, len(self._bank_q)))
             self.x[un, :, 0], self.P[un], _, _ = bank_mixture(xu, pu, self._log_w[un], q)
         elif any_uni:
             un = slots[uni]
@@ -473,12 +473,9 @@ class EkfTracker(ObstacleEstimator):
         due = ~self._unicycle[slots] & (self._n_updates[slots] >= s.unicycle_init_updates)
         for slot in slots[due].tolist():
             if self._bank_uni:  # every member converted on its own; the track is their mixture
-                for j in range(len(self._bank_q)):
-                    self._xu[slot, j], self._Pu[slot, j] = models.cv_to_unicycle(
-                        self._xb[slot, j], self._Pb[slot, j], s.init_yaw_rate_sigma_radps)  # fmt: skip
-                x5, p5, _, _ = bank_mixture(self._xu[slot, None], self._Pu[slot, None], self._log_w[slot, None],
-                                            self._bank_q[None])  # fmt: skip
-                x5, p5 = x5[0], p5[0]
+                self._xu[slot], self._Pu[slot], x5, p5 = bank_to_unicycle(
+                    self._xb[slot], self._Pb[slot], self._log_w[slot], self._bank_q, s.init_yaw_rate_sigma_radps
+                )
             else:
                 x5, p5 = models.cv_to_unicycle(self.x[slot, :4, 0], self.P[slot, :4, :4], s.init_yaw_rate_sigma_radps)
             self.x[slot, :, 0], self.P[slot] = x5, p5

@@ -51,6 +51,7 @@ from estimation.q_bank import (
     bank_factors,
     bank_mixture,
     bank_predict,
+    bank_to_unicycle,
     bank_unicycle_predict,
     bank_update,
     faded_log_weights,
@@ -467,11 +468,8 @@ class _Lockstep:
         due = ~self.unicycle[idx] & (self.n_updates[idx] >= s.unicycle_init_updates)
         for n in idx[due].tolist():
             if self.bank_uni:  # every member converted on its own; the track is their mixture
-                for j in range(self.xb.shape[1]):
-                    self.xu[n, j], self.pu[n, j] = models.cv_to_unicycle(self.xb[n, j], self.pb[n, j],
-                                                                         s.init_yaw_rate_sigma_radps)  # fmt: skip
-                x, p, _, _ = bank_mixture(self.xu[n, None], self.pu[n, None], self.log_w[n, None], self.bank_q[n, None])
-                self.x[n], self.P[n] = x[0], p[0]
+                self.xu[n], self.pu[n], self.x[n], self.P[n] = bank_to_unicycle(
+                    self.xb[n], self.pb[n], self.log_w[n], self.bank_q[n], s.init_yaw_rate_sigma_radps)  # fmt: skip
             else:
                 self.x[n], self.P[n] = models.cv_to_unicycle(self.x[n, :4], self.P[n, :4, :4],
                                                              s.init_yaw_rate_sigma_radps)  # fmt: skip
