@@ -5,7 +5,8 @@ Run: ``.venv/bin/python benchmarks/bench_tracker.py [--ticks 500] [--repeats 1] 
 ``imm-cv`` is the IMM predicting a CV tracker's paths from its state, ``imm_prediction_means`` and
 ``imm_prediction_covariance`` both ``"cv"``; ``cv-aq`` the CV tracker with adaptive process noise,
 ``adaptive_q="whiteness"``, and ``cv-aq-huber`` that with ``robust_update="huber"``: the settings of ``sdae-aq``;
-``cv-bank`` the bank of filters over q, ``adaptive_q="bank"`` with ``adaptive_q_predictions="nominal-member"``,
+``cv-bank`` the bank of filters over q, ``adaptive_q="bank"`` with ``adaptive_q_predictions="nominal-member"`` and
+``robust_update="huber"``,
 the settings of ``sdae-bank``, the default).
 
 Scenario: N obstacles in parallel lanes 3 m apart, each at its own constant velocity, detected every tick
@@ -49,7 +50,12 @@ MODEL_SETTINGS = {
     "imm-cv": {"motion_model": "imm", "imm_prediction_means": "cv", "imm_prediction_covariance": "cv"},
     "cv-aq": {"motion_model": "cv", "adaptive_q": "whiteness"},
     "cv-aq-huber": {"motion_model": "cv", "adaptive_q": "whiteness", "robust_update": "huber"},
-    "cv-bank": {"motion_model": "cv", "adaptive_q": "bank", "adaptive_q_predictions": "nominal-member"},
+    "cv-bank": {
+        "motion_model": "cv",
+        "adaptive_q": "bank",
+        "adaptive_q_predictions": "nominal-member",
+        "robust_update": "huber",
+    },
 }
 
 

@@ -1,8 +1,8 @@
 """Selection run of the adaptive process noise: a grid over the whiteness law's gain and floor, on selection cells.
 
 Run: ``.venv/bin/python benchmarks/select_adaptive_q.py [--gains 1,2,3] [--floors 0.25,0.05] [--banks
-1/256:4:10,1/64:4:10] [--groups eth04,maneuver,lines,turns-t,tails,eth] [--seeds 100:8] [--eth-tracks 80]
-[--workers 2]`` (the default groups are
+1/256:4:10,1/64:4:10] [--huber off,3] [--groups eth04,maneuver,lines,turns-t,tails,eth,bench] [--seeds 100:8]
+[--eth-tracks 80] [--workers 2]`` (the default groups are
 the 20 cells the defaults were chosen on, about 15 minutes on two cores with the default grid; ``tails`` and
 ``eth`` add the five cells they were checked on). This is how
 ``TrackerSettings.adaptive_q_whiteness_gain`` and ``adaptive_q_min_factor`` were chosen (README, "How the gain
@@ -12,11 +12,13 @@ and the floor were chosen"). It runs only on seeds and tracks the benchmark does
 Each grid point is an ``sdae-aq`` row (SDAE R, ``adaptive_q="whiteness"``) with that gain and floor, and each
 ``--banks`` entry LOW:HIGH:MEMORY[:RATIO] an ``sdae-bank`` row (``adaptive_q="bank"``, ``q_bank_factors`` = (LOW,
 HIGH), ``q_bank_memory_s`` = MEMORY, ``q_bank_ratio`` = RATIO, default 2; LOW and HIGH may be fractions such as
-1/256; how the bank's default was chosen),
-run beside ``fixed``, ``sdae``, ``sdae-aq`` (the current defaults) and ``hindsight`` through the tracking harness's
-``run_cell``. Prints, per cell, RMSE / hindsight RMSE of every row; then per row the geometric mean over the
-cells, the worst cell against ``sdae-aq`` and the geometric mean of the 2 s FDE against ``sdae-aq``. Asserts
-nothing.
+1/256; how the bank's default was chosen; Huber's update as in the default), and each ``--huber`` entry C the
+default ``sdae-bank`` with the Huber threshold C (``off``: no robust update; how the default's robust update was
+chosen, with ``--groups bench,eth04,eth --huber off,2.5,3,3.5``: every cell kind of the benchmark),
+run beside ``fixed``, ``sdae``, ``sdae-aq``, ``sdae-bank`` (the default) and ``hindsight`` through the tracking
+harness's ``run_cell``. Prints, per cell, RMSE / hindsight RMSE of every row; then per row the geometric mean over
+the cells, the cells more than 5 % above hindsight and more than 2 % above ``fixed`` (issue 7's bars), the worst
+cell against ``sdae-bank`` and the geometric mean of the 2 s FDE against ``sdae-bank``. Asserts nothing.
 """
 
 from __future__ import annotations
@@ -38,9 +40,11 @@ from sim.checkout import benchmark_module  # noqa: E402
 
 th = benchmark_module("tracking_harness")
 
-#: the cell groups --groups picks from; the first four (20 cells) chose the defaults, the last two (5) checked them
-GROUPS = ("eth04", "maneuver", "lines", "turns-t", "tails", "eth")
-REFERENCE_KEYS = ("fixed", "sdae", "sdae-aq", "hindsight")
+#: the cell groups --groups picks from; the first four (20 cells) chose the defaults, the next two (5) checked them;
+#: ``bench`` is every simulated cell of the tracking benchmark (56 with eth04 and eth) at the selection seeds
+GROUPS = ("eth04", "maneuver", "lines", "turns-t", "tails", "eth", "bench")
+REFERENCE_KEYS = ("fixed", "sdae", "sdae-aq", "sdae-bank", "hindsight")
+COMPARED_WITH = "sdae-bank"  # the default, which the summary's worst-cell and FDE columns compare every row with
 
 
 def bank_rows(specs: list[str]) -> list:
@@ -54,9 +58,21 @@ def bank_rows(specs: list[str]) -> list:
             raise ValueError(f"--banks: {spec!r} is not LOW:HIGH:MEMORY[:RATIO]")
         factors = (float(Fraction(low)), float(Fraction(high)))
         key = f"bank{low}-{high}-{memory}s" + (f"-x{ratio[0]}" if ratio else "")
-        overrides = (("adaptive_q", "bank"), ("q_bank_factors", factors), ("q_bank_memory_s", float(memory)),
+        overrides = (*th.BANK_OVERRIDES, ("q_bank_factors", factors), ("q_bank_memory_s", float(memory)),
                      ("q_bank_ratio", float(ratio[0]) if ratio else 2.0))  # fmt: skip
         rows.append(th.EstimatorRow(key, key, "sdae", tracker_overrides=overrides))
+    return rows
+
+
+def huber_rows(thresholds: list[str]) -> list:
+    """One default ``sdae-bank`` row per Huber threshold c (``off``: no robust update), keyed ``huber<c>``."""
+    rows = []
+    for text in thresholds:
+        if text == "off":
+            overrides = (*th.BANK_OVERRIDES, ("robust_update", "off"))
+        else:
+            overrides = (*th.BANK_OVERRIDES, ("robust_huber_threshold", float(text)))
+        rows.append(th.EstimatorRow(f"huber{text}", f"huber{text}", "sdae", tracker_overrides=overrides))
     return rows
 
 
@@ -81,8 +97,8 @@ def selection_eth_tracks(settings, experiment: str, n_tracks: int, seed: int = 5
     return every, tuple(sorted(int(i) for i in pick))
 
 
-def selection_cells(settings, groups: list[str], seeds: tuple[int, ...], eth_tracks: int) -> list[tuple]:
-    """(settings, cell) pairs of the chosen groups."""
+def _eth_cells(settings, groups: list[str], eth_tracks: int) -> list[tuple]:
+    """(settings, cell) pairs of the ETH/UCY groups (``eth04``, ``eth``) on selection tracks."""
     cells = []
     if "eth04" in groups:
         s, tracks = selection_eth_tracks(settings, "eth-ucy-0.4", eth_tracks)
@@ -90,6 +106,12 @@ def selection_cells(settings, groups: list[str], seeds: tuple[int, ...], eth_tra
     if "eth" in groups:
         s, tracks = selection_eth_tracks(settings, "eth-ucy", eth_tracks)
         cells += [(s, th.Cell("eth-ucy", "pedestrian", kind, 0.1, 0.1, tracks)) for kind in ("white", "pink")]
+    return cells
+
+
+def selection_cells(settings, groups: list[str], seeds: tuple[int, ...], eth_tracks: int) -> list[tuple]:
+    """(settings, cell) pairs of the chosen groups."""
+    cells = _eth_cells(settings, groups, eth_tracks)
     if "maneuver" in groups:
         for motion in th.MANEUVER_MOTIONS:
             for factor in settings.maneuver_sigma_factors:
@@ -108,7 +130,19 @@ def selection_cells(settings, groups: list[str], seeds: tuple[int, ...], eth_tra
     for motion, kind in (("turns", "student-t"), ("linear", "student-t"), ("linear", "clutter"), ("turns", "clutter")):
         if ("turns-t" if (motion, kind) == ("turns", "student-t") else "tails") in groups:
             cells.append((settings, th.Cell("heavy-tails", motion, kind, 0.1, 0.1, seeds)))
-    return cells
+    if "bench" in groups:
+        cells += [(settings, replace(c, seeds=seeds, trace=())) for c in th.make_cells(settings, 0, 0)]
+    return _unique(cells)
+
+
+def _unique(cells: list[tuple]) -> list[tuple]:
+    """``cells`` without repeats (a cell two groups share runs once), in order."""
+    out, seen = [], set()
+    for s, cell in cells:
+        if th.ResultTable.key(cell) not in seen:
+            seen.add(th.ResultTable.key(cell))
+            out.append((s, cell))
+    return out
 
 
 def _run(job) -> tuple[str, dict]:
@@ -133,6 +167,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--floors", default="0.25,0.1,0.05", help="floors of q as multiples of q0 (comma-separated)")
     ap.add_argument("--banks", default="", help="bank rows LOW:HIGH:MEMORY[:RATIO] (comma-separated; e.g. "
                     "1/256:4:10, 1/4096:4:10:4)")  # fmt: skip
+    ap.add_argument("--huber", default="", help="default-bank rows with these Huber thresholds c (comma-separated; "
+                    "'off': no robust update; e.g. off,2.5,3)")  # fmt: skip
     ap.add_argument("--groups", default=",".join(GROUPS[:4]), help=f"cell groups, of {', '.join(GROUPS)}")
     ap.add_argument("--seeds", default="100:8", help="simulated seeds START:COUNT (the report uses 0-19)")
     ap.add_argument("--eth-tracks", type=int, default=80, help="selection ETH/UCY tracks per experiment")
@@ -145,13 +181,14 @@ def main(argv: list[str] | None = None) -> int:
         gains, floors = _floats(args.gains), _floats(args.floors)
         seeds = tuple(range(int(start), int(start) + int(count)))
         banks = bank_rows([b.strip() for b in args.banks.split(",") if b.strip()])
+        banks += huber_rows([h.strip() for h in args.huber.split(",") if h.strip()])
         for row in banks:  # a bad bound or memory is refused here, not in a worker
             TrackerSettings(**dict(row.tracker_overrides))
     except (ValueError, ZeroDivisionError):
         unknown = unknown or ["a number"]
     if unknown or not groups:
         print(f"select_adaptive_q: unknown or missing group or number: {', '.join(unknown) or '(none)'}; groups are "
-              f"{', '.join(GROUPS)}, --seeds START:COUNT, --banks LOW:HIGH:MEMORY[:RATIO],...",
+              f"{', '.join(GROUPS)}, --seeds START:COUNT, --banks LOW:HIGH:MEMORY[:RATIO],..., --huber C,...",
               file=sys.stderr)  # fmt: skip
         return 2
     if min(seeds, default=0) < 20:
@@ -168,14 +205,17 @@ def main(argv: list[str] | None = None) -> int:
             results[label] = means
             ratios = "  ".join(f"{r.key} {means[(r.key, 'rmse')] / means[('hindsight', 'rmse')]:.3f}" for r in rows)
             print(f"{label}: {ratios}", flush=True)
-    print("\nrow: geometric mean RMSE / hindsight | worst cell vs sdae-aq | geometric mean 2 s FDE vs sdae-aq")
+    print(f"\nrow: geometric mean RMSE / hindsight | cells > 5 % above hindsight | cells > 2 % above fixed | worst "
+          f"cell vs {COMPARED_WITH} | geometric mean 2 s FDE vs {COMPARED_WITH}")  # fmt: skip
     for r in rows:
         ratio = [m[(r.key, "rmse")] / m[("hindsight", "rmse")] for m in results.values()]
-        rel = [m[(r.key, "rmse")] / m[("sdae-aq", "rmse")] for m in results.values()]
-        fde = [m[(r.key, "fde_2s")] / m[("sdae-aq", "fde_2s")] for m in results.values() if (r.key, "fde_2s") in m]
+        rel = [m[(r.key, "rmse")] / m[(COMPARED_WITH, "rmse")] for m in results.values()]
+        over_fixed = sum(m[(r.key, "rmse")] > 1.02 * m[("fixed", "rmse")] for m in results.values())
+        fde = [m[(r.key, "fde_2s")] / m[(COMPARED_WITH, "fde_2s")] for m in results.values() if (r.key, "fde_2s") in m]
         geo = math.exp(sum(map(math.log, ratio)) / len(ratio))
         geo_fde = math.exp(sum(map(math.log, fde)) / len(fde)) if fde else math.nan
-        print(f"{r.key:12s} {geo:6.3f} | {max(rel) - 1:+6.1%} | {geo_fde - 1:+6.1%}")
+        over = sum(x > 1.05 for x in ratio)
+        print(f"{r.key:12s} {geo:6.3f} | {over:3d} | {over_fixed:3d} | {max(rel) - 1:+6.1%} | {geo_fde - 1:+6.1%}")
     return 0
 
 

@@ -119,6 +119,10 @@ class EstimatorRow:
     tracker_overrides: tuple[tuple[str, object], ...] = ()
 
 
+#: the default tracker's filter over the TrackerSettings defaults (registry ``VARIANT_SETTINGS["sdae-bank"]`` but
+#: for how the planner's paths are made, which tracking does not score)
+BANK_OVERRIDES = (("adaptive_q", "bank"), ("robust_update", "huber"))
+
 ROWS: tuple[EstimatorRow, ...] = (
     EstimatorRow("SDAE-EKF (Adam)", "sdae", "sdae"),
     EstimatorRow("SDAE-EKF (SGD)", "sdae-sgd", "sdae-sgd"),
@@ -142,8 +146,8 @@ ROWS: tuple[EstimatorRow, ...] = (
         tracker_overrides=(("adaptive_q", "whiteness"), ("robust_update", "huber")),
     ),
     EstimatorRow("Conventional KF, adaptive Q", "fixed-aq", "fixed", tracker_overrides=(("adaptive_q", "whiteness"),)),
-    EstimatorRow("SDAE-EKF, bank of filters over q", "sdae-bank", "sdae", tracker_overrides=(("adaptive_q", "bank"),)),
-    EstimatorRow("Conventional KF, bank over q", "fixed-bank", "fixed", tracker_overrides=(("adaptive_q", "bank"),)),
+    EstimatorRow("SDAE-EKF, bank over q, Huber update", "sdae-bank", "sdae", tracker_overrides=BANK_OVERRIDES),
+    EstimatorRow("Conventional KF, bank over q, Huber update", "fixed-bank", "fixed", tracker_overrides=BANK_OVERRIDES),
 )  # new rows go at the end: a row's index is part of the particle filter's seed
 ROW_BY_KEY = {row.key: row for row in ROWS}
 #: rows run only in the paper's own settings (matched, ETH/UCY): the particle filter uses the fixed nominal R, so

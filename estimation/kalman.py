@@ -105,7 +105,10 @@ class TrackerSettings:
             it (README, "Which tracker is the default").
         robust_update: ``"off"`` (Gaussian), ``"huber"`` or ``"student-t"``: the update inflates R by a factor of the
             innovation's Mahalanobis distance (:func:`robust_r_factor`), Joseph form kept.
-        robust_huber_threshold: Mahalanobis distance d = sqrt(y^T S^-1 y) beyond which Huber inflates R by d / c [-].
+        robust_huber_threshold: Mahalanobis distance d = sqrt(y^T S^-1 y) beyond which Huber inflates R by d / c [-]
+            (3.0 since 2026-12-24, about the 2-D innovation's 99 % point, sqrt(chi2_2(0.99)) = 3.03: a Gaussian
+            innovation exceeds it 1.1 % of the time, against 4.4 % at the 1-D habit of 2.5; chosen on selection
+            cells, README "A robust update in the default").
         robust_student_dof: degrees of freedom nu of the Student-t measurement noise [-].
     """
 
@@ -137,7 +140,7 @@ class TrackerSettings:
     q_bank_unicycle: bool = True
     adaptive_q_predictions: str = "adapted"
     robust_update: str = "off"
-    robust_huber_threshold: float = 2.5
+    robust_huber_threshold: float = 3.0
     robust_student_dof: float = 4.0
 
     def __post_init__(self):

@@ -9,7 +9,8 @@ literal eq. 15, ...). ``sdae-imm`` is the SDAE-tuned tracker whose tracks run th
 :mod:`estimation.imm` (``motion_model="imm"``; any tracker takes that setting too); ``sdae-aq`` the SDAE-tuned
 tracker whose tracks adapt their process noise (``adaptive_q="whiteness"``, :mod:`estimation.kalman`), ``sdae-bank``
 the same tracker with a bank of filters over q per track instead (``adaptive_q="bank"``, :mod:`estimation.q_bank`;
-its predicted paths ``adaptive_q_predictions="nominal-member"``), the default (``DEFAULT_ESTIMATOR``).
+its predicted paths ``adaptive_q_predictions="nominal-member"``, its update ``robust_update="huber"``), the default
+(``DEFAULT_ESTIMATOR``).
 Factories import their modules on first use, so listing names does not load torch.
 """
 
@@ -44,6 +45,9 @@ VARIANT_SETTINGS: dict[str, dict[str, Any]] = {
 # the bank predicts the planner's paths with its q0 member's covariance: its mixture's own is too tight for the MPC's
 # margins (README, "Which tracker is the default")
 VARIANT_SETTINGS["sdae-bank"]["adaptive_q_predictions"] = "nominal-member"
+# and it updates with Huber's robust weight (README, "A robust update in the default"): offline it takes the heavy
+# tails and clutter to the hindsight limit or below; online the gate (d = 3.03) leaves it 3.0 < d < 3.03
+VARIANT_SETTINGS["sdae-bank"]["robust_update"] = "huber"
 
 
 def network_r_name(name: str) -> str | None:

@@ -414,6 +414,45 @@ class PaperDaeR(PaperSdaeR):
 
 
 MIN_NOISE_SHARE = 0.5  # SdaeR's default: a residual counts fully while noise is at least half of it
+MIN_DOF = 4.0  # smallest nu the correction takes (a factor nu / (nu - 2) of at most 2)
+DOF_HORIZON_WINDOWS = 400  # windows after which the effective dof of the forgetting average is taken as converged
+
+
+@functools.lru_cache(maxsize=32)
+def _log_precision_corrections(window: int, center: str, forgetting: float, axes: int) -> tuple[float, ...]:
+    """ln(nu_m / (nu_m - 2)) for m = 1 .. DOF_HORIZON_WINDOWS windows averaged: the precision correction of SdaeR.
+
+    Model (white noise, the network's residual taken as the centred window: d = -(I - P) n per axis, which the
+    calibration's E[d^2] / sigma^2 ~ 1 - 3 / W bears out): a window's q_i = n_i^T G n_i / W with G = I - P the
+    centring's complement (idempotent), so E q = sigma^2 tr(G) / W and, windows i and i + k sharing W - k samples,
+    cov(q_i, q_(i+k)) = 2 sigma^4 sum_(u,v >= k) G[u, v] G[v - k, u - k] / W^2. The forgetting average of m windows
+    then has the variance of a scaled chi-square with nu_m = 2 (E qbar)^2 / var(qbar) degrees of freedom (x ``axes``
+    pooled axes). An estimate s2 ~ sigma^2 chi2_nu / nu is unbiased for sigma^2 but not for the precision the
+    filter uses: E[1 / s2] = nu / (nu - 2) / sigma^2 (the posterior mean of sigma^2 under a flat prior on
+    ln sigma^2 is nu / (nu - 2) s2, the variance of the Student-t predictive). nu_1 = W - 3 = 7 for one 10-sample
+    window under quadratic centring, nu ~ 20 in steady state at forgetting 0.9.
+    """
+    if center in POLYNOMIAL_DEGREE:
+        proj = polynomial_projection(window, POLYNOMIAL_DEGREE[center])
+    elif center == "last":
+        proj = np.zeros((window, window))
+        proj[:, -1] = 1.0
+    else:
+        proj = np.full((window, window), 1.0 / window)
+    g = np.eye(window) - proj
+    g = g.T @ g
+    mean = np.trace(g) / window
+    lag_cov = np.array([2.0 * np.sum(g[k:, k:] * g[: window - k, : window - k].T) for k in range(window)]) / window**2
+    out, weights = [], np.zeros(0)
+    for m in range(1, DOF_HORIZON_WINDOWS + 1):
+        weights = np.append(weights * forgetting, 1.0)  # oldest first, the newest window weight 1
+        total = weights.sum()
+        var = float(np.sum(lag_cov[0] * weights**2))
+        for k in range(1, min(window, m)):
+            var += 2.0 * lag_cov[k] * float(np.dot(weights[:-k], weights[k:]))
+        nu = max(axes * 2.0 * mean**2 * total**2 / var, MIN_DOF)
+        out.append(math.log(nu / (nu - 2.0)))
+    return tuple(out)
 
 
 def _fused_variance(log_prior: float, w0: float, n: float, log_variance: float, weight: float, floor: float) -> float:
@@ -424,6 +463,18 @@ def _fused_variance(log_prior: float, w0: float, n: float, log_variance: float, 
     if weight != 1.0 and w0 > 0.0:
         n = n * weight
     return max(math.exp((log_prior + n * log_variance) / (w0 + n)), floor)
+
+
+def _log_correction(est: SdaeR | BatchSdaeR, denoiser: WindowDenoiser, count: int) -> float:
+    """ln(nu / (nu - 2)) of a track's forgetting average after ``count`` measurements (``count - W + 1`` windows).
+
+    0 when ``est.precision_correction`` is off.
+    """
+    if not est.precision_correction:
+        return 0.0
+    axes = 2 if est.isotropic else 1
+    table = _log_precision_corrections(denoiser.window, denoiser.normalisation.center, est.forgetting, axes)
+    return table[min(count - denoiser.window, len(table) - 1)]
 
 
 class SdaeR(_WindowedR):
@@ -443,7 +494,16 @@ class SdaeR(_WindowedR):
        N_t = sum_i lambda^(t-i) (<= 1 / (1 - lambda)). An arithmetic blend would let a nominal sigma 5x too
        large double R at steady state; here it moves R by a factor (nominal^2 / sigma^2)^(w0 / (w0 + N));
     5. N_t counts less where the averaged residual is mostly the network's own motion floor (its share of noise
-       under ``min_noise_share``), so the prior takes over where the network cannot resolve the noise.
+       under ``min_noise_share``), so the prior takes over where the network cannot resolve the noise;
+    6. precision correction (``precision_correction``): sigma2_t is unbiased for the variance, but it is an
+       average of about nu_t chi-square degrees of freedom (nu ~ 7 for the first window, ~20 in steady state at
+       lambda 0.9: the windows overlap), so its inverse, the precision the filter weighs a measurement with, runs
+       high by nu_t / (nu_t - 2) (~11 % in steady state, a harmonic mean of R / sigma^2 of ~0.90 measured), and
+       P with it: the filter claimed too little uncertainty where its model is right (ANEES 2.16 and 2.21
+       against the true R's 1.98 and 2.04 on the ``cv-white-accel`` consistency cells, selection seeds 100-119;
+       1.99 and 2.05 with the correction). So sigma2_t is scaled by nu_t / (nu_t - 2) before step 4
+       (:func:`_log_precision_corrections`: the unbiased-precision, or Student-t predictive, variance); the mean
+       R / sigma^2 is then ~1.09 and the mean sigma^2 / R ~1.0 on white noise.
 
     While fewer than W measurements are known, R = nominal_sigma^2 I. ``isotropic`` pools both axes (the
     noise of a rangefinder's obstacle centre is rarely isotropic, so by default each axis has its own R).
@@ -458,6 +518,8 @@ class SdaeR(_WindowedR):
             residual, and less below (:meth:`WindowDenoiser.log_variance_and_weight`), so a network whose
             residual is mostly its own motion floor (long sample periods, low noise) yields to the prior instead
             of inverting a flat curve to an R at the floor. 0 turns it off.
+        precision_correction: scale the windows' estimate by nu_t / (nu_t - 2) (step 6); ``False`` is the
+            plain (variance-unbiased) estimate.
     """
 
     name = "sdae"
@@ -473,6 +535,7 @@ class SdaeR(_WindowedR):
         isotropic: bool = False,
         floor_m2: float = R_FLOOR_M2,
         min_noise_share: float = MIN_NOISE_SHARE,
+        precision_correction: bool = True,
     ):
         if not 0.0 < forgetting < 1.0:
             raise ValueError(f"forgetting must be in (0, 1), got {forgetting}")
@@ -486,6 +549,7 @@ class SdaeR(_WindowedR):
         self.isotropic = isotropic
         self.floor_m2 = floor_m2
         self.min_noise_share = min_noise_share
+        self.precision_correction = precision_correction
         self._sum = np.zeros(2)
         self._weight = 0.0
 
@@ -509,14 +573,17 @@ class SdaeR(_WindowedR):
         self._weight = n = self.forgetting * self._weight + 1.0
         w0 = self.prior_weight
         log_prior = w0 * math.log(max(nominal_var, self.floor_m2))
-        var = [_fused_variance(log_prior, w0, n, *self.denoiser.log_variance_and_weight(s / n, self.min_noise_share),
-                               self.floor_m2) for s in self._sum.tolist()]  # fmt: skip
+        log_c = _log_correction(self, self.denoiser, self._count)
+        var = []
+        for s in self._sum.tolist():
+            log_variance, weight = self.denoiser.log_variance_and_weight(s / n, self.min_noise_share)
+            var.append(_fused_variance(log_prior, w0, n, log_variance + log_c, weight, self.floor_m2))
         return np.array([[var[0], 0.0], [0.0, var[1]]])
 
     def batched(self) -> BatchSdaeR:
         """The batched twin (same network and settings)."""
         return BatchSdaeR(self.networks, self.forgetting, self.prior_weight, self.isotropic, self.floor_m2,
-                          self.min_noise_share)  # fmt: skip
+                          self.min_noise_share, self.precision_correction)  # fmt: skip
 
 
 class BatchSdaeR(_BatchWindowedR):
@@ -530,6 +597,7 @@ class BatchSdaeR(_BatchWindowedR):
         isotropic: bool = False,
         floor_m2: float = R_FLOOR_M2,
         min_noise_share: float = MIN_NOISE_SHARE,
+        precision_correction: bool = True,
     ):
         super().__init__(networks)
         self.forgetting = forgetting
@@ -537,6 +605,7 @@ class BatchSdaeR(_BatchWindowedR):
         self.isotropic = isotropic
         self.floor_m2 = floor_m2
         self.min_noise_share = min_noise_share
+        self.precision_correction = precision_correction
 
     def _fresh_state(self, n_tracks: int) -> dict[str, np.ndarray]:
         """Empty windows and time averages."""
@@ -563,11 +632,16 @@ class BatchSdaeR(_BatchWindowedR):
         # vectorised log and exp differ from the C library's in the last bit, and the two paths must agree
         w0, floor, share = self.prior_weight, self.floor_m2, self.min_noise_share
         var = []
-        rows_data = zip(nominal_var[full].tolist(), n.tolist(), total.tolist(), denoisers, strict=True)
-        for nominal, n_u, sums, denoiser in rows_data:
+        counts = self._count[ready].tolist()
+        rows_data = zip(nominal_var[full].tolist(), n.tolist(), total.tolist(), denoisers, counts, strict=True)
+        for nominal, n_u, sums, denoiser, count in rows_data:
             log_prior = w0 * math.log(max(nominal, floor))
-            weighed = denoiser.log_variance_and_weight
-            var.append([_fused_variance(log_prior, w0, n_u, *weighed(s / n_u, share), floor) for s in sums])
+            log_c = _log_correction(self, denoiser, count)
+            row = []
+            for s in sums:
+                log_variance, weight = denoiser.log_variance_and_weight(s / n_u, share)
+                row.append(_fused_variance(log_prior, w0, n_u, log_variance + log_c, weight, floor))
+            var.append(row)
         var = np.array(var)
         out[full, 0, 0], out[full, 1, 1] = var[:, 0], var[:, 1]
         return out

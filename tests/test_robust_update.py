@@ -30,9 +30,10 @@ def one_prior(rng):
 def test_factor_is_one_in_the_bulk_and_grows_beyond():
     s_h, s_t = TrackerSettings(robust_update="huber"), TrackerSettings(robust_update="student-t")
     S = np.eye(2)[None].repeat(3, axis=0)  # noqa: N806
-    y = np.array([1.0, 2.5, 5.0])[:, None, None] * np.array([[1.0], [0.0]])  # d = 1, 2.5, 5
+    assert s_h.robust_huber_threshold == 3.0  # about the 2-D innovation's 99 % point, sqrt(chi2_2(0.99)) = 3.03
+    y = np.array([1.0, 3.0, 6.0])[:, None, None] * np.array([[1.0], [0.0]])  # d = 1, c, 2 c
     np.testing.assert_allclose(robust_r_factor(y, S, s_h), [1.0, 1.0, 2.0])
-    np.testing.assert_allclose(robust_r_factor(y, S, s_t), (4.0 + np.array([1.0, 6.25, 25.0])) / 6.0)
+    np.testing.assert_allclose(robust_r_factor(y, S, s_t), (4.0 + np.array([1.0, 9.0, 36.0])) / 6.0)
     assert robust_r_factor(y, S, TrackerSettings()) is None
 
 

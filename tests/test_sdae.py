@@ -274,6 +274,32 @@ def test_sdae_r_tracks_the_true_variance_on_white_noise(sigma):
     assert np.all((ratio > 0.5) & (ratio < 2.0)), ratio
 
 
+def test_sdae_r_precision_correction_is_nu_over_nu_minus_2_and_unbiases_the_precision():
+    """One quadratic-centred window of 10 samples has nu = 7 (factor 1.4); the forgetting average at 0.9 has nu ~ 20.
+
+    With the correction the mean of sigma^2 / R (the precision the filter uses) is about 1 on white noise, where the
+    plain estimate's is ~1.1 (harmonic mean of R / sigma^2 ~0.90, which made the filter overconfident).
+    """
+    import math
+
+    from estimation.sdae_r import _log_precision_corrections
+
+    table = _log_precision_corrections(10, "quadratic", 0.9, 1)
+    assert math.exp(table[0]) == pytest.approx(1.4)
+    assert math.exp(table[-1]) == pytest.approx(1.111, abs=2e-3)
+    assert math.exp(_log_precision_corrections(10, "quadratic", 0.9, 2)[-1]) == pytest.approx(1.0525, abs=2e-3)
+    rng = np.random.default_rng(5)
+    truth = clean_trajectories("constant-velocity", 1, 2000, rng)[0]
+    sigma = 0.1
+    measured = truth + sigma * rng.standard_normal(truth.shape)
+    precision = {}
+    for corrected in (False, True):
+        est = SdaeR(precision_correction=corrected)
+        rs = np.array([np.diag(est.estimate(_ctx(z, nominal=sigma))) for z in measured])[50:]
+        precision[corrected] = float(np.mean(sigma**2 / rs))
+    assert 1.05 < precision[False] < 1.2 and 0.93 < precision[True] < 1.05, precision
+
+
 def test_sdae_estimators_are_registered_positive_definite_and_share_one_model():
     assert {"sdae", "sdae-paper", "dae", "dae-paper", "sdae-sgd"} <= set(SDAE_R_ESTIMATORS)
     rng = np.random.default_rng(4)
