@@ -4,7 +4,9 @@ Run: ``.venv/bin/python benchmarks/bench_sdae_r.py [--seeds 10] [--samples 300] 
 
 Per seed, one clean constant-velocity path of ``--samples`` samples at 0.1 s (``training_data.clean_trajectories``)
 plus white noise of sigma; each estimator sees the measurements one by one (as the tracker feeds it) and the
-printed figure is the mean over seeds of mean(diag R) / sigma^2 over every sample after the first window. Two
+printed figure is the mean over seeds of mean(diag R) / sigma^2 over every sample after the first window, then in a
+second table that of sigma^2 / diag R, the precision the filter weighs a measurement with (``SdaeR``'s
+``precision_correction`` makes that one about 1, README "Why sdae is not the paper's literal rule"). Two
 nominal sigmas: the true one, and 0.1 m for every sigma (3-5x off at the ends), where the prior at the nominal
 sigma (``SdaeR.prior_weight``) pulls R towards it. Seeded: the same numbers on every run.
 """
@@ -26,8 +28,8 @@ FIXED_NOMINAL_M = 0.1  # the nominal sigma of the second block [m]
 SKIP_SAMPLES = 10  # samples before the first window is full (R = nominal there)
 
 
-def mean_r_ratio(estimator, sigma_m: float, nominal_m: float, seed: int, n_samples: int) -> float:
-    """Mean over the samples after the first window of mean(diag R) / sigma^2 for one noisy path."""
+def mean_r_ratio(estimator, sigma_m: float, nominal_m: float, seed: int, n_samples: int) -> tuple[float, float]:
+    """Means over the samples after the first window of mean(diag R) / sigma^2 and of mean(sigma^2 / diag R)."""
     rng = np.random.default_rng(seed)
     truth = clean_trajectories("constant-velocity", 1, n_samples, rng)[0]
     z = truth + sigma_m * rng.standard_normal(truth.shape)
@@ -38,7 +40,8 @@ def mean_r_ratio(estimator, sigma_m: float, nominal_m: float, seed: int, n_sampl
         )
         for k, zk in enumerate(z)
     ]
-    return float(np.mean(np.array(diag)[SKIP_SAMPLES:])) / sigma_m**2
+    d = np.array(diag)[SKIP_SAMPLES:]
+    return float(np.mean(d)) / sigma_m**2, float(np.mean(sigma_m**2 / d))
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -65,21 +68,23 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _print_ratios(sdae: SdaeR, seeds: int, samples: int) -> None:
-    """The table: one line per nominal sigma and estimator."""
+    """Two tables, mean R / sigma^2 and mean sigma^2 / R (the precision the filter weighs with): one line each per
+    nominal sigma and estimator."""
     rows = ((f"sdae (prior_weight {sdae.prior_weight:g})", sdae), ("sdae-paper", PaperSdaeR()))
-    print("mean R / sigma^2 at sigma [m] = " + ", ".join(f"{s:g}" for s in SIGMAS_M))
+    table = {}
     for nominal in ("true", FIXED_NOMINAL_M):
         for label, estimator in rows:
-            ratios = [
-                np.mean(
-                    [
-                        mean_r_ratio(estimator, s, s if nominal == "true" else nominal, seed, samples)
-                        for seed in range(seeds)
-                    ]
-                )  # fmt: skip
-                for s in SIGMAS_M
-            ]
-            print(f"nominal {nominal!s:>4}: {label:26s} " + " ".join(f"{r:.2f}" for r in ratios))
+            for s in SIGMAS_M:
+                pairs = [mean_r_ratio(estimator, s, s if nominal == "true" else nominal, seed, samples)
+                         for seed in range(seeds)]  # fmt: skip
+                table[nominal, label, s] = np.mean(pairs, axis=0)
+    sigmas = ", ".join(f"{s:g}" for s in SIGMAS_M)
+    for i, what in enumerate(("mean R / sigma^2", "mean sigma^2 / R")):
+        print(f"{what} at sigma [m] = {sigmas}")
+        for nominal in ("true", FIXED_NOMINAL_M):
+            for label, _ in rows:
+                values = " ".join(f"{table[nominal, label, s][i]:.2f}" for s in SIGMAS_M)
+                print(f"nominal {nominal!s:>4}: {label:26s} {values}")
 
 
 if __name__ == "__main__":

@@ -350,8 +350,8 @@ def test_bench_sdae_r_prints_a_finite_ratio_per_estimator_and_nominal():
     script = Path(__file__).resolve().parents[1] / "benchmarks" / "bench_sdae_r.py"
     out = subprocess.run([sys.executable, str(script), "--seeds", "1", "--samples", "30"], capture_output=True,
                          text=True, timeout=120, check=True).stdout.splitlines()  # fmt: skip
-    assert len(out) == 5 and "prior_weight 1)" in out[1]
-    ratios = np.array([[float(v) for v in line.split()[-5:]] for line in out[1:]])
+    assert len(out) == 10 and "prior_weight 1)" in out[1] and out[5].startswith("mean sigma^2 / R")
+    ratios = np.array([[float(v) for v in line.split()[-5:]] for line in out[1:5] + out[6:]])
     assert np.all(np.isfinite(ratios) & (ratios > 0))
 
 
