@@ -543,6 +543,8 @@ class SdaeR(_WindowedR):
             raise ValueError(f"prior_weight must be >= 0 windows, got {prior_weight}")
         if not 0.0 <= min_noise_share <= 1.0:
             raise ValueError(f"min_noise_share must be in [0, 1], got {min_noise_share}")
+        if not isinstance(precision_correction, bool):
+            raise ValueError(f"precision_correction must be true or false, got {precision_correction!r}")
         super().__init__(checkpoint)
         self.forgetting = forgetting
         self.prior_weight = prior_weight

@@ -298,6 +298,8 @@ def test_sdae_r_precision_correction_is_nu_over_nu_minus_2_and_unbiases_the_prec
         rs = np.array([np.diag(est.estimate(_ctx(z, nominal=sigma))) for z in measured])[50:]
         precision[corrected] = float(np.mean(sigma**2 / rs))
     assert 1.05 < precision[False] < 1.2 and 0.93 < precision[True] < 1.05, precision
+    with pytest.raises(ValueError, match="precision_correction must be true or false"):
+        SdaeR(precision_correction="no")
 
 
 def test_sdae_estimators_are_registered_positive_definite_and_share_one_model():
