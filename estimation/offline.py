@@ -4,7 +4,8 @@ Each id of a measurement log is filtered on its own time stamps (missing rows ar
 across), with any estimator chosen by name: an R estimator name (``fixed``, ``oracle``, ``sage-husa``,
 ``innovation``, ``vb``, ``sdae``, ``sdae-paper``, ``dae``, ...) runs the EKF with that R; ``sdae-aq`` the EKF with
 the SDAE R and adaptive process noise (``adaptive_q="whiteness"``), ``sdae-bank`` (the default) the same R with a
-bank of filters over q per track (``adaptive_q="bank"``, :mod:`estimation.q_bank`); ``pf`` runs
+bank of filters over q per track (``adaptive_q="bank"``, :mod:`estimation.q_bank`) and Huber's robust update
+(``robust_update="huber"``); ``pf`` runs
 the particle filter with the fixed nominal R. Where the truth is known, metrics follow
 (:func:`estimation.metrics.tracking_metrics`).
 

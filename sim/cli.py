@@ -181,8 +181,8 @@ def _parser() -> argparse.ArgumentParser:
     track.add_argument("--nominal-sigma", type=float, default=None, metavar="S",
                        help="the sensor's datasheet sigma [m] (default: the --noise sigma, or 0.1)")  # fmt: skip
     track.add_argument("--estimator", default=DEFAULT_TRACK_ESTIMATOR,
-                       help=f"R estimator name, sdae-bank (SDAE R, a bank of filters over q), sdae-aq (SDAE R, "
-                       f"whiteness-adapted Q) or pf (default: {DEFAULT_TRACK_ESTIMATOR})",
+                       help=f"R estimator name, sdae-bank (SDAE R, a bank of filters over q, Huber's update), "
+                       f"sdae-aq (SDAE R, whiteness-adapted Q) or pf (default: {DEFAULT_TRACK_ESTIMATOR})",
                        )  # fmt: skip
     track.add_argument("--model", choices=("cv", "unicycle"), default="cv", help="filter motion model")
     track.add_argument("--accel-psd", type=float, default=None, metavar="Q",
