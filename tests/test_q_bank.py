@@ -185,6 +185,22 @@ def test_the_selection_script_runs_bank_rows_and_the_default_is_one_of_them(caps
         assert len(capsys.readouterr().err.strip().splitlines()) == 1
 
 
+def test_the_selection_script_has_huber_rows_and_every_benchmark_cell():
+    from benchmarks import select_adaptive_q as sel
+    from estimation.registry import VARIANT_SETTINGS
+
+    off, c3 = sel.huber_rows(["off", "3"])
+    assert TrackerSettings(**dict(off.tracker_overrides)).robust_update == "off"
+    assert TrackerSettings(**dict(c3.tracker_overrides)) == TrackerSettings(
+        **{k: v for k, v in VARIANT_SETTINGS["sdae-bank"].items() if k != "adaptive_q_predictions"})  # fmt: skip
+    settings = sel.th.BenchmarkSettings(workers=1)
+    bench = sel.selection_cells(settings, ["bench"], (100, 101), 0)
+    assert len(bench) == len(sel.th.make_cells(settings, 0, 0)) and all(c.seeds == (100, 101) for _, c in bench)
+    both = sel.selection_cells(settings, ["bench", "lines"], (100, 101), 0)  # the lines are bench cells: no repeats
+    assert len(both) == len(bench)
+    assert sel.main(["--huber", "x"]) == 2
+
+
 def test_bank_bounds_from_a_toml_list_are_a_tuple_of_floats():
     s = TrackerSettings(adaptive_q="bank", q_bank_factors=[1 / 64, 4])
     assert s.q_bank_factors == (1 / 64, 4.0) and isinstance(s.q_bank_factors[1], float)
