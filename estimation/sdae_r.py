@@ -443,16 +443,15 @@ def _log_precision_corrections(window: int, center: str, forgetting: float, axes
     g = g.T @ g
     mean = np.trace(g) / window
     lag_cov = np.array([2.0 * np.sum(g[k:, k:] * g[: window - k, : window - k].T) for k in range(window)]) / window**2
-    out, weights = [], np.zeros(0)
-    for m in range(1, DOF_HORIZON_WINDOWS + 1):
-        weights = np.append(weights * forgetting, 1.0)  # oldest first, the newest window weight 1
-        total = weights.sum()
-        var = float(np.sum(lag_cov[0] * weights**2))
-        for k in range(1, min(window, m)):
-            var += 2.0 * lag_cov[k] * float(np.dot(weights[:-k], weights[k:]))
-        nu = max(axes * 2.0 * mean**2 * total**2 / var, MIN_DOF)
-        out.append(math.log(nu / (nu - 2.0)))
-    return tuple(out)
+    # the m windows' weights are lambda^j, j = 0 .. m - 1 (the newest 1): their sum is s1[m - 1], the sum of their
+    # squares s2[m - 1], and the sum of the products of weights k windows apart lambda^k s2[m - 1 - k]
+    powers = forgetting ** np.arange(DOF_HORIZON_WINDOWS)
+    s1, s2 = np.cumsum(powers), np.cumsum(powers**2)
+    var = lag_cov[0] * s2
+    for k in range(1, min(window, DOF_HORIZON_WINDOWS)):
+        var[k:] += 2.0 * lag_cov[k] * forgetting**k * s2[: DOF_HORIZON_WINDOWS - k]
+    nu = np.maximum(axes * 2.0 * mean**2 * s1**2 / var, MIN_DOF)
+    return tuple(np.log(nu / (nu - 2.0)).tolist())
 
 
 def _fused_variance(log_prior: float, w0: float, n: float, log_variance: float, weight: float, floor: float) -> float:
