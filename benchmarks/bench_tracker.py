@@ -36,6 +36,7 @@ import numpy as np  # noqa: E402
 import estimation.sdae_r  # noqa: E402, F401 - registers the "sdae" R estimator
 from estimation.interfaces import EstimatorInput, ObstacleTruth  # noqa: E402
 from estimation.models import TRACKER_MODELS  # noqa: E402
+from estimation.registry import VARIANT_SETTINGS  # noqa: E402
 from estimation.tracker import make_tracker  # noqa: E402
 
 DT_S = 0.1
@@ -50,12 +51,7 @@ MODEL_SETTINGS = {
     "imm-cv": {"motion_model": "imm", "imm_prediction_means": "cv", "imm_prediction_covariance": "cv"},
     "cv-aq": {"motion_model": "cv", "adaptive_q": "whiteness"},
     "cv-aq-huber": {"motion_model": "cv", "adaptive_q": "whiteness", "robust_update": "huber"},
-    "cv-bank": {
-        "motion_model": "cv",
-        "adaptive_q": "bank",
-        "adaptive_q_predictions": "nominal-member",
-        "robust_update": "huber",
-    },
+    "cv-bank": {"motion_model": "cv", **VARIANT_SETTINGS["sdae-bank"]},  # the default's settings
 }
 
 

@@ -17,7 +17,6 @@ noise on the unicycle"). Selection seeds only (20 and up): the benchmark reports
 from __future__ import annotations
 
 import argparse
-import math
 import os
 import sys
 from dataclasses import replace
@@ -27,6 +26,7 @@ os.environ.setdefault("MUJOCO_GL", "disable")
 
 import numpy as np  # noqa: E402
 
+from estimation.metrics import tracking_metrics  # noqa: E402
 from estimation.r_base import MeasurementNoiseEstimator, RContext  # noqa: E402
 from estimation.trajectory_filter import filter_trajectory  # noqa: E402
 from sim.checkout import benchmark_module  # noqa: E402
@@ -72,9 +72,7 @@ def run_point(series, cell, settings, r_name: str, f: float, c: float) -> tuple[
         est = ScaledR(th.r_estimator_factory(r_name)(), c)
         res = filter_trajectory(times, z, th.filter_model(cell), est, trk, nominal_sigma_m=cell.nominal_m,
                                 true_sigma_m=sigma)  # fmt: skip
-        err = res.x[:, :2] - truth
-        ok = np.isfinite(err).all(axis=1)
-        rmse.append(math.sqrt(float(np.mean(np.sum(err[ok] ** 2, axis=1)))))
+        rmse.append(tracking_metrics(times, truth, res.x[:, :2])["rmse"])  # the benchmark's RMSE
         used = res.updated & np.isfinite(res.innovation).all(axis=1)
         y, s = res.innovation[used], res.S[used]
         d2 = np.einsum("ti,tij,tj->t", y, np.linalg.inv(s), y)

@@ -69,6 +69,7 @@ from estimation.noise import (
 )
 from estimation.r_base import MeasurementNoiseEstimator
 from estimation.r_estimators import R_ESTIMATORS
+from estimation.registry import VARIANT_SETTINGS
 from estimation.tracker import TrackerSettings, filter_trajectory
 from sim.scenario import DATA_DIR_ENV  # folder holding eth_ucy/ (`make` sets it to ../shared/data; or --data-dir)
 
@@ -119,9 +120,9 @@ class EstimatorRow:
     tracker_overrides: tuple[tuple[str, object], ...] = ()
 
 
-#: the default tracker's filter over the TrackerSettings defaults (registry ``VARIANT_SETTINGS["sdae-bank"]`` but
-#: for how the planner's paths are made, which tracking does not score)
-BANK_OVERRIDES = (("adaptive_q", "bank"), ("robust_update", "huber"))
+#: the default tracker's filter over the TrackerSettings defaults: the registered ``sdae-bank``'s settings but for
+#: how the planner's paths are made, which tracking does not score
+BANK_OVERRIDES = tuple((k, v) for k, v in VARIANT_SETTINGS["sdae-bank"].items() if k != "adaptive_q_predictions")
 
 ROWS: tuple[EstimatorRow, ...] = (
     EstimatorRow("SDAE-EKF (Adam)", "sdae", "sdae"),
