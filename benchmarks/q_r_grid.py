@@ -59,6 +59,11 @@ def parse_cell(text: str) -> th.Cell:
     nominal = float(parts[4]) if len(parts) == 5 else sigma
     if not (sigma > 0.0 and nominal > 0.0) or parts[0] in th.ETH_EXPERIMENTS:
         raise ValueError(f"--cell {text!r}: sigmas must be > 0 and the cell simulated (not ETH/UCY)")
+    motions = sorted({*th.MOTION_SOURCES, *th.MANEUVER_TRUTHS, "cv-white-accel"})  # the simulated truths
+    for what, value, known in (("experiment", parts[0], sorted(set(th.EXPERIMENT_CODES) - set(th.ETH_EXPERIMENTS))),
+                               ("motion", parts[1], motions), ("noise", parts[2], sorted(th.NOISE_CODES))):  # fmt: skip
+        if value not in known:
+            raise ValueError(f"--cell {text!r}: unknown {what} {value!r}; one of {', '.join(known)}")
     return th.Cell(parts[0], parts[1], parts[2], sigma, nominal, ())
 
 
@@ -130,4 +135,8 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    try:
+        raise SystemExit(main())
+    except KeyboardInterrupt:
+        print("interrupted: no table", file=sys.stderr)
+        raise SystemExit(130) from None

@@ -29,7 +29,9 @@ def test_the_grid_prints_both_optima_and_the_unscaled_point_is_the_fixed_filter(
 
 
 BAD = [["--seeds", "0:5"], ["--cell", "matched:linear:white"], ["--cell", "eth-ucy:pedestrian:white:0.1"],
-       ["--q-factors", "0,1"], ["--estimator", "nope"], ["--r-scales", "1/0"]]  # fmt: skip
+       ["--q-factors", "0,1"], ["--estimator", "nope"], ["--r-scales", "1/0"], ["--cell", "matched:nomotion:white:0.1"],
+       ["--cell", "matched:linear:purple:0.1"], ["--cell", "nope:linear:white:0.1"],
+       ["--cell", "matched:pedestrian:white:0.1"]]  # fmt: skip
 
 
 @pytest.mark.parametrize("args", BAD)
