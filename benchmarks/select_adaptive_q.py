@@ -1,7 +1,7 @@
 """Selection run of the adaptive process noise: a grid over the whiteness law's gain and floor, on selection cells.
 
 Run: ``.venv/bin/python benchmarks/select_adaptive_q.py [--gains 1,2,3] [--floors 0.25,0.05] [--banks
-1/256:4:10,1/64:4:10] [--huber off,3] [--groups eth04,maneuver,lines,turns-t,tails,eth,bench] [--seeds 100:8]
+1/256:4:10,1/64:4:10] [--huber off,3] [--colours 0,-0.4/0/0.5/0.8] [--groups eth04,maneuver,lines,turns-t,tails,eth,bench] [--seeds 100:8]
 [--eth-tracks 80] [--workers 2]`` (the default groups are
 the 20 cells the defaults were chosen on, about 15 minutes on two cores with the default grid; ``tails`` and
 ``eth`` add the five cells they were checked on). This is how
@@ -14,7 +14,9 @@ Each grid point is an ``sdae-aq`` row (SDAE R, ``adaptive_q="whiteness"``) with 
 HIGH), ``q_bank_memory_s`` = MEMORY, ``q_bank_ratio`` = RATIO, default 2; LOW and HIGH may be fractions such as
 1/256; how the bank's default was chosen; Huber's update as in the default), and each ``--huber`` entry C the
 default ``sdae-bank`` with the Huber threshold C (``off``: no robust update; how the default's robust update was
-chosen, with ``--groups bench,eth04,eth --huber off,2.5,3,3.5``: every cell kind of the benchmark),
+chosen, with ``--groups bench,eth04,eth --huber off,2.5,3,3.5``: every cell kind of the benchmark), and each
+``--colours`` entry A/B/C the default ``sdae-bank`` whose members assume those lag-1 correlations of the noise
+(``q_bank_noise_correlations``; how they were chosen),
 run beside ``fixed``, ``sdae``, ``sdae-aq``, ``sdae-bank`` (the default) and ``hindsight`` through the tracking
 harness's ``run_cell``. Prints, per cell, RMSE / hindsight RMSE of every row; then per row the geometric mean over
 the cells, the cells more than 5 % above hindsight and more than 2 % above ``fixed`` (issue 7's bars), the worst
@@ -73,6 +75,17 @@ def huber_rows(thresholds: list[str]) -> list:
         else:
             overrides = (*th.BANK_OVERRIDES, ("robust_huber_threshold", float(text)))
         rows.append(th.EstimatorRow(f"huber{text}", f"huber{text}", "sdae", tracker_overrides=overrides))
+    return rows
+
+
+def colour_rows(grids: list[str]) -> list:
+    """One default ``sdae-bank`` row per set of assumed noise correlations (``q_bank_noise_correlations``), each
+    written A/B/C (e.g. ``-0.4/0/0.5/0.8``; ``0``: white noise only), keyed ``col<A/B/C>``."""
+    rows = []
+    for text in grids:
+        values = tuple(float(v) for v in text.split("/"))
+        overrides = (*th.BANK_OVERRIDES, ("q_bank_noise_correlations", values))
+        rows.append(th.EstimatorRow(f"col{text}", f"col{text}", "sdae", tracker_overrides=overrides))
     return rows
 
 
@@ -169,6 +182,8 @@ def main(argv: list[str] | None = None) -> int:
                     "1/256:4:10, 1/4096:4:10:4)")  # fmt: skip
     ap.add_argument("--huber", default="", help="default-bank rows with these Huber thresholds c (comma-separated; "
                     "'off': no robust update; e.g. off,2.5,3)")  # fmt: skip
+    ap.add_argument("--colours", default="", help="default-bank rows assuming these lag-1 noise correlations, each "
+                    "A/B/C (comma-separated; e.g. 0,-0.4/0/0.5/0.8)")
     ap.add_argument("--groups", default=",".join(GROUPS[:4]), help=f"cell groups, of {', '.join(GROUPS)}")
     ap.add_argument("--seeds", default="100:8", help="simulated seeds START:COUNT (the report uses 0-19)")
     ap.add_argument("--eth-tracks", type=int, default=80, help="selection ETH/UCY tracks per experiment")
@@ -182,13 +197,14 @@ def main(argv: list[str] | None = None) -> int:
         seeds = tuple(range(int(start), int(start) + int(count)))
         banks = bank_rows([b.strip() for b in args.banks.split(",") if b.strip()])
         banks += huber_rows([h.strip() for h in args.huber.split(",") if h.strip()])
+        banks += colour_rows([c.strip() for c in args.colours.split(",") if c.strip()])
         for row in banks:  # a bad bound or memory is refused here, not in a worker
             TrackerSettings(**dict(row.tracker_overrides))
     except (ValueError, ZeroDivisionError):
         unknown = unknown or ["a number"]
     if unknown or not groups:
         print(f"select_adaptive_q: unknown or missing group or number: {', '.join(unknown) or '(none)'}; groups are "
-              f"{', '.join(GROUPS)}, --seeds START:COUNT, --banks LOW:HIGH:MEMORY[:RATIO],..., --huber C,...",
+              f"{', '.join(GROUPS)}, --seeds START:COUNT, --banks LOW:HIGH:MEMORY[:RATIO],..., --huber C,..., --colours A/B,...",
               file=sys.stderr)  # fmt: skip
         return 2
     if min(seeds, default=0) < 20:

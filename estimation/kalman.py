@@ -94,6 +94,9 @@ class TrackerSettings:
         q_bank_unicycle: whether a unicycle track keeps its ``"bank"`` after its CV start (each member converted to
             the unicycle EKF, both PSDs scaled by its factor); ``False``: the bank's mixture becomes one unicycle
             EKF with the fixed PSDs, as before 2026-12-24.
+        q_bank_noise_correlations: the lag-1 correlations phi of the measurement noise that the ``"bank"``'s members
+            assume, one set of members over q per value (AR(1) noise v_k = phi v_(k-1) + xi_k per axis, the update
+            by measurement differencing, :mod:`estimation.q_bank`); 0 is white noise and must be among them [-].
         q_bank_memory_s: time constant of the fading of the members' log-likelihoods in the ``"bank"`` [s].
         adaptive_q_predictions: the q of an adaptive track's predicted paths (``predict_paths``, the planner's
             input): ``"adapted"``, the track's own (adapted, or the bank's weighted) q; or ``"nominal"``,
@@ -138,6 +141,7 @@ class TrackerSettings:
     q_bank_memory_s: float = 10.0
     q_bank_ratio: float = 4.0
     q_bank_unicycle: bool = True
+    q_bank_noise_correlations: tuple[float, ...] = (0.0,)
     adaptive_q_predictions: str = "adapted"
     robust_update: str = "off"
     robust_huber_threshold: float = 3.0
@@ -192,6 +196,10 @@ class TrackerSettings:
                              f"q_bank_memory_s > 0, got {self.q_bank_factors} and {self.q_bank_memory_s}")  # fmt: skip
         if not (math.isfinite(self.q_bank_ratio) and 1.0 < self.q_bank_ratio <= 2.0**10):
             raise ValueError(f"need 1 < q_bank_ratio <= 1024, got {self.q_bank_ratio}")
+        phis = tuple(float(v) for v in self.q_bank_noise_correlations)
+        object.__setattr__(self, "q_bank_noise_correlations", phis)  # a TOML list too
+        if not (phis and 0.0 in phis and len(set(phis)) == len(phis) and all(-1.0 < v < 1.0 for v in phis)):
+            raise ValueError(f"q_bank_noise_correlations: need distinct values in (-1, 1), 0 among them, got {phis}")
         steps_to_q0 = -math.log(lo) / math.log(self.q_bank_ratio)  # the member at q0 is this many ratios above lo
         if self.adaptive_q_predictions not in ADAPTIVE_Q_PREDICTIONS:
             raise ValueError(f"adaptive_q_predictions must be one of {ADAPTIVE_Q_PREDICTIONS}, "

@@ -41,7 +41,7 @@ import math
 import numpy as np
 
 from estimation import models
-from estimation.kalman import _cv_f_q_batch, kalman_update
+from estimation.kalman import _cv_f_q_batch, _inv_2x2, kalman_update, robust_r_factor
 
 
 def bank_factors(lowest: float, highest: float, ratio: float = 2.0) -> np.ndarray:
@@ -50,29 +50,57 @@ def bank_factors(lowest: float, highest: float, ratio: float = 2.0) -> np.ndarra
     return lowest * float(ratio) ** np.arange(k + 1)
 
 
-def bank_predict(xb: np.ndarray, pb: np.ndarray, dt_s: np.ndarray, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Members (U, K, 4), (U, K, 4, 4) predicted over each track's dt (U,) with their PSDs q (U, K)."""
+def bank_members(settings) -> tuple[np.ndarray, np.ndarray]:
+    """The members' q factors and assumed noise correlations phi, (M,) each: every factor at every phi.
+
+    M = K J for K factors (:func:`bank_factors` of ``q_bank_factors``, ``q_bank_ratio``) and the J values of
+    ``q_bank_noise_correlations``, phi-major (member j K + i has factor i and correlation j).
+    """
+    factors = bank_factors(*settings.q_bank_factors, settings.q_bank_ratio)
+    phis = np.asarray(settings.q_bank_noise_correlations, dtype=float)
+    return np.tile(factors, len(phis)), np.repeat(phis, len(factors))
+
+
+def nominal_member(factors: np.ndarray, phis: np.ndarray) -> int:
+    """Index of the member at q0 that assumes white noise (the nearest factor to 1 among the phi = 0 members)."""
+    cost = np.abs(np.log2(factors)) + np.where(phis == 0.0, 0.0, np.inf)
+    return int(np.argmin(cost))
+
+
+def _memory(f: np.ndarray, p: np.ndarray, u: int, k: int, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """F P H^T (U, K, n, 2) and H P H^T (U, K, 2, 2) of the posteriors p (U K, n, n) about to be predicted by f."""
+    return (f @ p[:, :, :2]).reshape(u, k, n, 2), p[:, :2, :2].reshape(u, k, 2, 2).copy()
+
+
+def bank_predict(xb: np.ndarray, pb: np.ndarray, dt_s: np.ndarray, q: np.ndarray, memory: bool = False):
+    """Members (U, K, 4), (U, K, 4, 4) predicted over each track's dt (U,) with their PSDs q (U, K).
+
+    ``memory``: also return what the coloured-noise update needs of the posteriors just predicted,
+    F P H^T (U, K, 4, 2) and H P H^T (U, K, 2, 2) (:func:`coloured_noise_update`).
+    """
     u, k = q.shape
     f, qq = _cv_f_q_batch(np.repeat(np.asarray(dt_s, dtype=float), k).tolist(), q.reshape(-1))  # noqa: N806
     x = (f @ xb.reshape(u * k, 4, 1)).reshape(u, k, 4)
-    p = pb.reshape(u * k, 4, 4)
-    p = (f @ p @ np.swapaxes(f, -1, -2) + qq).reshape(u, k, 4, 4)
-    return x, p
+    p0 = pb.reshape(u * k, 4, 4)
+    p = (f @ p0 @ np.swapaxes(f, -1, -2) + qq).reshape(u, k, 4, 4)
+    return (x, p, *_memory(f, p0, u, k, 4)) if memory else (x, p)
 
 
-def bank_unicycle_predict(xb, pb, dt_s, accel_psd, yaw_psd) -> tuple[np.ndarray, np.ndarray]:
+def bank_unicycle_predict(xb, pb, dt_s, accel_psd, yaw_psd, memory: bool = False):
     """Unicycle members (U, K, 5), (U, K, 5, 5) predicted over each track's dt (U,) with PSDs (U, K) each.
 
     The EKF prediction of every member (``models.unicycle_predict_batch``'s f(x) and Jacobian F), Q from the
-    member's own PSDs (``models.unicycle_process_noise_rows``).
+    member's own PSDs (``models.unicycle_process_noise_rows``). ``memory`` as :func:`bank_predict` (F the Jacobian).
     """
     u, k = accel_psd.shape
     x = xb.reshape(u * k, 5)
     dts = np.repeat(np.asarray(dt_s, dtype=float), k)
     x_next, f, _ = models.unicycle_predict_batch(x, dts, 0.0, 0.0)  # f(x) and F do not depend on the PSDs
     q = models.unicycle_process_noise_rows(x[:, 2], dts, accel_psd.reshape(-1), yaw_psd.reshape(-1))
-    p = f @ pb.reshape(u * k, 5, 5) @ np.swapaxes(f, -1, -2) + q
-    return x_next.reshape(u, k, 5), p.reshape(u, k, 5, 5)
+    p0 = pb.reshape(u * k, 5, 5)
+    p = f @ p0 @ np.swapaxes(f, -1, -2) + q
+    out = x_next.reshape(u, k, 5), p.reshape(u, k, 5, 5)
+    return (*out, *_memory(f, p0, u, k, 5)) if memory else out
 
 
 def bank_to_unicycle(xb, pb, log_w, q, yaw_rate_sigma_radps: float):
@@ -88,9 +116,50 @@ def bank_to_unicycle(xb, pb, log_w, q, yaw_rate_sigma_radps: float):
     return xu, pu, x[0], p[0]
 
 
-def bank_update(xb, pb, z, r, h, eye, settings):
+def coloured_noise_update(x, p, z, r, phi, vhat, fph, hph, h, eye, settings):  # noqa: PLR0913
+    """Joseph-form update of stacked filters x (M, n, 1), P (M, n, n) whose measurement noise is AR(1).
+
+    Per axis v_k = phi v_(k-1) + xi_k with Var v = R (the R estimators' marginal variance), so Var xi = (1 - phi^2) R.
+    Measurement differencing (Bryson & Henrikson 1968; Simon 2006, Sec. 7.2): the filter's posterior residual
+    vhat = z_(k-1) - H x_(k-1|k-1) (M, 2) estimates v_(k-1) with error H e_(k-1), so the corrected measurement
+    z - phi vhat = H x_k + n_k has the noise n_k = xi_k - phi H e_(k-1), of covariance (1 - phi^2) R + phi^2 H P H^T
+    and correlated with the prior's error F e_(k-1) + w by C = -phi F P H^T (``fph``, ``hph``: of the posterior
+    before the prediction, :func:`bank_predict` ``memory``). Then S = H P H^T + R_n + H C + C^T H^T,
+    K = (P H^T + C) S^-1 and the Joseph form with the cross terms,
+    P_post = (I - KH) P (I - KH)^T + K R_n K^T - (I - KH) C K^T - K C^T (I - KH)^T.
+    The same equations as the filter whose state carries the noise (checked in the tests), without its extra states.
+    phi = 0 is the ordinary update. A robust update inflates the new noise's part, (1 - phi^2) R, by its lambda.
+    Hand-written: filterpy's KalmanFilter has no correlated-noise update. Returns y, S, S^-1, x_post, P_post (not
+    symmetrised), as :func:`estimation.kalman.kalman_update`.
+    """
+    ph = phi[:, None, None]
+    zc = z - ph * vhat[:, :, None]
+    c = -ph * fph
+    r_xi = (1.0 - ph**2) * r
+    r_mem = ph**2 * hph
+    y = zc - x[:, :2]
+    hc = c[:, :2]
+    base = p[:, :2, :2] + hc + np.swapaxes(hc, -1, -2) + r_mem
+    lam = robust_r_factor(y, base + r_xi, settings)
+    if lam is not None:
+        r_xi = lam[:, None, None] * r_xi
+    s = base + r_xi
+    s_inv = _inv_2x2(s)
+    k = (p[:, :, :2] + c) @ s_inv
+    ikh = eye - k @ h
+    ikh_ck = ikh @ c @ np.swapaxes(k, -1, -2)
+    p_post = (ikh @ p @ np.swapaxes(ikh, -1, -2) + k @ (r_xi + r_mem) @ np.swapaxes(k, -1, -2)
+              - ikh_ck - np.swapaxes(ikh_ck, -1, -2))  # fmt: skip
+    return y, s, s_inv, x + k @ y, p_post
+
+
+def bank_update(xb, pb, z, r, h, eye, settings, colour=None):
     """Joseph-form update of every member (CV (U, K, 4) or unicycle (U, K, 5)) with its track's z (U, 2), R (U, 2, 2).
 
+    ``colour``: ``None`` (white noise), or (phi (U, K), vhat (U, K, 2), F P H^T (U, K, n, 2), H P H^T (U, K, 2, 2),
+    scale (K,)): each member's assumed noise correlation (0 where the track has no previous update to difference
+    against), its memory of the last update, for :func:`coloured_noise_update`, and the factor its R takes (the
+    inverse of the R estimator's ``colour_ratios`` at its phi: the marginal variance its hypothesis implies).
     Returns the posterior members (P symmetrised; a unicycle member's heading wrapped to [-pi, pi)), each member's
     innovation log-likelihood l (U, K) (constant dropped) and ok (U,): every member of the track finite.
     """
@@ -99,7 +168,14 @@ def bank_update(xb, pb, z, r, h, eye, settings):
     p = pb.reshape(u * k, n, n)
     zz = np.repeat(z, k, axis=0).reshape(u * k, 2, 1)
     rr = np.repeat(r, k, axis=0)
-    y, s, s_inv, _, x_post, p_post, _ = kalman_update(x, p, zz, rr, h, eye, settings)
+    if colour is None:
+        y, s, s_inv, _, x_post, p_post, _ = kalman_update(x, p, zz, rr, h, eye, settings)
+    else:
+        phi, vhat, fph, hph, scale = colour
+        rr = rr * np.tile(scale, u)[:, None, None]
+        y, s, s_inv, x_post, p_post = coloured_noise_update(
+            x, p, zz, rr, phi.reshape(-1), vhat.reshape(u * k, 2), fph.reshape(u * k, n, 2), hph.reshape(u * k, 2, 2),
+            h, eye, settings)  # fmt: skip
     p_post = 0.5 * (p_post + np.swapaxes(p_post, -1, -2))
     if n == 5:
         x_post[:, 2, 0] = models.wrap_angle(x_post[:, 2, 0])

@@ -150,6 +150,16 @@ class BatchNoiseEstimator(abc.ABC):
     def feedback(self, rows: np.ndarray, ctx: BatchRContext, residual: np.ndarray, p_post: np.ndarray) -> None:  # noqa: B027
         """Learn from the updates just made: ``residual`` (U, 2) = z - H x_post, ``p_post`` (U, 2, 2) = H P_post H^T."""
 
+    def colour_ratios(self, phis: np.ndarray) -> np.ndarray:
+        """This estimator's mean R on AR(1) noise of lag-1 correlation phi (J,), over its mean R on white noise.
+
+        How far its R falls from the marginal variance when the noise is coloured; a bank member that assumes phi
+        divides R by it (``TrackerSettings.q_bank_noise_correlations``). Ones here: the R is taken for the marginal
+        variance (``fixed``, ``oracle``; the innovation-based estimators, whose bias on coloured noise depends on the
+        filter, are not modelled). :class:`estimation.sdae_r.BatchSdaeR` measures its own.
+        """
+        return np.ones(len(phis))
+
 
 class PerTrackBatch(BatchNoiseEstimator):
     """The batched interface over one per-track estimator per track (for estimators without a batched twin).

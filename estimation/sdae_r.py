@@ -647,6 +647,60 @@ class BatchSdaeR(_BatchWindowedR):
         out[full, 0, 0], out[full, 1, 1] = var[:, 0], var[:, 1]
         return out
 
+    def colour_ratios(self, phis: np.ndarray) -> np.ndarray:
+        """Measured, not assumed: this estimator's mean R on AR(1) noise of each phi over its mean R on white noise.
+
+        The network sees each window with its trend (mean or curve) taken out, so of coloured noise it sees mostly
+        the high frequencies: of AR(1) noise of phi = 0.8 about a quarter of the variance, of phi = -0.4 about
+        1.2 times it (1/f noise: R / sigma^2 0.42 for pink, 1.35 for blue, 0.02 for brown on straight lines).
+        Measured once per process and settings (:func:`_colour_ratio_table`) on standing targets at the reference
+        period with the nominal sigma the true one (so the prior takes its usual share).
+        """
+        key = (self.forgetting, self.prior_weight, self.isotropic, self.floor_m2, self.min_noise_share,
+               self.precision_correction)  # fmt: skip
+        return _colour_ratio_table(self.networks, key, tuple(float(v) for v in np.asarray(phis).tolist()))
+
+
+#: colour-ratio series: tracks per phi, samples, their sigma [m], the first sample averaged (windows full, prior
+#: settled) and the generator's seed (fixed: the same table in every process)
+COLOUR_RATIO_SERIES, COLOUR_RATIO_SAMPLES, COLOUR_RATIO_SIGMA_M, COLOUR_RATIO_FROM, COLOUR_RATIO_SEED = (
+    16, 160, 0.1, 50, 20261224)
+_COLOUR_RATIOS: dict[tuple, tuple[PeriodNetworks, np.ndarray]] = {}
+
+
+def _colour_ratio_table(networks: PeriodNetworks, key: tuple, phis: tuple[float, ...]) -> np.ndarray:
+    """:meth:`BatchSdaeR.colour_ratios` of the estimator with ``networks`` and settings ``key`` (cached)."""
+    cached = _COLOUR_RATIOS.get((id(networks), key, phis))
+    if cached is not None and cached[0] is networks:
+        return cached[1]
+    values = (0.0, *phis)  # white first: the reference
+    n, m = COLOUR_RATIO_SERIES, len(values)
+    rng = np.random.default_rng(COLOUR_RATIO_SEED)
+    phi = np.repeat(np.asarray(values), n)[:, None]
+    xi = rng.standard_normal((COLOUR_RATIO_SAMPLES, n * m, 2))
+    v = np.empty_like(xi)
+    v[0] = xi[0]
+    for k in range(1, COLOUR_RATIO_SAMPLES):  # unit-variance AR(1) per axis, stationary from the first sample
+        v[k] = phi * v[k - 1] + np.sqrt(1.0 - phi**2) * xi[k]
+    est = BatchSdaeR(networks, *key)
+    est.reset(n * m)
+    rows = np.arange(n * m)
+    sigma = COLOUR_RATIO_SIGMA_M
+    nominal = np.full(n * m, sigma)
+    hph = np.zeros((n * m, 2, 2))
+    total = np.zeros(n * m)
+    dt = networks.reference.sample_period_s
+    for k in range(COLOUR_RATIO_SAMPLES):
+        z = sigma * v[k]
+        r = est.estimate(rows, BatchRContext(np.full(n * m, k * dt), z, z, hph, nominal))
+        if k >= COLOUR_RATIO_FROM:
+            total += r[:, 0, 0] + r[:, 1, 1]
+    means = total.reshape(m, n).mean(axis=1)
+    ratios = means[1:] / means[0]
+    ratios[np.asarray(phis) == 0.0] = 1.0  # by definition (not the sampling error's 2 %)
+    _COLOUR_RATIOS[(id(networks), key, phis)] = (networks, ratios)
+    return ratios
+
 
 class DaeR(SdaeR):
     """:class:`SdaeR` with the one-hidden-layer DAE checkpoint (the paper's "Kalman filter using DAE")."""

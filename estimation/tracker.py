@@ -83,13 +83,14 @@ from estimation.kalman import (  # noqa: F401 - re-exported
     update_filters,
 )
 from estimation.q_bank import (
-    bank_factors,
+    bank_members,
     bank_mixture,
     bank_predict,
     bank_to_unicycle,
     bank_unicycle_predict,
     bank_update,
     faded_log_weights,
+    nominal_member,
 )
 from estimation.r_base import BatchNoiseEstimator, BatchRContext, MeasurementNoiseEstimator, batch_estimator
 from estimation.r_estimators import DEFAULT_FLOOR_M2, R_ESTIMATORS, make_r_estimator
@@ -212,12 +213,19 @@ class EkfTracker(ObstacleEstimator):
         # adaptive_q "bank" per slot: members (K of them, 0 otherwise) and their faded log-likelihoods
         s = self.settings
         self._bank = s.adaptive_q == "bank"
-        factors = bank_factors(*s.q_bank_factors, s.q_bank_ratio)
+        factors, self._bank_phi = bank_members(s)
         self._bank_q = s.accel_psd_m2ps3 * factors if self._bank else np.zeros(0)
         self._bank_yaw_q = s.yaw_accel_psd_rad2ps3 * factors if self._bank else np.zeros(0)
         k = len(self._bank_q)
-        # the member at q0 (TrackerSettings checks there is one), whose covariance "nominal-member" predicts with
-        self._nominal_member = int(np.argmin(np.abs(np.log2(factors)))) if k else -1
+        # the white-noise member at q0 (TrackerSettings checks there is one), whose covariance "nominal-member"
+        # predicts with
+        self._nominal_member = nominal_member(factors, self._bank_phi) if k else -1
+        # members that assume correlated noise: as estimation.trajectory_filter's lockstep (vhat, F P H^T, H P H^T
+        # of the last posterior; fresh: updated at its last tick, ready: at the tick being updated)
+        self._coloured = self._bank and bool(np.any(self._bank_phi != 0.0))
+        kc = k if self._coloured else 0
+        self._vhat, self._fph, self._hph = np.zeros((n, kc, 2)), np.zeros((n, kc, 5, 2)), np.zeros((n, kc, 2, 2))
+        self._fresh, self._ready = np.zeros(n, dtype=bool), np.zeros(n, dtype=bool)
         self._xb, self._Pb, self._log_w = np.zeros((n, k, 4)), np.zeros((n, k, 4, 4)), np.zeros((n, k))
         # a unicycle track's members after its CV start (q_bank_unicycle; otherwise it leaves the bank there)
         self._bank_uni = self._bank and s.q_bank_unicycle and s.motion_model == "unicycle"
@@ -226,6 +234,8 @@ class EkfTracker(ObstacleEstimator):
         self._order: list[int] = []
         self._next_id = 0
         self.r_batch.reset(n)
+        # each member's R factor: the marginal variance its phi implies over the R estimator's (colour_ratios)
+        self._r_scale = 1.0 / np.asarray(self.r_batch.colour_ratios(self._bank_phi)) if self._coloured else None
 
     def _new_slot(self) -> int:
         """A free slot (growing every array when none is left), its R estimator row restarted."""
@@ -235,7 +245,8 @@ class EkfTracker(ObstacleEstimator):
             grow = max(old, 1)
             for name in ("x", "P", "_unicycle", "_t", "_n_updates", "_q_psd", "_u_prev", "last_r", "_last_update",
                          "_born", "_hits", "_n_hits", "_track_id", "_used", "_xm", "_Pm", "_mu", "_cbar",
-                         "_M", "_xb", "_Pb", "_log_w", "_xu", "_Pu"):  # fmt: skip
+                         "_M", "_xb", "_Pb", "_log_w", "_xu", "_Pu", "_vhat", "_fph", "_hph", "_fresh",
+                         "_ready"):  # fmt: skip
                 arr = getattr(self, name)
                 pad = np.full((grow, *arr.shape[1:]), -1 if name == "_track_id" else 0, dtype=arr.dtype)
                 setattr(self, name, np.concatenate([arr, pad]))
@@ -308,9 +319,16 @@ class EkfTracker(ObstacleEstimator):
         uni = self._unicycle[slots]
         any_uni = bool(uni.any())
         cv = slots[~uni] if any_uni else slots
+        if self._coloured:  # the tracks updated at their last tick difference at this one
+            self._ready[slots] = self._fresh[slots]
+            self._fresh[slots] = False
         if cv.size and self._bank:  # every member by its own q, the track the mixture (weights unchanged)
             q = np.broadcast_to(self._bank_q, (len(cv), len(self._bank_q)))
-            xb, pb = bank_predict(self._xb[cv], self._Pb[cv], t - self._t[cv], q)
+            if self._coloured:
+                xb, pb, self._fph[cv, :, :4], self._hph[cv] = bank_predict(self._xb[cv], self._Pb[cv],
+                                                                           t - self._t[cv], q, memory=True)
+            else:
+                xb, pb = bank_predict(self._xb[cv], self._Pb[cv], t - self._t[cv], q)
             self._xb[cv], self._Pb[cv] = xb, pb
             self.x[cv, :4, 0], self.P[cv, :4, :4], self._q_psd[cv], _ = bank_mixture(xb, pb, self._log_w[cv], q)
         elif cv.size:
@@ -323,8 +341,11 @@ class EkfTracker(ObstacleEstimator):
             un = slots[uni]
             shape = (len(un), len(self._bank_q))
             q = np.broadcast_to(self._bank_q, shape)
-            xu, pu = bank_unicycle_predict(self._xu[un], self._Pu[un], t - self._t[un], q,
-                                           np.broadcast_to(self._bank_yaw_q, shape))  # fmt: skip
+            out = bank_unicycle_predict(self._xu[un], self._Pu[un], t - self._t[un], q,
+                                        np.broadcast_to(self._bank_yaw_q, shape), memory=self._coloured)
+            xu, pu = out[:2]
+            if self._coloured:
+                self._fph[un], self._hph[un] = out[2:]
             self._xu[un], self._Pu[un] = xu, pu
             self.x[un, :, 0], self.P[un], _, _ = bank_mixture(xu, pu, self._log_w[un], q)
         elif any_uni:
@@ -458,8 +479,15 @@ class EkfTracker(ObstacleEstimator):
         H, I = _H_I[model]  # noqa: N806, E741 - filterpy's names
         xs, ps = (self._xb, self._Pb) if model == "cv" else (self._xu, self._Pu)
         n = models.STATE_DIM[model]
-        xb, pb, loglik, ok = bank_update(xs[slots], ps[slots], z, r, H, I, self.settings)
+        colour = None
+        if self._coloured:
+            phi = np.where(self._ready[slots, None], self._bank_phi[None, :], 0.0)
+            colour = (phi, self._vhat[slots], self._fph[slots, :, :n], self._hph[slots], self._r_scale)
+        xb, pb, loglik, ok = bank_update(xs[slots], ps[slots], z, r, H, I, self.settings, colour)
         good = slots[ok]
+        if self._coloured:  # each member's posterior residual, the noise estimate the next update differences with
+            self._vhat[good] = z[ok, None, :] - xb[ok, :, :2]
+            self._fresh[good], self._ready[good] = True, False
         log_w = faded_log_weights(self._log_w[good], loglik[ok], self._t[good] - self._last_update[good],
                                   self.settings.q_bank_memory_s)  # fmt: skip
         xs[good], ps[good], self._log_w[good] = xb[ok], pb[ok], log_w
@@ -497,6 +525,8 @@ class EkfTracker(ObstacleEstimator):
             self._xb[slot], self._Pb[slot] = self.x[slot, :4, 0], self.P[slot, :4, :4]
             self._log_w[slot] = 0.0
             self._q_psd[slot] = float(self._bank_q.mean())
+            if self._coloured:
+                self._fresh[slot] = self._ready[slot] = False
         self.last_r[slot] = var * np.eye(2)
         self._last_update[slot] = self._born[slot] = t
         self._hits[slot] = False

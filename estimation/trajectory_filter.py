@@ -48,7 +48,7 @@ from estimation.kalman import (
 )
 from estimation.pf import ParticleFilter, PfSettings
 from estimation.q_bank import (
-    bank_factors,
+    bank_members,
     bank_mixture,
     bank_predict,
     bank_to_unicycle,
@@ -330,9 +330,10 @@ class _Lockstep:
             self.accel_psd = self.accel_psd0.copy()
             self.u_prev = np.zeros((n, 2))  # whitened innovation of each filter's last update
         self.bank = settings.adaptive_q == "bank"  # then each CV filter is the mixture of a bank over q
+        self.coloured = False  # the bank's members assume correlated noise (set with the bank)
         self.bank_uni = self.bank and settings.q_bank_unicycle and settings.motion_model == "unicycle"  # and unicycle
         if self.bank:  # members' q (N, K), states (N, K, 4), (N, K, 4, 4) and faded log-likelihoods (N, K)
-            factors = bank_factors(*settings.q_bank_factors, settings.q_bank_ratio)
+            factors, self.bank_phi = bank_members(settings)
             self.bank_q = self.accel_psd0[:, None] * factors[None, :]
             self.bank_yaw_q = np.broadcast_to(np.asarray(self.yaw_psd, dtype=float), (n,))[:, None] * factors[None, :]
             k = self.bank_q.shape[1]
@@ -340,6 +341,14 @@ class _Lockstep:
             # the members of unicycle filters (after their CV start), each member converted on its own
             ku = k if self.bank_uni else 0
             self.xu, self.pu = np.zeros((n, ku, 5)), np.zeros((n, ku, 5, 5))
+            # members that assume correlated noise (q_bank_noise_correlations): each one's last posterior residual,
+            # F P H^T and H P H^T of its posterior before the prediction, and whether the filter was updated at its
+            # last sample (fresh) and so at the step being updated (ready): coloured_noise_update differences then
+            self.coloured = bool(np.any(self.bank_phi != 0.0))
+            self.r_scale = None  # (K,) set at the first update, from the R estimator (update)
+            kc = k if self.coloured else 0
+            self.vhat, self.fph, self.hph = np.zeros((n, kc, 2)), np.zeros((n, kc, 5, 2)), np.zeros((n, kc, 2, 2))
+            self.fresh, self.ready = np.zeros(n, dtype=bool), np.zeros(n, dtype=bool)
         self.t_update = np.zeros(n)  # time of each filter's last update (or start) [s]
         self.x, self.P = np.zeros((n, 5)), np.zeros((n, 5, 5))
         self.unicycle = np.zeros(n, dtype=bool)
@@ -371,6 +380,7 @@ class _Lockstep:
             self.pb[idx] = self.P[idx, None, :4, :4]
             self.log_w[idx] = 0.0
             self.accel_psd[idx] = self.bank_q[idx].mean(axis=1)
+            self.fresh[idx] = self.ready[idx] = False
 
     def predict(self, idx: np.ndarray, t: np.ndarray) -> None:
         """Predict the filters ``idx`` to times t (U,) (those already there stay, as ``predict_filters``)."""
@@ -381,7 +391,15 @@ class _Lockstep:
             return
         uni = self.unicycle[idx]
         cv, dt_cv = (idx, dt) if not uni.any() else (idx[~uni], dt[~uni])
-        if cv.size and self.bank:
+        if self.bank and self.coloured:  # the filters updated at their last sample difference at this one
+            self.ready[idx] = self.fresh[idx]
+            self.fresh[idx] = False
+        if cv.size and self.bank and self.coloured:
+            self.xb[cv], self.pb[cv], self.fph[cv, :, :4], self.hph[cv] = bank_predict(
+                self.xb[cv], self.pb[cv], dt_cv, self.bank_q[cv], memory=True)  # fmt: skip
+            self.x[cv, :4], self.P[cv, :4, :4], self.accel_psd[cv], _ = bank_mixture(
+                self.xb[cv], self.pb[cv], self.log_w[cv], self.bank_q[cv])  # fmt: skip
+        elif cv.size and self.bank:
             self.xb[cv], self.pb[cv] = bank_predict(self.xb[cv], self.pb[cv], dt_cv, self.bank_q[cv])
             self.x[cv, :4], self.P[cv, :4, :4], self.accel_psd[cv], _ = bank_mixture(
                 self.xb[cv], self.pb[cv], self.log_w[cv], self.bank_q[cv])  # fmt: skip
@@ -390,8 +408,12 @@ class _Lockstep:
                                                              self._psd(self.accel_psd, cv))  # fmt: skip
         if uni.any() and self.bank_uni:
             un = idx[uni]
-            self.xu[un], self.pu[un] = bank_unicycle_predict(self.xu[un], self.pu[un], dt[uni], self.bank_q[un],
-                                                             self.bank_yaw_q[un])  # fmt: skip
+            if self.coloured:
+                self.xu[un], self.pu[un], self.fph[un], self.hph[un] = bank_unicycle_predict(
+                    self.xu[un], self.pu[un], dt[uni], self.bank_q[un], self.bank_yaw_q[un], memory=True)  # fmt: skip
+            else:
+                self.xu[un], self.pu[un] = bank_unicycle_predict(self.xu[un], self.pu[un], dt[uni], self.bank_q[un],
+                                                                 self.bank_yaw_q[un])  # fmt: skip
             self.x[un], self.P[un], _, _ = bank_mixture(self.xu[un], self.pu[un], self.log_w[un], self.bank_q[un])
         elif uni.any():
             un = idx[uni]
@@ -402,6 +424,8 @@ class _Lockstep:
 
     def update(self, idx: np.ndarray, rows: np.ndarray, ctx: BatchRContext, est: BatchNoiseEstimator) -> None:
         """R for every update from one call of ``est``, one Joseph-form update per model, the estimator's feedback."""
+        if self.coloured and self.r_scale is None:  # each member's R factor: its phi's marginal over est's R
+            self.r_scale = 1.0 / np.asarray(est.colour_ratios(self.bank_phi), dtype=float)
         r = safe_r_batch(est.estimate(idx, ctx), self.last_r[idx])
         uni = self.unicycle[idx]
         ok = np.zeros(len(idx), dtype=bool)
@@ -449,8 +473,15 @@ class _Lockstep:
         h, eye = _H_I[model]
         xs, ps = (self.xb, self.pb) if model == "cv" else (self.xu, self.pu)
         n = models.STATE_DIM[model]
-        xb, pb, loglik, ok = bank_update(xs[idx], ps[idx], z, r, h, eye, self.settings)
+        colour = None
+        if self.coloured:
+            phi = np.where(self.ready[idx, None], self.bank_phi[None, :], 0.0)
+            colour = (phi, self.vhat[idx], self.fph[idx, :, :n], self.hph[idx], self.r_scale)
+        xb, pb, loglik, ok = bank_update(xs[idx], ps[idx], z, r, h, eye, self.settings, colour)
         good, rows = idx[ok], rows[ok]
+        if self.coloured:  # each member's posterior residual, the noise estimate the next update differences with
+            self.vhat[good] = z[ok, None, :] - xb[ok, :, :2]
+            self.fresh[good], self.ready[good] = True, False
         log_w = faded_log_weights(self.log_w[good], loglik[ok], self.t_s[good] - self.t_update[good],
                                   self.settings.q_bank_memory_s)  # fmt: skip
         y, s = z[ok] - self.x[good, :2], self.P[good, :2, :2] + r[ok]

@@ -354,3 +354,113 @@ def test_without_the_unicycle_bank_a_unicycle_track_leaves_the_bank_after_its_cv
            for name, out in (("off", with_bank), ("plain", plain), ("on", with_members))}  # fmt: skip
     assert err["off"] == pytest.approx(err["plain"], rel=0.02)  # measured 0.0955 and 0.0955 (on: 0.0614 m)
     assert err["on"] < 0.8 * err["off"]
+
+
+def ar1_noise(n: int, phi: float, sigma: float, seed: int) -> np.ndarray:
+    """Stationary AR(1) noise (n, 2) of marginal sigma and lag-1 correlation phi, per axis."""
+    rng = np.random.default_rng(seed)
+    v = np.zeros((n, 2))
+    v[0] = sigma * rng.standard_normal(2)
+    xi = sigma * np.sqrt(1.0 - phi**2) * rng.standard_normal((n, 2))
+    for k in range(1, n):
+        v[k] = phi * v[k - 1] + xi[k]
+    return v
+
+
+def test_the_coloured_update_is_the_filter_that_carries_the_noise_in_its_state():
+    from estimation.kalman import _H_I, _cv_f_q
+    from estimation.q_bank import bank_predict, bank_update
+
+    phi, r, q, dt = 0.7, SIGMA_M**2, 0.5, 0.1
+    t, truth = line(40, dt)
+    z = truth + ar1_noise(len(t), phi, SIGMA_M, 3)
+    s = TrackerSettings()
+    h, eye = _H_I["cv"]
+    x = np.array([[[*z[0], 0.0, 0.0]]])
+    p = np.diag([r, r, 1.5**2, 1.5**2])[None, None]
+    # the reference: the noise as two more states, z = H x + v exactly (no further measurement noise)
+    f4, q4 = _cv_f_q(dt, q)
+    fa, qa = np.zeros((6, 6)), np.zeros((6, 6))
+    fa[:4, :4], fa[4:, 4:] = f4, phi * np.eye(2)
+    qa[:4, :4], qa[4:, 4:] = q4, (1.0 - phi**2) * r * np.eye(2)
+    ha = np.zeros((2, 6))
+    ha[:, :2], ha[:, 4:] = np.eye(2), np.eye(2)
+    xa, pa = np.r_[x[0, 0], 0.0, 0.0], np.zeros((6, 6))
+    pa[:4, :4], pa[4:, 4:] = p[0, 0], r * np.eye(2)
+    vhat = None
+    for k in range(len(t)):
+        rr = r * np.eye(2)[None]
+        if k:
+            x, p, fph, hph = bank_predict(x, p, np.array([dt]), np.array([[q]]), memory=True)
+            xa, pa = fa @ xa, fa @ pa @ fa.T + qa
+        colour = None if k == 0 else (np.array([[phi]]), vhat, fph, hph, np.ones(1))
+        if k:  # the first update is the white one in both (the noise state's prior is N(0, R), independent)
+            x, p, _, _ = bank_update(x, p, z[k][None], rr, h, eye, s, colour)
+        else:
+            x, p, _, _ = bank_update(x, p, z[k][None], rr, h, eye, s)
+        vhat = z[k][None, None] - x[:, :, :2]
+        sa = ha @ pa @ ha.T
+        ka = pa @ ha.T @ np.linalg.inv(sa)
+        xa = xa + ka @ (z[k] - ha @ xa)
+        pa = (np.eye(6) - ka @ ha) @ pa
+        pa = 0.5 * (pa + pa.T)
+        np.testing.assert_allclose(x[0, 0], xa[:4], rtol=1e-8, atol=1e-10, err_msg=f"x at step {k}")
+        np.testing.assert_allclose(p[0, 0], pa[:4, :4], rtol=1e-7, atol=1e-12, err_msg=f"P at step {k}")
+
+
+@pytest.mark.parametrize("model", ["cv", "unicycle"])
+def test_the_tracker_with_coloured_members_filters_as_the_offline_filter(model):
+    t = 0.1 * np.arange(60)
+    z = np.column_stack([3.0 * np.sin(0.5 * t), 0.9 * t]) + ar1_noise(len(t), 0.6, SIGMA_M, 12)
+    s = TrackerSettings(adaptive_q="bank", motion_model=model, q_bank_noise_correlations=(-0.4, 0.0, 0.6))
+    tracker = EkfTracker(s)
+    for k in range(len(t)):
+        tracks = tracker.step(EstimatorInput(float(t[k]), z[k][None], np.zeros(2), SIGMA_M))
+    offline = filter_trajectory(t, z, model, settings=s, nominal_sigma_m=SIGMA_M)
+    assert len(tracks) == 1 and tracker._xb.shape[1] == 3 * len(bank_factors(*s.q_bank_factors, s.q_bank_ratio))
+    np.testing.assert_allclose(tracks[0].position_m, offline.x[-1, :2], rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(tracks[0].covariance, offline.P[-1], rtol=1e-9, atol=1e-15)
+
+
+def colour_weights(noise: np.ndarray, correlations: tuple[float, ...]) -> tuple[dict[float, float], float]:
+    """The tracker's total weight per assumed correlation at the end of a line, and its position RMSE."""
+    t, truth = line(len(noise))
+    tracker = EkfTracker(TrackerSettings(adaptive_q="bank", q_bank_noise_correlations=correlations))
+    err2 = []
+    for k in range(len(t)):
+        tracks = tracker.step(EstimatorInput(float(t[k]), (truth[k] + noise[k])[None], np.zeros(2), SIGMA_M))
+        if tracks:
+            err2.append(np.sum((tracks[0].position_m - truth[k]) ** 2))
+    slot = tracker._order[0]
+    w = np.exp(tracker._log_w[slot] - tracker._log_w[slot].max())
+    w /= w.sum()
+    return {c: float(w[tracker._bank_phi == c].sum()) for c in correlations}, float(np.sqrt(np.mean(err2)))
+
+
+def test_the_bank_finds_the_noise_colour_and_tracks_better_for_it():
+    grid = (-0.4, 0.0, 0.8)
+    red = ar1_noise(300, 0.8, SIGMA_M, 5)
+    weights, rmse = colour_weights(red, grid)
+    assert weights[0.8] > 0.8
+    _, rmse_white_bank = colour_weights(red, (0.0,))
+    assert rmse < 0.95 * rmse_white_bank
+    white = SIGMA_M * np.random.default_rng(6).standard_normal((300, 2))
+    weights, rmse = colour_weights(white, grid)
+    assert weights[0.0] > 0.5
+    _, rmse_white_bank = colour_weights(white, (0.0,))
+    assert rmse < 1.03 * rmse_white_bank
+
+
+@pytest.mark.parametrize("values", [(0.5,), (0.0, 1.0), (0.0, 0.5, 0.5), (), (0.0, -1.2)])
+def test_bad_noise_correlations_raise(values):
+    with pytest.raises(ValueError, match="q_bank_noise_correlations"):
+        TrackerSettings(adaptive_q="bank", q_bank_noise_correlations=values)
+
+
+def test_noise_correlations_from_a_toml_list_are_a_tuple_and_the_nominal_member_is_white():
+    s = TrackerSettings(adaptive_q="bank", q_bank_noise_correlations=[0.5, 0, -0.4],
+                        adaptive_q_predictions="nominal-member")  # fmt: skip
+    assert s.q_bank_noise_correlations == (0.5, 0.0, -0.4)
+    tracker = EkfTracker(s)
+    m = tracker._nominal_member
+    assert tracker._bank_phi[m] == 0.0 and tracker._bank_q[m] == s.accel_psd_m2ps3
