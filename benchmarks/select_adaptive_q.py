@@ -1,7 +1,8 @@
 """Selection run of the adaptive process noise: a grid over the whiteness law's gain and floor, on selection cells.
 
 Run: ``.venv/bin/python benchmarks/select_adaptive_q.py [--gains 1,2,3] [--floors 0.25,0.05] [--banks
-1/256:4:10,1/64:4:10] [--huber off,3] [--colours 0,-0.4/0/0.5/0.8] [--groups eth04,maneuver,lines,turns-t,tails,eth,bench] [--seeds 100:8]
+1/256:4:10,1/64:4:10] [--huber off,3] [--colours 0,-0.4/0/0.5/0.8]
+[--groups eth04,maneuver,lines,turns-t,tails,eth,bench] [--seeds 100:8]
 [--eth-tracks 80] [--workers 2]`` (the default groups are
 the 20 cells the defaults were chosen on, about 15 minutes on two cores with the default grid; ``tails`` and
 ``eth`` add the five cells they were checked on). This is how
@@ -204,7 +205,8 @@ def main(argv: list[str] | None = None) -> int:
         unknown = unknown or ["a number"]
     if unknown or not groups:
         print(f"select_adaptive_q: unknown or missing group or number: {', '.join(unknown) or '(none)'}; groups are "
-              f"{', '.join(GROUPS)}, --seeds START:COUNT, --banks LOW:HIGH:MEMORY[:RATIO],..., --huber C,..., --colours A/B,...",
+              f"{', '.join(GROUPS)}, --seeds START:COUNT, --banks LOW:HIGH:MEMORY[:RATIO],..., --huber C,..., "
+              f"--colours A/B,...",
               file=sys.stderr)  # fmt: skip
         return 2
     if min(seeds, default=0) < 20:
