@@ -81,11 +81,15 @@ def huber_rows(thresholds: list[str]) -> list:
 
 def colour_rows(grids: list[str]) -> list:
     """One default ``sdae-bank`` row per set of assumed noise correlations (``q_bank_noise_correlations``), each
-    written A/B/C (e.g. ``-0.4/0/0.5/0.8``; ``0``: white noise only), keyed ``col<A/B/C>``."""
+    written A/B/C[@P] (e.g. ``-0.4/0/0.5/0.8@0.75``; ``0``: white noise only; P the ``q_bank_white_prior``), keyed
+    ``col<A/B/C[@P]>``."""
     rows = []
     for text in grids:
-        values = tuple(float(v) for v in text.split("/"))
+        grid, _, prior = text.partition("@")
+        values = tuple(float(v) for v in grid.split("/"))
         overrides = (*th.BANK_OVERRIDES, ("q_bank_noise_correlations", values))
+        if prior:
+            overrides += (("q_bank_white_prior", float(prior)),)
         rows.append(th.EstimatorRow(f"col{text}", f"col{text}", "sdae", tracker_overrides=overrides))
     return rows
 
@@ -183,8 +187,12 @@ def main(argv: list[str] | None = None) -> int:
                     "1/256:4:10, 1/4096:4:10:4)")  # fmt: skip
     ap.add_argument("--huber", default="", help="default-bank rows with these Huber thresholds c (comma-separated; "
                     "'off': no robust update; e.g. off,2.5,3)")  # fmt: skip
-    ap.add_argument("--colours", default="", help="default-bank rows assuming these lag-1 noise correlations, each "
-                    "A/B/C (comma-separated; e.g. 0,-0.4/0/0.5/0.8)")
+    ap.add_argument(
+        "--colours",
+        default="",
+        help="default-bank rows assuming these lag-1 noise correlations, each "
+        "A/B/C[@P] (comma-separated; e.g. 0,-0.4/0/0.5/0.8@0.75; P: the prior of white noise)",
+    )
     ap.add_argument("--groups", default=",".join(GROUPS[:4]), help=f"cell groups, of {', '.join(GROUPS)}")
     ap.add_argument("--seeds", default="100:8", help="simulated seeds START:COUNT (the report uses 0-19)")
     ap.add_argument("--eth-tracks", type=int, default=80, help="selection ETH/UCY tracks per experiment")

@@ -97,6 +97,8 @@ class TrackerSettings:
         q_bank_noise_correlations: the lag-1 correlations phi of the measurement noise that the ``"bank"``'s members
             assume, one set of members over q per value (AR(1) noise v_k = phi v_(k-1) + xi_k per axis, the update
             by measurement differencing, :mod:`estimation.q_bank`); 0 is white noise and must be among them [-].
+        q_bank_white_prior: prior probability of white noise among the ``q_bank_noise_correlations`` (the others
+            share the rest equally); a lasting prior, the members' log-weights keep its log under the fading [-].
         q_bank_memory_s: time constant of the fading of the members' log-likelihoods in the ``"bank"`` [s].
         adaptive_q_predictions: the q of an adaptive track's predicted paths (``predict_paths``, the planner's
             input): ``"adapted"``, the track's own (adapted, or the bank's weighted) q; or ``"nominal"``,
@@ -142,6 +144,7 @@ class TrackerSettings:
     q_bank_ratio: float = 4.0
     q_bank_unicycle: bool = True
     q_bank_noise_correlations: tuple[float, ...] = (0.0,)
+    q_bank_white_prior: float = 0.5
     adaptive_q_predictions: str = "adapted"
     robust_update: str = "off"
     robust_huber_threshold: float = 3.0
@@ -200,6 +203,9 @@ class TrackerSettings:
         object.__setattr__(self, "q_bank_noise_correlations", phis)  # a TOML list too
         if not (phis and 0.0 in phis and len(set(phis)) == len(phis) and all(-1.0 < v < 1.0 for v in phis)):
             raise ValueError(f"q_bank_noise_correlations: need distinct values in (-1, 1), 0 among them, got {phis}")
+        if not 0.0 < self.q_bank_white_prior <= 1.0 or (self.q_bank_white_prior == 1.0 and len(phis) > 1):
+            raise ValueError(f"q_bank_white_prior: need 0 < p < 1 (or 1 with white noise alone), got "
+                             f"{self.q_bank_white_prior}")  # fmt: skip
         steps_to_q0 = -math.log(lo) / math.log(self.q_bank_ratio)  # the member at q0 is this many ratios above lo
         if self.adaptive_q_predictions not in ADAPTIVE_Q_PREDICTIONS:
             raise ValueError(f"adaptive_q_predictions must be one of {ADAPTIVE_Q_PREDICTIONS}, "

@@ -61,6 +61,21 @@ def bank_members(settings) -> tuple[np.ndarray, np.ndarray]:
     return np.tile(factors, len(phis)), np.repeat(phis, len(factors))
 
 
+def bank_log_prior(settings, phis: np.ndarray) -> np.ndarray:
+    """Each member's log prior weight (M,): zeros when every member assumes white noise (the bank as before).
+
+    Otherwise white noise has the prior ``q_bank_white_prior``, every other correlation an equal share of the rest,
+    each spread evenly over its members.
+    """
+    phis = np.asarray(phis, dtype=float)
+    values = settings.q_bank_noise_correlations
+    if len(values) == 1:
+        return np.zeros(len(phis))
+    white = settings.q_bank_white_prior
+    per_value = np.where(phis == 0.0, white, (1.0 - white) / (len(values) - 1))
+    return np.log(per_value / (len(phis) / len(values)))
+
+
 def nominal_member(factors: np.ndarray, phis: np.ndarray) -> int:
     """Index of the member at q0 that assumes white noise (the nearest factor to 1 among the phi = 0 members)."""
     cost = np.abs(np.log2(factors)) + np.where(phis == 0.0, 0.0, np.inf)
@@ -188,10 +203,17 @@ def bank_update(xb, pb, z, r, h, eye, settings, colour=None):
     return x_post, p_post, loglik, ok
 
 
-def faded_log_weights(log_w: np.ndarray, loglik: np.ndarray, dt_s: np.ndarray, memory_s: float) -> np.ndarray:
-    """L (U, K) after an update: exp(-dt / memory) L + l, shifted so each track's largest is 0 (weights unchanged)."""
+def faded_log_weights(log_w: np.ndarray, loglik: np.ndarray, dt_s: np.ndarray, memory_s: float,
+                      log_prior: np.ndarray | None = None) -> np.ndarray:  # fmt: skip
+    """L (U, K) after an update: a L + l, a = exp(-dt / memory), shifted so each track's largest is 0.
+
+    The shift leaves the weights unchanged. With a ``log_prior`` c (K,): a L + l + (1 - a) c, so the prior lasts
+    (L - c is the faded likelihood sum).
+    """
     fade = np.exp(-np.maximum(np.asarray(dt_s, dtype=float), 0.0) / memory_s)
     out = fade[:, None] * log_w + loglik
+    if log_prior is not None:
+        out += (1.0 - fade)[:, None] * log_prior[None, :]
     return out - out.max(axis=1, keepdims=True)
 
 

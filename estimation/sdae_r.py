@@ -663,8 +663,11 @@ class BatchSdaeR(_BatchWindowedR):
 
 #: colour-ratio series: tracks per phi, samples, their sigma [m], the first sample averaged (windows full, prior
 #: settled) and the generator's seed (fixed: the same table in every process)
-COLOUR_RATIO_SERIES, COLOUR_RATIO_SAMPLES, COLOUR_RATIO_SIGMA_M, COLOUR_RATIO_FROM, COLOUR_RATIO_SEED = (
-    16, 160, 0.1, 50, 20261224)
+COLOUR_RATIO_SERIES = 16
+COLOUR_RATIO_SAMPLES = 160
+COLOUR_RATIO_SIGMA_M = 0.1
+COLOUR_RATIO_FROM = 50
+COLOUR_RATIO_SEED = 20261224
 _COLOUR_RATIOS: dict[tuple, tuple[PeriodNetworks, np.ndarray]] = {}
 
 

@@ -83,6 +83,7 @@ from estimation.kalman import (  # noqa: F401 - re-exported
     update_filters,
 )
 from estimation.q_bank import (
+    bank_log_prior,
     bank_members,
     bank_mixture,
     bank_predict,
@@ -224,6 +225,7 @@ class EkfTracker(ObstacleEstimator):
         # of the last posterior; fresh: updated at its last tick, ready: at the tick being updated)
         self._coloured = self._bank and bool(np.any(self._bank_phi != 0.0))
         kc = k if self._coloured else 0
+        self._log_prior = bank_log_prior(s, self._bank_phi) if self._coloured else None
         self._vhat, self._fph, self._hph = np.zeros((n, kc, 2)), np.zeros((n, kc, 5, 2)), np.zeros((n, kc, 2, 2))
         self._fresh, self._ready = np.zeros(n, dtype=bool), np.zeros(n, dtype=bool)
         self._xb, self._Pb, self._log_w = np.zeros((n, k, 4)), np.zeros((n, k, 4, 4)), np.zeros((n, k))
@@ -325,8 +327,9 @@ class EkfTracker(ObstacleEstimator):
         if cv.size and self._bank:  # every member by its own q, the track the mixture (weights unchanged)
             q = np.broadcast_to(self._bank_q, (len(cv), len(self._bank_q)))
             if self._coloured:
-                xb, pb, self._fph[cv, :, :4], self._hph[cv] = bank_predict(self._xb[cv], self._Pb[cv],
-                                                                           t - self._t[cv], q, memory=True)
+                xb, pb, self._fph[cv, :, :4], self._hph[cv] = bank_predict(
+                    self._xb[cv], self._Pb[cv], t - self._t[cv], q, memory=True
+                )
             else:
                 xb, pb = bank_predict(self._xb[cv], self._Pb[cv], t - self._t[cv], q)
             self._xb[cv], self._Pb[cv] = xb, pb
@@ -341,8 +344,14 @@ class EkfTracker(ObstacleEstimator):
             un = slots[uni]
             shape = (len(un), len(self._bank_q))
             q = np.broadcast_to(self._bank_q, shape)
-            out = bank_unicycle_predict(self._xu[un], self._Pu[un], t - self._t[un], q,
-                                        np.broadcast_to(self._bank_yaw_q, shape), memory=self._coloured)
+            out = bank_unicycle_predict(
+                self._xu[un],
+                self._Pu[un],
+                t - self._t[un],
+                q,
+                np.broadcast_to(self._bank_yaw_q, shape),
+                memory=self._coloured,
+            )
             xu, pu = out[:2]
             if self._coloured:
                 self._fph[un], self._hph[un] = out[2:]
@@ -489,7 +498,7 @@ class EkfTracker(ObstacleEstimator):
             self._vhat[good] = z[ok, None, :] - xb[ok, :, :2]
             self._fresh[good], self._ready[good] = True, False
         log_w = faded_log_weights(self._log_w[good], loglik[ok], self._t[good] - self._last_update[good],
-                                  self.settings.q_bank_memory_s)  # fmt: skip
+                                  self.settings.q_bank_memory_s, self._log_prior)  # fmt: skip
         xs[good], ps[good], self._log_w[good] = xb[ok], pb[ok], log_w
         q = np.broadcast_to(self._bank_q, (len(good), len(self._bank_q)))
         self.x[good, :n, 0], self.P[good, :n, :n], self._q_psd[good], _ = bank_mixture(xb[ok], pb[ok], log_w, q)
@@ -523,7 +532,7 @@ class EkfTracker(ObstacleEstimator):
         self._q_psd[slot], self._u_prev[slot] = self.settings.accel_psd_m2ps3, 0.0
         if self._bank:  # every member starts from the birth prior, with equal weights
             self._xb[slot], self._Pb[slot] = self.x[slot, :4, 0], self.P[slot, :4, :4]
-            self._log_w[slot] = 0.0
+            self._log_w[slot] = 0.0 if self._log_prior is None else self._log_prior
             self._q_psd[slot] = float(self._bank_q.mean())
             if self._coloured:
                 self._fresh[slot] = self._ready[slot] = False

@@ -48,6 +48,7 @@ from estimation.kalman import (
 )
 from estimation.pf import ParticleFilter, PfSettings
 from estimation.q_bank import (
+    bank_log_prior,
     bank_members,
     bank_mixture,
     bank_predict,
@@ -346,6 +347,7 @@ class _Lockstep:
             # last sample (fresh) and so at the step being updated (ready): coloured_noise_update differences then
             self.coloured = bool(np.any(self.bank_phi != 0.0))
             self.r_scale = None  # (K,) set at the first update, from the R estimator (update)
+            self.log_prior = bank_log_prior(settings, self.bank_phi) if self.coloured else None
             kc = k if self.coloured else 0
             self.vhat, self.fph, self.hph = np.zeros((n, kc, 2)), np.zeros((n, kc, 5, 2)), np.zeros((n, kc, 2, 2))
             self.fresh, self.ready = np.zeros(n, dtype=bool), np.zeros(n, dtype=bool)
@@ -378,7 +380,7 @@ class _Lockstep:
         if self.bank:  # every member starts from the same prior, with equal weights
             self.xb[idx] = self.x[idx, None, :4]
             self.pb[idx] = self.P[idx, None, :4, :4]
-            self.log_w[idx] = 0.0
+            self.log_w[idx] = 0.0 if self.log_prior is None else self.log_prior
             self.accel_psd[idx] = self.bank_q[idx].mean(axis=1)
             self.fresh[idx] = self.ready[idx] = False
 
@@ -483,7 +485,7 @@ class _Lockstep:
             self.vhat[good] = z[ok, None, :] - xb[ok, :, :2]
             self.fresh[good], self.ready[good] = True, False
         log_w = faded_log_weights(self.log_w[good], loglik[ok], self.t_s[good] - self.t_update[good],
-                                  self.settings.q_bank_memory_s)  # fmt: skip
+                                  self.settings.q_bank_memory_s, self.log_prior)  # fmt: skip
         y, s = z[ok] - self.x[good, :2], self.P[good, :2, :2] + r[ok]
         xs[good], ps[good], self.log_w[good] = xb[ok], pb[ok], log_w
         self.x[good, :n], self.P[good, :n, :n], self.accel_psd[good], _ = bank_mixture(xb[ok], pb[ok], log_w,
