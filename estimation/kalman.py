@@ -144,7 +144,7 @@ class TrackerSettings:
     q_bank_ratio: float = 4.0
     q_bank_unicycle: bool = True
     q_bank_noise_correlations: tuple[float, ...] = (0.0,)
-    q_bank_white_prior: float = 0.5
+    q_bank_white_prior: float = 0.95
     adaptive_q_predictions: str = "adapted"
     robust_update: str = "off"
     robust_huber_threshold: float = 3.0

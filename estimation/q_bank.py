@@ -29,6 +29,15 @@ reached it (README, "A bank of filters over q"). The filters are not mixed betwe
 unlike an IMM): each is an ordinary Kalman filter, so one that the data do not favour still tracks and can take the
 weight back when the motion changes.
 
+Members over the noise's colour (``q_bank_noise_correlations``): the likelihood above assumes white measurement
+noise, and on coloured noise its optimum q is not the one of least error (blue noise: too low on the unicycle;
+pink: far too high, its slow part taken for motion; README, "A bank over the noise's colour"). So the bank can
+also hold one set of members over q per assumed lag-1 correlation phi of an AR(1) noise (per axis
+v_k = phi v_(k-1) + xi_k), each updated by measurement differencing (:func:`coloured_noise_update`) with
+R / kappa(phi) (kappa: the R estimator's ``colour_ratios``, how much of an AR(1) noise's variance it sees), and
+weighed by the likelihood of its own, differenced, innovations: the likelihood then compares hypotheses about
+motion and noise together. White noise keeps a lasting prior ``q_bank_white_prior`` (:func:`bank_log_prior`).
+
 Every function here works on stacked arrays of U tracks x K members; the online tracker
 (:mod:`estimation.tracker`) and the offline lockstep filter (:mod:`estimation.trajectory_filter`) both call them, so
 the two give the same numbers.

@@ -9,7 +9,8 @@ literal eq. 15, ...). ``sdae-imm`` is the SDAE-tuned tracker whose tracks run th
 :mod:`estimation.imm` (``motion_model="imm"``; any tracker takes that setting too); ``sdae-aq`` the SDAE-tuned
 tracker whose tracks adapt their process noise (``adaptive_q="whiteness"``, :mod:`estimation.kalman`), ``sdae-bank``
 the same tracker with a bank of filters over q per track instead (``adaptive_q="bank"``, :mod:`estimation.q_bank`;
-its predicted paths ``adaptive_q_predictions="nominal-member"``, its update ``robust_update="huber"``), the default
+its predicted paths ``adaptive_q_predictions="nominal-member"``, its update ``robust_update="huber"``, its members
+over the noise's colour too, ``q_bank_noise_correlations=(-0.4, 0.0, 0.7)``), the default
 (``DEFAULT_ESTIMATOR``).
 Factories import their modules on first use, so listing names does not load torch.
 """
@@ -48,6 +49,11 @@ VARIANT_SETTINGS["sdae-bank"]["adaptive_q_predictions"] = "nominal-member"
 # and it updates with Huber's robust weight (README, "A robust update in the default"): offline it takes the heavy
 # tails and clutter to the hindsight limit or below; online the gate (d = 3.03) leaves it 3.0 < d < 3.03
 VARIANT_SETTINGS["sdae-bank"]["robust_update"] = "huber"
+# and its members assume white, blue-ish (phi = -0.4) or pink-ish (phi = 0.7) AR(1) measurement noise, white with
+# a lasting prior of 0.95 (README, "A bank over the noise's colour"): the likelihood then weighs the noise's colour
+# and the motion together, where white-noise members took pink noise's slow part for motion
+VARIANT_SETTINGS["sdae-bank"]["q_bank_noise_correlations"] = (-0.4, 0.0, 0.7)
+VARIANT_SETTINGS["sdae-bank"]["q_bank_white_prior"] = 0.95
 
 
 def network_r_name(name: str) -> str | None:

@@ -371,3 +371,20 @@ def test_bench_sdae_r_refuses_bad_input_in_one_line(argv, needle):
     run = subprocess.run([sys.executable, str(script), *argv], capture_output=True, text=True, timeout=120)
     assert run.returncode == 2 and run.stdout == ""
     assert needle in run.stderr.strip().splitlines()[-1] and "Traceback" not in run.stderr
+
+
+def test_the_sdae_measures_how_much_of_a_coloured_noise_it_sees():
+    from estimation.r_estimators import make_r_estimator
+    from estimation.sdae_r import _COLOUR_RATIOS
+
+    est = SdaeR().batched()
+    phis = np.array([-0.4, 0.0, 0.5, 0.8])
+    ratios = est.colour_ratios(phis)
+    assert ratios[1] == 1.0  # white noise is the reference
+    assert np.all(np.diff(ratios) < 0.0)  # the trend taken out of each window takes more of a slower noise
+    assert 1.05 < ratios[0] < 1.4 and 0.15 < ratios[3] < 0.4  # measured: 1.18 and 0.26 (README)
+    assert SdaeR().batched().colour_ratios(phis) is ratios  # measured once per process and settings
+    other = SdaeR(forgetting=0.8).batched().colour_ratios(phis)
+    assert other is not ratios and len(_COLOUR_RATIOS) >= 2
+    fixed = make_r_estimator("fixed").batched()
+    np.testing.assert_array_equal(fixed.colour_ratios(phis), np.ones(4))  # the nominal is the marginal variance
