@@ -7,7 +7,7 @@ Run: ``.venv/bin/python benchmarks/bench_tracker.py [--ticks 500] [--repeats 1] 
 ``adaptive_q="whiteness"``, and ``cv-aq-huber`` that with ``robust_update="huber"``: the settings of ``sdae-aq``;
 ``cv-bank`` the bank of filters over q, ``adaptive_q="bank"`` with ``adaptive_q_predictions="nominal-member"`` and
 ``robust_update="huber"``,
-the settings of ``sdae-bank``, the default).
+the settings of ``sdae-bank``, the default; ``cv-bank-white`` that bank with white-noise members only).
 
 Scenario: N obstacles in parallel lanes 3 m apart, each at its own constant velocity, detected every tick
 (0.1 s) with white noise of 0.05 m and in a shuffled order; the tracker (``fixed`` and ``sdae`` R, motion models
@@ -52,6 +52,8 @@ MODEL_SETTINGS = {
     "cv-aq": {"motion_model": "cv", "adaptive_q": "whiteness"},
     "cv-aq-huber": {"motion_model": "cv", "adaptive_q": "whiteness", "robust_update": "huber"},
     "cv-bank": {"motion_model": "cv", **VARIANT_SETTINGS["sdae-bank"]},  # the default's settings
+    # the default's bank with white-noise members only (the default before 2026-12-24's colour members)
+    "cv-bank-white": {"motion_model": "cv", **VARIANT_SETTINGS["sdae-bank"], "q_bank_noise_correlations": (0.0,)},
 }
 
 
