@@ -201,6 +201,20 @@ def test_the_selection_script_has_huber_rows_and_every_benchmark_cell():
     assert sel.main(["--huber", "x"]) == 2
 
 
+def test_the_selection_script_has_colour_rows_and_the_default_is_one_of_them(capsys):
+    from benchmarks import select_adaptive_q as sel
+    from estimation.registry import VARIANT_SETTINGS
+
+    white, chosen = sel.colour_rows(["0", "-0.4/0/0.7@0.95"])
+    assert TrackerSettings(**dict(white.tracker_overrides)).q_bank_noise_correlations == (0.0,)
+    assert chosen.key == "col-0.4/0/0.7@0.95"
+    assert TrackerSettings(**dict(chosen.tracker_overrides)) == TrackerSettings(
+        **{k: v for k, v in VARIANT_SETTINGS["sdae-bank"].items() if k != "adaptive_q_predictions"})  # fmt: skip
+    for spec in ("0.5", "0/1.5", "0/0.5@0", "0/0.5@x", "a/b"):
+        assert sel.main(["--colours", spec]) == 2
+        assert len(capsys.readouterr().err.strip().splitlines()) == 1
+
+
 def test_bank_bounds_from_a_toml_list_are_a_tuple_of_floats():
     s = TrackerSettings(adaptive_q="bank", q_bank_factors=[1 / 64, 4])
     assert s.q_bank_factors == (1 / 64, 4.0) and isinstance(s.q_bank_factors[1], float)
