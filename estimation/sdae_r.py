@@ -648,50 +648,61 @@ class BatchSdaeR(_BatchWindowedR):
         return out
 
     def colour_ratios(self, phis: np.ndarray) -> np.ndarray:
-        """Measured, not assumed: the SDAE's calibrated R of AR(1) noise of each phi over that of white noise.
+        """Measured, not assumed: this estimator's mean R on AR(1) noise of each phi over its mean R on white noise.
 
         The network sees each window with its trend (mean or curve) taken out, so of coloured noise it sees mostly
-        the high frequencies: of AR(1) noise of phi = 0.7 about a third of the variance, of phi = -0.4 about 1.2
-        times it (1/f noise on straight lines, R / sigma^2: 0.42 for pink, 1.35 for blue, 0.02 for brown).
-        Measured once per process and network (:func:`_colour_ratio_table`) on the reference network; the
-        forgetting average, the precision correction and the prior are left out (the first two are the same for
-        every colour, the prior at the true nominal shrinks the ratio towards 1 by about a tenth in log).
+        the high frequencies: of AR(1) noise of phi = 0.7 about 0.37 of the variance, of phi = -0.4 about 1.16
+        times it (1/f noise: R / sigma^2 0.42 for pink, 1.35 for blue, 0.02 for brown on straight lines).
+        Measured once per process and settings (:func:`_colour_ratio_table`, 0.1-0.3 s) on standing targets at the
+        reference period with the nominal sigma the true one, through the estimator itself (its forgetting
+        average, precision correction and prior at the nominal included: the R the members are given).
         """
-        return _colour_ratio_table(self.networks, tuple(float(v) for v in np.asarray(phis).tolist()))
+        key = (self.forgetting, self.prior_weight, self.isotropic, self.floor_m2, self.min_noise_share,
+               self.precision_correction)  # fmt: skip
+        return _colour_ratio_table(self.networks, key, tuple(float(v) for v in np.asarray(phis).tolist()))
 
 
-#: colour-ratio windows per phi, their sigma [m] and the generator's seed (fixed: the same table in every process)
-COLOUR_RATIO_WINDOWS = 4000
+#: colour-ratio series: tracks per phi, samples, their sigma [m], the first sample averaged (windows full, prior
+#: settled) and the generator's seed (fixed: the same table in every process)
+COLOUR_RATIO_SERIES = 16
+COLOUR_RATIO_SAMPLES = 160
 COLOUR_RATIO_SIGMA_M = 0.1
+COLOUR_RATIO_FROM = 50
 COLOUR_RATIO_SEED = 20261224
 _COLOUR_RATIOS: dict[tuple, tuple[PeriodNetworks, np.ndarray]] = {}
 
 
-def _colour_ratio_table(networks: PeriodNetworks, phis: tuple[float, ...]) -> np.ndarray:
-    """:meth:`BatchSdaeR.colour_ratios` of ``networks`` (cached per networks object and phis).
-
-    Per phi, independent stationary windows of unit AR(1) noise per axis times the sigma, through the reference
-    network in one batch; the mean squared residual over all of them inverted through the calibration curve, over
-    that of white noise.
-    """
-    cached = _COLOUR_RATIOS.get((id(networks), phis))
+def _colour_ratio_table(networks: PeriodNetworks, key: tuple, phis: tuple[float, ...]) -> np.ndarray:
+    """:meth:`BatchSdaeR.colour_ratios` of the estimator with ``networks`` and settings ``key`` (cached)."""
+    cached = _COLOUR_RATIOS.get((id(networks), key, phis))
     if cached is not None and cached[0] is networks:
         return cached[1]
-    denoiser = networks.reference
-    n, w = COLOUR_RATIO_WINDOWS, denoiser.window
+    values = (0.0, *phis)  # white first: the reference
+    n, m = COLOUR_RATIO_SERIES, len(values)
     rng = np.random.default_rng(COLOUR_RATIO_SEED)
-    log_var = []
-    for phi in (0.0, *phis):  # white first: the reference
-        xi = rng.standard_normal((n, w, 2))
-        v = np.empty_like(xi)
-        v[:, 0] = xi[:, 0]
-        for k in range(1, w):  # stationary from the first sample
-            v[:, k] = phi * v[:, k - 1] + math.sqrt(1.0 - phi**2) * xi[:, k]
-        d = denoiser.residual_batch(COLOUR_RATIO_SIGMA_M * v)
-        log_var.append(denoiser.log_variance_and_weight(float(np.mean(d * d)), 0.0)[0])
-    ratios = np.exp(np.array(log_var[1:]) - log_var[0])
-    ratios[np.asarray(phis) == 0.0] = 1.0  # exactly (the same draw would give 1 only up to rounding)
-    _COLOUR_RATIOS[(id(networks), phis)] = (networks, ratios)
+    phi = np.repeat(np.asarray(values), n)[:, None]
+    xi = rng.standard_normal((COLOUR_RATIO_SAMPLES, n * m, 2))
+    v = np.empty_like(xi)
+    v[0] = xi[0]
+    for k in range(1, COLOUR_RATIO_SAMPLES):  # unit-variance AR(1) per axis, stationary from the first sample
+        v[k] = phi * v[k - 1] + np.sqrt(1.0 - phi**2) * xi[k]
+    est = BatchSdaeR(networks, *key)
+    est.reset(n * m)
+    rows = np.arange(n * m)
+    sigma = COLOUR_RATIO_SIGMA_M
+    nominal = np.full(n * m, sigma)
+    hph = np.zeros((n * m, 2, 2))
+    total = np.zeros(n * m)
+    dt = networks.reference.sample_period_s
+    for k in range(COLOUR_RATIO_SAMPLES):
+        z = sigma * v[k]
+        r = est.estimate(rows, BatchRContext(np.full(n * m, k * dt), z, z, hph, nominal))
+        if k >= COLOUR_RATIO_FROM:
+            total += r[:, 0, 0] + r[:, 1, 1]
+    means = total.reshape(m, n).mean(axis=1)
+    ratios = means[1:] / means[0]
+    ratios[np.asarray(phis) == 0.0] = 1.0  # by definition (not the sampling error's 2 %)
+    _COLOUR_RATIOS[(id(networks), key, phis)] = (networks, ratios)
     return ratios
 
 
