@@ -326,12 +326,10 @@ class EkfTracker(ObstacleEstimator):
             self._fresh[slots] = False
         if cv.size and self._bank:  # every member by its own q, the track the mixture (weights unchanged)
             q = np.broadcast_to(self._bank_q, (len(cv), len(self._bank_q)))
-            if self._coloured:
-                xb, pb, self._fph[cv, :, :4], self._hph[cv] = bank_predict(
-                    self._xb[cv], self._Pb[cv], t - self._t[cv], q, memory=True
-                )
-            else:
-                xb, pb = bank_predict(self._xb[cv], self._Pb[cv], t - self._t[cv], q)
+            out = bank_predict(self._xb[cv], self._Pb[cv], t - self._t[cv], q, memory=self._coloured)
+            xb, pb = out[:2]
+            if self._coloured:  # F P H^T, H P H^T of the posteriors just predicted, for the differenced update
+                self._fph[cv, :, :4], self._hph[cv] = out[2:]
             self._xb[cv], self._Pb[cv] = xb, pb
             self.x[cv, :4, 0], self.P[cv, :4, :4], self._q_psd[cv], _ = bank_mixture(xb, pb, self._log_w[cv], q)
         elif cv.size:

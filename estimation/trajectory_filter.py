@@ -396,13 +396,11 @@ class _Lockstep:
         if self.bank and self.coloured:  # the filters updated at their last sample difference at this one
             self.ready[idx] = self.fresh[idx]
             self.fresh[idx] = False
-        if cv.size and self.bank and self.coloured:
-            self.xb[cv], self.pb[cv], self.fph[cv, :, :4], self.hph[cv] = bank_predict(
-                self.xb[cv], self.pb[cv], dt_cv, self.bank_q[cv], memory=True)  # fmt: skip
-            self.x[cv, :4], self.P[cv, :4, :4], self.accel_psd[cv], _ = bank_mixture(
-                self.xb[cv], self.pb[cv], self.log_w[cv], self.bank_q[cv])  # fmt: skip
-        elif cv.size and self.bank:
-            self.xb[cv], self.pb[cv] = bank_predict(self.xb[cv], self.pb[cv], dt_cv, self.bank_q[cv])
+        if cv.size and self.bank:
+            out = bank_predict(self.xb[cv], self.pb[cv], dt_cv, self.bank_q[cv], memory=self.coloured)
+            self.xb[cv], self.pb[cv] = out[:2]
+            if self.coloured:  # F P H^T, H P H^T of the posteriors just predicted, for the differenced update
+                self.fph[cv, :, :4], self.hph[cv] = out[2:]
             self.x[cv, :4], self.P[cv, :4, :4], self.accel_psd[cv], _ = bank_mixture(
                 self.xb[cv], self.pb[cv], self.log_w[cv], self.bank_q[cv])  # fmt: skip
         elif cv.size:
@@ -410,12 +408,11 @@ class _Lockstep:
                                                              self._psd(self.accel_psd, cv))  # fmt: skip
         if uni.any() and self.bank_uni:
             un = idx[uni]
+            out = bank_unicycle_predict(self.xu[un], self.pu[un], dt[uni], self.bank_q[un], self.bank_yaw_q[un],
+                                        memory=self.coloured)  # fmt: skip
+            self.xu[un], self.pu[un] = out[:2]
             if self.coloured:
-                self.xu[un], self.pu[un], self.fph[un], self.hph[un] = bank_unicycle_predict(
-                    self.xu[un], self.pu[un], dt[uni], self.bank_q[un], self.bank_yaw_q[un], memory=True)  # fmt: skip
-            else:
-                self.xu[un], self.pu[un] = bank_unicycle_predict(self.xu[un], self.pu[un], dt[uni], self.bank_q[un],
-                                                                 self.bank_yaw_q[un])  # fmt: skip
+                self.fph[un], self.hph[un] = out[2:]
             self.x[un], self.P[un], _, _ = bank_mixture(self.xu[un], self.pu[un], self.log_w[un], self.bank_q[un])
         elif uni.any():
             un = idx[uni]
