@@ -681,27 +681,30 @@ def _colour_ratio_table(networks: PeriodNetworks, key: tuple, phis: tuple[float,
     n, m = COLOUR_RATIO_SERIES, len(values)
     rng = np.random.default_rng(COLOUR_RATIO_SEED)
     phi = np.repeat(np.asarray(values), n)[:, None]
-    xi = rng.standard_normal((COLOUR_RATIO_SAMPLES, n * m, 2))
+    xi = rng.standard_normal((COLOUR_RATIO_SAMPLES, n * m, 2))  # drawn for every group: the same numbers as ever
+    # the groups of phi = 0 after the reference are 1 by definition: only the reference and the others are run
+    run = np.repeat(np.r_[True, np.asarray(phis) != 0.0], n)
+    phi, xi = phi[run], xi[:, run]
     v = np.empty_like(xi)
     v[0] = xi[0]
     for k in range(1, COLOUR_RATIO_SAMPLES):  # unit-variance AR(1) per axis, stationary from the first sample
         v[k] = phi * v[k - 1] + np.sqrt(1.0 - phi**2) * xi[k]
     est = BatchSdaeR(networks, *key)
-    est.reset(n * m)
-    rows = np.arange(n * m)
+    rows = np.arange(len(phi))
+    est.reset(len(rows))
     sigma = COLOUR_RATIO_SIGMA_M
-    nominal = np.full(n * m, sigma)
-    hph = np.zeros((n * m, 2, 2))
-    total = np.zeros(n * m)
+    nominal = np.full(len(rows), sigma)
+    hph = np.zeros((len(rows), 2, 2))
+    total = np.zeros(len(rows))
     dt = networks.reference.sample_period_s
     for k in range(COLOUR_RATIO_SAMPLES):
         z = sigma * v[k]
-        r = est.estimate(rows, BatchRContext(np.full(n * m, k * dt), z, z, hph, nominal))
+        r = est.estimate(rows, BatchRContext(np.full(len(rows), k * dt), z, z, hph, nominal))
         if k >= COLOUR_RATIO_FROM:
             total += r[:, 0, 0] + r[:, 1, 1]
-    means = total.reshape(m, n).mean(axis=1)
-    ratios = means[1:] / means[0]
-    ratios[np.asarray(phis) == 0.0] = 1.0  # by definition (not the sampling error's 2 %)
+    means = total.reshape(-1, n).mean(axis=1)
+    ratios = np.ones(len(phis))
+    ratios[np.asarray(phis) != 0.0] = means[1:] / means[0]
     _COLOUR_RATIOS[(id(networks), key, phis)] = (networks, ratios)
     return ratios
 

@@ -382,7 +382,7 @@ def test_the_sdae_measures_how_much_of_a_coloured_noise_it_sees():
     ratios = est.colour_ratios(phis)
     assert ratios[1] == 1.0  # white noise is the reference
     assert np.all(np.diff(ratios) < 0.0)  # the trend taken out of each window takes more of a slower noise
-    assert 1.05 < ratios[0] < 1.4 and 0.15 < ratios[3] < 0.4  # measured: 1.18 and 0.26 (README)
+    assert 1.05 < ratios[0] < 1.4 and 0.15 < ratios[3] < 0.4  # measured: 1.11 and 0.25 (README)
     assert SdaeR().batched().colour_ratios(phis) is ratios  # measured once per process and settings
     assert SdaeR(forgetting=0.8).batched().colour_ratios(phis) is not ratios
     _COLOUR_RATIOS.clear()
