@@ -17,7 +17,9 @@ HIGH), ``q_bank_memory_s`` = MEMORY, ``q_bank_ratio`` = RATIO, default 2; LOW an
 default ``sdae-bank`` with the Huber threshold C (``off``: no robust update; how the default's robust update was
 chosen, with ``--groups bench,eth04,eth --huber off,2.5,3,3.5``: every cell kind of the benchmark), and each
 ``--colours`` entry A/B/C the default ``sdae-bank`` whose members assume those lag-1 correlations of the noise
-(``q_bank_noise_correlations``; how they were chosen),
+(``q_bank_noise_correlations``; how they were chosen), and each ``--nominal-weights`` entry W the default
+``sdae-bank`` whose member at q0 keeps a prior W times each other member's (``q_bank_nominal_weight``; W@LOW
+also with the lowest member at LOW q0),
 run beside ``fixed``, ``sdae``, ``sdae-aq``, ``sdae-bank`` (the default) and ``hindsight`` through the tracking
 harness's ``run_cell``. Prints, per cell, RMSE / hindsight RMSE of every row; then per row the geometric mean over
 the cells, the cells more than 5 % above hindsight and more than 2 % above ``fixed`` (issue 7's bars), the worst
@@ -91,6 +93,25 @@ def colour_rows(grids: list[str]) -> list:
         if prior:
             overrides += (("q_bank_white_prior", float(prior)),)
         rows.append(th.EstimatorRow(f"col{text}", f"col{text}", "sdae", tracker_overrides=overrides))
+    return rows
+
+
+def nominal_rows(specs: list[str]) -> list:
+    """One default ``sdae-bank`` row per W[@LOW]: the member at q0 has the lasting prior weight W over each other
+    member (``q_bank_nominal_weight``), and the bank's lowest member is LOW q0 (a fraction such as 1/65536; the
+    default's when left out), keyed ``nom<W>[@<LOW>]``."""
+    from fractions import Fraction
+
+    rows = []
+    for spec in specs:
+        weight, _, low = spec.partition("@")
+        low, _, decades = low.partition("~")
+        overrides = (*th.BANK_OVERRIDES, ("q_bank_nominal_weight", float(weight)))
+        if decades:
+            overrides += (("q_bank_prior_decades", float(decades)),)
+        if low:
+            overrides += (("q_bank_factors", (float(Fraction(low)), TrackerSettings().q_bank_factors[1])),)
+        rows.append(th.EstimatorRow(f"nom{spec}", f"nom{spec}", "sdae", tracker_overrides=overrides))
     return rows
 
 
@@ -193,6 +214,9 @@ def main(argv: list[str] | None = None) -> int:
         help="default-bank rows assuming these lag-1 noise correlations, each "
         "A/B/C[@P] (comma-separated; e.g. 0,-0.4/0/0.5/0.8@0.75; P: the prior of white noise)",
     )
+    ap.add_argument("--nominal-weights", default="", help="default-bank rows W[@LOW] whose member at q0 has the "
+                    "lasting prior weight W over each other member and whose lowest member is LOW q0 (comma-separated; "
+                    "e.g. 2,4@1/65536)")  # fmt: skip
     ap.add_argument("--groups", default=",".join(GROUPS[:4]), help=f"cell groups, of {', '.join(GROUPS)}")
     ap.add_argument("--seeds", default="100:8", help="simulated seeds START:COUNT (the report uses 0-19)")
     ap.add_argument("--eth-tracks", type=int, default=80, help="selection ETH/UCY tracks per experiment")
@@ -207,14 +231,15 @@ def main(argv: list[str] | None = None) -> int:
         banks = bank_rows([b.strip() for b in args.banks.split(",") if b.strip()])
         banks += huber_rows([h.strip() for h in args.huber.split(",") if h.strip()])
         banks += colour_rows([c.strip() for c in args.colours.split(",") if c.strip()])
+        banks += nominal_rows([w.strip() for w in args.nominal_weights.split(",") if w.strip()])
         for row in banks:  # a bad bound or memory is refused here, not in a worker
             TrackerSettings(**dict(row.tracker_overrides))
-    except (ValueError, ZeroDivisionError):
+    except (ValueError, ZeroDivisionError, TypeError):
         unknown = unknown or ["a number"]
     if unknown or not groups:
         print(f"select_adaptive_q: unknown or missing group or number: {', '.join(unknown) or '(none)'}; groups are "
               f"{', '.join(GROUPS)}, --seeds START:COUNT, --banks LOW:HIGH:MEMORY[:RATIO],..., --huber C,..., "
-              f"--colours A/B,...",
+              f"--colours A/B,..., --nominal-weights W[@LOW],...",
               file=sys.stderr)  # fmt: skip
         return 2
     if min(seeds, default=0) < 20:

@@ -58,9 +58,10 @@ from estimation.trajectory_filter import (
     filter_trajectory,
 )
 
-LOG10_Q_GRID = (-3.0, -1.5, 0.0, 1.5)  # coarse grid of log10 q [log10 m^2/s^3]
+LOG10_Q_GRID = (-6.0, -3.0, -1.5, 0.0, 1.5)  # coarse grid of log10 q [log10 m^2/s^3]
 LOG10_SCALE_GRID = (-0.5, 0.0, 0.5)  # coarse grid of log10 s (R sigma / nominal sigma) [-]
-LOG10_Q_BOUNDS = (-4.0, 2.0)  # search bounds of log10 q [log10 m^2/s^3]
+LOG10_Q_BOUNDS = (-8.0, 2.0)  # search bounds of log10 q [log10 m^2/s^3] (-4 until 2026-12-24: above the optimum of
+# noise-free straight lines and circles, which an online bank with members below 1e-4 then beat)
 LOG10_SCALE_BOUNDS = (-1.0, 1.0)  # search bounds of log10 s [-]
 REFINE_FATOL_M = 1e-6  # Nelder-Mead's absolute tolerance on the RMSE [m]
 KEY_DECIMALS = 12  # a point is evaluated (and remembered) at its coordinates rounded to this many decimals [-]

@@ -99,6 +99,10 @@ class TrackerSettings:
             by measurement differencing, :mod:`estimation.q_bank`); 0 is white noise and must be among them [-].
         q_bank_white_prior: prior probability of white noise among the ``q_bank_noise_correlations`` (the others
             share the rest equally); a lasting prior, the members' log-weights keep its log under the fading [-].
+        q_bank_nominal_weight: lasting prior weight of the ``"bank"``'s member at q0 (per noise correlation) over each
+            other member's; 1: all equally probable [-].
+        q_bank_prior_decades: standard deviation of the ``"bank"``'s lasting prior over log10 (q / q0), a Gaussian
+            (per noise correlation; 0: flat over the members) [decades].
         q_bank_memory_s: time constant of the fading of the members' log-likelihoods in the ``"bank"`` [s].
         adaptive_q_predictions: the q of an adaptive track's predicted paths (``predict_paths``, the planner's
             input): ``"adapted"``, the track's own (adapted, or the bank's weighted) q; or ``"nominal"``,
@@ -145,6 +149,8 @@ class TrackerSettings:
     q_bank_unicycle: bool = True
     q_bank_noise_correlations: tuple[float, ...] = (0.0,)
     q_bank_white_prior: float = 0.95
+    q_bank_nominal_weight: float = 1.0
+    q_bank_prior_decades: float = 0.0
     adaptive_q_predictions: str = "adapted"
     robust_update: str = "off"
     robust_huber_threshold: float = 3.0
@@ -206,6 +212,11 @@ class TrackerSettings:
         if not 0.0 < self.q_bank_white_prior <= 1.0 or (self.q_bank_white_prior == 1.0 and len(phis) > 1):
             raise ValueError(f"q_bank_white_prior: need 0 < p < 1 (or 1 with white noise alone), got "
                              f"{self.q_bank_white_prior}")  # fmt: skip
+        if not (math.isfinite(self.q_bank_nominal_weight) and self.q_bank_nominal_weight > 0.0):
+            raise ValueError(f"q_bank_nominal_weight: need a finite weight > 0, got {self.q_bank_nominal_weight}")
+        if not (math.isfinite(self.q_bank_prior_decades) and self.q_bank_prior_decades >= 0.0):
+            raise ValueError(f"q_bank_prior_decades: need a finite width >= 0 (0: a flat prior), got "
+                             f"{self.q_bank_prior_decades}")  # fmt: skip
         steps_to_q0 = -math.log(lo) / math.log(self.q_bank_ratio)  # the member at q0 is this many ratios above lo
         if self.adaptive_q_predictions not in ADAPTIVE_Q_PREDICTIONS:
             raise ValueError(f"adaptive_q_predictions must be one of {ADAPTIVE_Q_PREDICTIONS}, "

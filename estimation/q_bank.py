@@ -36,7 +36,8 @@ also hold one set of members over q per assumed lag-1 correlation phi of an AR(1
 v_k = phi v_(k-1) + xi_k), each updated by measurement differencing (:func:`coloured_noise_update`) with
 R / kappa(phi) (kappa: the R estimator's ``colour_ratios``, how much of an AR(1) noise's variance it sees), and
 weighed by the likelihood of its own, differenced, innovations: the likelihood then compares hypotheses about
-motion and noise together. White noise keeps a lasting prior ``q_bank_white_prior`` (:func:`bank_log_prior`).
+motion and noise together. White noise keeps a lasting prior ``q_bank_white_prior``, and q one around q0
+(``q_bank_prior_decades``, ``q_bank_nominal_weight``; :func:`bank_log_prior`).
 
 Every function here works on stacked arrays of U tracks x K members; the online tracker
 (:mod:`estimation.tracker`) and the offline lockstep filter (:mod:`estimation.trajectory_filter`) both call them, so
@@ -70,19 +71,36 @@ def bank_members(settings) -> tuple[np.ndarray, np.ndarray]:
     return np.tile(factors, len(phis)), np.repeat(phis, len(factors))
 
 
-def bank_log_prior(settings, phis: np.ndarray) -> np.ndarray:
-    """Each member's log prior weight (M,): zeros when every member assumes white noise (the bank as before).
+def bank_log_prior(settings) -> np.ndarray | None:
+    """The log of each member's lasting prior probability (M,) (:func:`bank_members`' order), or ``None``.
 
-    Otherwise white noise has the prior ``q_bank_white_prior``, every other correlation an equal share of the rest,
-    each spread evenly over its members.
+    ``None`` where every member has the same prior (the bank as before: white noise alone, ``q_bank_nominal_weight``
+    1 and ``q_bank_prior_decades`` 0).
+
+    White noise has the prior ``q_bank_white_prior``, every other correlation an equal share of the rest. Within one
+    correlation the members' prior over q is a Gaussian in log10 (q / q0) of standard deviation
+    ``q_bank_prior_decades`` (flat when 0), and the member nearest q0 has ``q_bank_nominal_weight`` times the
+    prior it would have.
     """
-    phis = np.asarray(phis, dtype=float)
+    factors, phis = bank_members(settings)
     values = settings.q_bank_noise_correlations
-    if len(values) == 1:
-        return np.zeros(len(phis))
-    white = settings.q_bank_white_prior
-    per_value = np.where(phis == 0.0, white, (1.0 - white) / (len(values) - 1))
-    return np.log(per_value / (len(phis) / len(values)))
+    weight, decades = settings.q_bank_nominal_weight, settings.q_bank_prior_decades
+    if len(values) == 1 and weight == 1.0 and decades == 0.0:
+        return None
+    k = len(phis) // len(values)  # members per correlation
+    per_value = np.ones(len(phis))
+    if len(values) > 1:
+        white = settings.q_bank_white_prior
+        per_value = np.where(phis == 0.0, white, (1.0 - white) / (len(values) - 1))
+    if weight == 1.0 and decades == 0.0:
+        return np.log(per_value / k)
+    distance = np.abs(np.log(factors)).reshape(len(values), k)
+    nominal = (distance == distance.min(axis=1, keepdims=True)).reshape(-1)
+    share = np.where(nominal, weight, 1.0)
+    if decades > 0.0:
+        share = share * np.exp(-0.5 * (np.log10(factors) / decades) ** 2)
+    share = share.reshape(len(values), k)
+    return np.log(per_value * (share / share.sum(axis=1, keepdims=True)).reshape(-1))
 
 
 def nominal_member(factors: np.ndarray, phis: np.ndarray) -> int:

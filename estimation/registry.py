@@ -54,6 +54,12 @@ VARIANT_SETTINGS["sdae-bank"]["robust_update"] = "huber"
 # and the motion together, where white-noise members took pink noise's slow part for motion
 VARIANT_SETTINGS["sdae-bank"]["q_bank_noise_correlations"] = (-0.4, 0.0, 0.7)
 VARIANT_SETTINGS["sdae-bank"]["q_bank_white_prior"] = 0.95
+# and its members reach down to q0 / 2^20 (nearly constant velocity: noise-free straight lines and circles need
+# them), under a lasting prior over q, Gaussian in log10 (q / q0) with 2.5 decades of spread and twice the weight at
+# q0, so that the low members take weight only on long evidence (README, "A bank that reaches constant velocity")
+VARIANT_SETTINGS["sdae-bank"]["q_bank_factors"] = (2.0**-20, 4.0)
+VARIANT_SETTINGS["sdae-bank"]["q_bank_prior_decades"] = 2.5
+VARIANT_SETTINGS["sdae-bank"]["q_bank_nominal_weight"] = 2.0
 
 
 def network_r_name(name: str) -> str | None:

@@ -225,7 +225,7 @@ class EkfTracker(ObstacleEstimator):
         # of the last posterior; fresh: updated at its last tick, ready: at the tick being updated)
         self._coloured = self._bank and bool(np.any(self._bank_phi != 0.0))
         kc = k if self._coloured else 0
-        self._log_prior = bank_log_prior(s, self._bank_phi) if self._coloured else None
+        self._log_prior = bank_log_prior(s) if self._bank else None
         self._vhat, self._fph, self._hph = np.zeros((n, kc, 2)), np.zeros((n, kc, 5, 2)), np.zeros((n, kc, 2, 2))
         self._fresh, self._ready = np.zeros(n, dtype=bool), np.zeros(n, dtype=bool)
         self._xb, self._Pb, self._log_w = np.zeros((n, k, 4)), np.zeros((n, k, 4, 4)), np.zeros((n, k))

@@ -347,7 +347,7 @@ class _Lockstep:
             # last sample (fresh) and so at the step being updated (ready): coloured_noise_update differences then
             self.coloured = bool(np.any(self.bank_phi != 0.0))
             self.r_scale = None  # (K,) set at the first update, from the R estimator (update)
-            self.log_prior = bank_log_prior(settings, self.bank_phi) if self.coloured else None
+            self.log_prior = bank_log_prior(settings)
             kc = k if self.coloured else 0
             self.vhat, self.fph, self.hph = np.zeros((n, kc, 2)), np.zeros((n, kc, 5, 2)), np.zeros((n, kc, 2, 2))
             self.fresh, self.ready = np.zeros(n, dtype=bool), np.zeros(n, dtype=bool)

@@ -161,8 +161,9 @@ def _plain_search(times, z, truth, model, nominal, tracker, settings):
     base = (math.log10(tracker.accel_psd_m2ps3), 0.0)
     starts = [base] + [(lq, ls) for lq in settings.log10_q_grid for ls in settings.log10_scale_grid]
     best = np.array(min(starts, key=run))
-    simplex = np.clip([best, best + [0.75, 0.0], best + [0.0, 0.25]], [-4.0, -1.0], [2.0, 1.0])
-    optimize.minimize(run, best, method="Nelder-Mead", bounds=BOUNDS,
+    bounds = (settings.log10_q_bounds, settings.log10_scale_bounds)
+    simplex = np.clip([best, best + [0.75, 0.0], best + [0.0, 0.25]], *np.transpose(bounds))
+    optimize.minimize(run, best, method="Nelder-Mead", bounds=bounds,
                       options={"maxfev": settings.refine_evaluations, "xatol": settings.refine_xatol, "fatol": 1e-6,
                                "initial_simplex": simplex})  # fmt: skip
     (lq, ls), (_, flt) = min(cache.items(), key=lambda item: item[1][0])

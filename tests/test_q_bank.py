@@ -175,8 +175,8 @@ def test_the_selection_script_runs_bank_rows_and_the_default_is_one_of_them(caps
     from benchmarks import select_adaptive_q as sel
     from estimation.registry import VARIANT_SETTINGS
 
-    (row,) = sel.bank_rows(["1/4096:4:10:4"])
-    assert row.key == "bank1/4096-4-10s-x4" and row.r_name == "sdae"
+    (row,) = sel.bank_rows(["1/1048576:4:10:4"])
+    assert row.key == "bank1/1048576-4-10s-x4" and row.r_name == "sdae"
     # the same filter (the selection scores tracking; the registered variant also sets how the planner's paths are made)
     chosen = replace(TrackerSettings(), **dict(row.tracker_overrides), adaptive_q_predictions="nominal-member")
     assert chosen == TrackerSettings(**VARIANT_SETTINGS["sdae-bank"])
@@ -478,3 +478,75 @@ def test_noise_correlations_from_a_toml_list_are_a_tuple_and_the_nominal_member_
     tracker = EkfTracker(s)
     m = tracker._nominal_member
     assert tracker._bank_phi[m] == 0.0 and tracker._bank_q[m] == s.accel_psd_m2ps3
+
+
+def test_the_nominal_weight_is_a_lasting_prior_on_the_q0_member_of_each_correlation():
+    from estimation.q_bank import bank_log_prior, bank_members
+
+    assert bank_log_prior(TrackerSettings(adaptive_q="bank")) is None  # equal priors: the bank as before
+    s = TrackerSettings(adaptive_q="bank", q_bank_nominal_weight=4.0)
+    factors, _ = bank_members(s)
+    p = np.exp(bank_log_prior(s))
+    k = len(factors)
+    np.testing.assert_allclose(p.sum(), 1.0)
+    np.testing.assert_allclose(p[factors == 1.0], 4.0 / (4.0 + k - 1.0))
+    np.testing.assert_allclose(p[factors != 1.0], 1.0 / (4.0 + k - 1.0))
+    s = TrackerSettings(adaptive_q="bank", q_bank_noise_correlations=(-0.4, 0.0, 0.7), q_bank_nominal_weight=3.0)
+    factors, phis = bank_members(s)
+    p = np.exp(bank_log_prior(s))
+    np.testing.assert_allclose(p.sum(), 1.0)
+    np.testing.assert_allclose(p[phis == 0.0].sum(), s.q_bank_white_prior)
+    for phi in (-0.4, 0.0, 0.7):
+        block = p[phis == phi]
+        np.testing.assert_allclose(block[factors[phis == phi] == 1.0] / block[factors[phis == phi] == 4.0], 3.0)
+    white_prior_alone = np.exp(bank_log_prior(replace(s, q_bank_nominal_weight=1.0)))
+    np.testing.assert_allclose(white_prior_alone[phis == 0.0], s.q_bank_white_prior / k)
+
+
+@pytest.mark.parametrize("model", ["cv", "unicycle"])
+def test_the_tracker_with_a_nominal_weight_filters_as_the_offline_filter_and_leans_to_q0(model):
+    t = 0.1 * np.arange(60)
+    z = noisy(np.column_stack([3.0 * np.sin(0.5 * t), 0.9 * t]), 11)
+    weights = {}
+    for w in (1.0, 8.0):
+        s = TrackerSettings(adaptive_q="bank", motion_model=model, q_bank_nominal_weight=w)
+        tracker = EkfTracker(s)
+        for k in range(len(t)):
+            tracks = tracker.step(EstimatorInput(float(t[k]), z[k][None], np.zeros(2), SIGMA_M))
+            assert tracker._order == [0]  # one track throughout, as the offline filter's
+        offline = filter_trajectory(t, z, model, settings=s, nominal_sigma_m=SIGMA_M)
+        np.testing.assert_allclose(tracks[0].position_m, offline.x[-1, :2], rtol=1e-9, atol=1e-12)
+        np.testing.assert_allclose(tracks[0].covariance, offline.P[-1], rtol=1e-9, atol=1e-15)
+        log_w = tracker._log_w[tracker._order[0]]
+        weights[w] = float(np.exp(log_w[tracker._nominal_member] - np.logaddexp.reduce(log_w)))
+    assert weights[8.0] > weights[1.0]
+
+
+@pytest.mark.parametrize("weight", [0.0, -1.0, float("nan"), float("inf")])
+def test_a_bad_nominal_weight_raises(weight):
+    with pytest.raises(ValueError, match="q_bank_nominal_weight"):
+        TrackerSettings(adaptive_q="bank", q_bank_nominal_weight=weight)
+
+
+def test_the_selection_script_has_nominal_weight_rows():
+    from benchmarks import select_adaptive_q as sel
+
+    (row,) = sel.nominal_rows(["4"])
+    assert row.key == "nom4" and TrackerSettings(**dict(row.tracker_overrides)).q_bank_nominal_weight == 4.0
+    assert sel.main(["--nominal-weights", "0"]) == 2
+
+
+def test_the_prior_over_q_is_a_gaussian_in_decades_around_q0():
+    from estimation.q_bank import bank_log_prior, bank_members
+
+    s = TrackerSettings(adaptive_q="bank", q_bank_prior_decades=1.5)
+    factors, _ = bank_members(s)
+    p = np.exp(bank_log_prior(s))
+    expected = np.exp(-0.5 * (np.log10(factors) / 1.5) ** 2)
+    np.testing.assert_allclose(p, expected / expected.sum())
+    both = np.exp(bank_log_prior(replace(s, q_bank_nominal_weight=2.0)))
+    expected[factors == 1.0] *= 2.0
+    np.testing.assert_allclose(both, expected / expected.sum())
+    for bad in (-1.0, float("nan"), float("inf")):
+        with pytest.raises(ValueError, match="q_bank_prior_decades"):
+            TrackerSettings(adaptive_q="bank", q_bank_prior_decades=bad)
