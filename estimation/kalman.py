@@ -89,7 +89,8 @@ class TrackerSettings:
             lag-1 correlation of one [-].
         q_bank_factors: the lowest and highest q of the ``"bank"`` members, as multiples of ``accel_psd_m2ps3``;
             the members lie a factor ``q_bank_ratio`` apart between them [-] (chosen on selection cells, see the
-            README).
+            README; the registered ``sdae-bank`` reaches down to 2^-20 under a prior over q,
+            ``estimation.registry.VARIANT_SETTINGS``).
         q_bank_ratio: the factor between neighbouring members' q in the ``"bank"`` [-].
         q_bank_unicycle: whether a unicycle track keeps its ``"bank"`` after its CV start (each member converted to
             the unicycle EKF, both PSDs scaled by its factor); ``False``: the bank's mixture becomes one unicycle

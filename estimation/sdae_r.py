@@ -653,18 +653,25 @@ class BatchSdaeR(_BatchWindowedR):
         The network sees each window with its trend (mean or curve) taken out, so of coloured noise it sees mostly
         the high frequencies: of AR(1) noise of phi = 0.7 about 0.37 of the variance, of phi = -0.4 about 1.16
         times it (1/f noise: R / sigma^2 0.42 for pink, 1.35 for blue, 0.02 for brown on straight lines).
-        Measured once per process and settings (:func:`_colour_ratio_table`, 0.1-0.3 s) on standing targets at the
+        Measured once per process and settings (:func:`_colour_ratio_table`, 0.1-0.3 s), one ratio per distinct phi
+        (the members of one phi share it; until the evening of 2026-12-24 each member had its own draw, ~5 % apart),
+        on standing targets at the
         reference period with the nominal sigma the true one, through the estimator itself (its forgetting
         average, precision correction and prior at the nominal included: the R the members are given).
         """
         key = (self.forgetting, self.prior_weight, self.isotropic, self.floor_m2, self.min_noise_share,
                self.precision_correction)  # fmt: skip
-        return _colour_ratio_table(self.networks, key, tuple(float(v) for v in np.asarray(phis).tolist()))
+        phis = np.asarray(phis, dtype=float)
+        distinct = tuple(sorted({float(v) for v in phis.tolist()} - {0.0}))
+        out = np.ones(len(phis))
+        for value, ratio in zip(distinct, _colour_ratio_table(self.networks, key, distinct), strict=True):
+            out[phis == value] = ratio  # one ratio per correlation, whatever number of members assume it
+        return out
 
 
-#: colour-ratio series: tracks per phi, samples, their sigma [m], the first sample averaged (windows full, prior
-#: settled) and the generator's seed (fixed: the same table in every process)
-COLOUR_RATIO_SERIES = 16
+#: colour-ratio series: tracks per correlation (white included), samples, their sigma [m], the first sample averaged
+#: (windows full, prior settled) and the generator's seed (fixed: the same table in every process)
+COLOUR_RATIO_SERIES = 64
 COLOUR_RATIO_SAMPLES = 160
 COLOUR_RATIO_SIGMA_M = 0.1
 COLOUR_RATIO_FROM = 50
@@ -673,18 +680,17 @@ _COLOUR_RATIOS: dict[tuple, tuple[PeriodNetworks, np.ndarray]] = {}
 
 
 def _colour_ratio_table(networks: PeriodNetworks, key: tuple, phis: tuple[float, ...]) -> np.ndarray:
-    """:meth:`BatchSdaeR.colour_ratios` of the estimator with ``networks`` and settings ``key`` (cached)."""
+    """The ratios (J,) of the distinct non-zero correlations ``phis`` (:meth:`BatchSdaeR.colour_ratios`).
+
+    For the estimator with ``networks`` and settings ``key``; cached per process.
+    """
     cached = _COLOUR_RATIOS.get((id(networks), key, phis))
     if cached is not None and cached[0] is networks:
         return cached[1]
-    values = (0.0, *phis)  # white first: the reference
-    n, m = COLOUR_RATIO_SERIES, len(values)
+    n = COLOUR_RATIO_SERIES
     rng = np.random.default_rng(COLOUR_RATIO_SEED)
-    phi = np.repeat(np.asarray(values), n)[:, None]
-    xi = rng.standard_normal((COLOUR_RATIO_SAMPLES, n * m, 2))  # drawn for every group: the same numbers as ever
-    # the groups of phi = 0 after the reference are 1 by definition: only the reference and the others are run
-    run = np.repeat(np.r_[True, np.asarray(phis) != 0.0], n)
-    phi, xi = phi[run], xi[:, run]
+    phi = np.repeat(np.asarray((0.0, *phis)), n)[:, None]  # white first: the reference
+    xi = rng.standard_normal((COLOUR_RATIO_SAMPLES, len(phi), 2))
     v = np.empty_like(xi)
     v[0] = xi[0]
     for k in range(1, COLOUR_RATIO_SAMPLES):  # unit-variance AR(1) per axis, stationary from the first sample
@@ -703,8 +709,7 @@ def _colour_ratio_table(networks: PeriodNetworks, key: tuple, phis: tuple[float,
         if k >= COLOUR_RATIO_FROM:
             total += r[:, 0, 0] + r[:, 1, 1]
     means = total.reshape(-1, n).mean(axis=1)
-    ratios = np.ones(len(phis))
-    ratios[np.asarray(phis) != 0.0] = means[1:] / means[0]
+    ratios = means[1:] / means[0]
     _COLOUR_RATIOS[(id(networks), key, phis)] = (networks, ratios)
     return ratios
 

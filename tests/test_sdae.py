@@ -377,14 +377,22 @@ def test_the_sdae_measures_how_much_of_a_coloured_noise_it_sees():
     from estimation.r_estimators import make_r_estimator
     from estimation.sdae_r import _COLOUR_RATIOS
 
+    _COLOUR_RATIOS.clear()  # other tests' estimators measured theirs
     est = SdaeR().batched()
     phis = np.array([-0.4, 0.0, 0.5, 0.8])
     ratios = est.colour_ratios(phis)
     assert ratios[1] == 1.0  # white noise is the reference
     assert np.all(np.diff(ratios) < 0.0)  # the trend taken out of each window takes more of a slower noise
-    assert 1.05 < ratios[0] < 1.4 and 0.15 < ratios[3] < 0.4  # measured: 1.11 and 0.25 (README)
-    assert SdaeR().batched().colour_ratios(phis) is ratios  # measured once per process and settings
-    assert SdaeR(forgetting=0.8).batched().colour_ratios(phis) is not ratios
+    assert 1.05 < ratios[0] < 1.4 and 0.15 < ratios[3] < 0.4  # measured: 1.17 and 0.26 (README)
+    table = next(iter(_COLOUR_RATIOS.values()))[1]
+    np.testing.assert_array_equal(SdaeR().batched().colour_ratios(phis), ratios)
+    assert len(_COLOUR_RATIOS) == 1 and next(iter(_COLOUR_RATIOS.values()))[1] is table  # once per process, settings
+    SdaeR(forgetting=0.8).batched().colour_ratios(phis)
+    assert len(_COLOUR_RATIOS) == 2
+    members = np.repeat(phis, 3)  # members of one correlation share its ratio, in any order and number
+    np.testing.assert_array_equal(SdaeR().batched().colour_ratios(members), np.repeat(ratios, 3))
+    np.testing.assert_array_equal(SdaeR().batched().colour_ratios(phis[::-1]), ratios[::-1])
+    assert len(_COLOUR_RATIOS) == 2
     _COLOUR_RATIOS.clear()
     np.testing.assert_array_equal(SdaeR().batched().colour_ratios(phis), ratios)  # seeded: the same every time
     fixed = make_r_estimator("fixed").batched()
