@@ -28,6 +28,8 @@ from __future__ import annotations
 
 import bisect
 import functools
+import hashlib
+import json
 import math
 import warnings
 from collections.abc import Callable
@@ -647,6 +649,11 @@ class BatchSdaeR(_BatchWindowedR):
         out[full, 0, 0], out[full, 1, 1] = var[:, 0], var[:, 1]
         return out
 
+    def colour_ratio_key(self) -> tuple:
+        """The settings the colour ratios depend on (besides the networks)."""
+        return (self.forgetting, self.prior_weight, self.isotropic, self.floor_m2, self.min_noise_share,
+                self.precision_correction)  # fmt: skip
+
     def colour_ratios(self, phis: np.ndarray) -> np.ndarray:
         """Measured, not assumed: this estimator's mean R on AR(1) noise of each phi over its mean R on white noise.
 
@@ -659,8 +666,7 @@ class BatchSdaeR(_BatchWindowedR):
         reference period with the nominal sigma the true one, through the estimator itself (its forgetting
         average, precision correction and prior at the nominal included: the R the members are given).
         """
-        key = (self.forgetting, self.prior_weight, self.isotropic, self.floor_m2, self.min_noise_share,
-               self.precision_correction)  # fmt: skip
+        key = self.colour_ratio_key()
         phis = np.asarray(phis, dtype=float)
         distinct = tuple(sorted({float(v) for v in phis.tolist()} - {0.0}))
         out = np.ones(len(phis))
@@ -677,16 +683,72 @@ COLOUR_RATIO_SIGMA_M = 0.1
 COLOUR_RATIO_FROM = 50
 COLOUR_RATIO_SEED = 20261224
 _COLOUR_RATIOS: dict[tuple, tuple[PeriodNetworks, np.ndarray]] = {}
+#: the ratios of the shipped networks for the registered estimators, as :func:`_measure_colour_ratios` gives them
+#: (to the bit: JSON keeps every float's repr), so that a process need not spend 0.1-0.3 s measuring them; keyed by
+#: the reference checkpoint's SHA-256, the settings, the correlations and the series above (any change of one is a
+#: miss, measured as before); rewritten by :func:`refresh_colour_ratio_store`, checked by ``tests/test_sdae.py``
+COLOUR_RATIO_STORE = Path(__file__).resolve().parent / "checkpoints" / "colour_ratios.json"
 
 
 def _colour_ratio_table(networks: PeriodNetworks, key: tuple, phis: tuple[float, ...]) -> np.ndarray:
     """The ratios (J,) of the distinct non-zero correlations ``phis`` (:meth:`BatchSdaeR.colour_ratios`).
 
-    For the estimator with ``networks`` and settings ``key``; cached per process.
+    For the estimator with ``networks`` and settings ``key``: from the process's cache, else from the store of the
+    shipped networks (:data:`COLOUR_RATIO_STORE`), else measured (:func:`_measure_colour_ratios`).
     """
     cached = _COLOUR_RATIOS.get((id(networks), key, phis))
     if cached is not None and cached[0] is networks:
         return cached[1]
+    name = _store_key(networks, key, phis)
+    stored = _stored_colour_ratios().get(name) if name is not None else None
+    ratios = np.array(stored, dtype=float) if stored is not None else _measure_colour_ratios(networks, key, phis)
+    _COLOUR_RATIOS[(id(networks), key, phis)] = (networks, ratios)
+    return ratios
+
+
+def _store_key(networks: PeriodNetworks, key: tuple, phis: tuple[float, ...]) -> str | None:
+    """The store's key of one table (``None`` for a network without a file or settings JSON cannot spell)."""
+    path = networks.reference.path
+    if path is None or not Path(path).is_file():
+        return None
+    digest = hashlib.sha256(Path(path).read_bytes()).hexdigest()
+    series = [COLOUR_RATIO_SERIES, COLOUR_RATIO_SAMPLES, COLOUR_RATIO_SIGMA_M, COLOUR_RATIO_FROM, COLOUR_RATIO_SEED]
+    try:
+        return json.dumps([digest, list(key), list(phis), series])
+    except TypeError:
+        return None
+
+
+@functools.lru_cache(maxsize=1)
+def _stored_colour_ratios() -> dict[str, list[float]]:
+    """The store's tables (empty when its file is missing)."""
+    try:
+        return json.loads(COLOUR_RATIO_STORE.read_text())["tables"]
+    except FileNotFoundError:
+        return {}
+
+
+def refresh_colour_ratio_store() -> Path:
+    """Measure and write the ratios of every shipped network kind for the registered ``sdae-bank``'s correlations.
+
+    Run after retraining the shipped checkpoints: ``python -c "from estimation.sdae_r import
+    refresh_colour_ratio_store as r; r()"``. Returns the file written.
+    """
+    from estimation.registry import VARIANT_SETTINGS
+
+    phis = tuple(sorted({float(v) for v in VARIANT_SETTINGS["sdae-bank"]["q_bank_noise_correlations"]} - {0.0}))
+    tables = {}
+    for cls in (SdaeR, SgdSdaeR, DaeR):
+        est = cls().batched()
+        key = est.colour_ratio_key()
+        tables[_store_key(est.networks, key, phis)] = _measure_colour_ratios(est.networks, key, phis).tolist()
+    COLOUR_RATIO_STORE.write_text(json.dumps({"tables": tables}, indent=1) + "\n")
+    _stored_colour_ratios.cache_clear()
+    return COLOUR_RATIO_STORE
+
+
+def _measure_colour_ratios(networks: PeriodNetworks, key: tuple, phis: tuple[float, ...]) -> np.ndarray:
+    """Measure :func:`_colour_ratio_table`'s ratios: standing targets in AR(1) noise through the estimator itself."""
     n = COLOUR_RATIO_SERIES
     rng = np.random.default_rng(COLOUR_RATIO_SEED)
     phi = np.repeat(np.asarray((0.0, *phis)), n)[:, None]  # white first: the reference
@@ -709,9 +771,7 @@ def _colour_ratio_table(networks: PeriodNetworks, key: tuple, phis: tuple[float,
         if k >= COLOUR_RATIO_FROM:
             total += r[:, 0, 0] + r[:, 1, 1]
     means = total.reshape(-1, n).mean(axis=1)
-    ratios = means[1:] / means[0]
-    _COLOUR_RATIOS[(id(networks), key, phis)] = (networks, ratios)
-    return ratios
+    return means[1:] / means[0]
 
 
 class DaeR(SdaeR):

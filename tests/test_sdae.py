@@ -397,3 +397,31 @@ def test_the_sdae_measures_how_much_of_a_coloured_noise_it_sees():
     np.testing.assert_array_equal(SdaeR().batched().colour_ratios(phis), ratios)  # seeded: the same every time
     fixed = make_r_estimator("fixed").batched()
     np.testing.assert_array_equal(fixed.colour_ratios(phis), np.ones(4))  # the nominal is the marginal variance
+
+
+def test_the_shipped_networks_colour_ratios_are_stored_as_a_measure_gives_them():
+    from estimation.registry import VARIANT_SETTINGS
+    from estimation.sdae_r import (
+        _COLOUR_RATIOS,
+        DaeR,
+        SgdSdaeR,
+        _measure_colour_ratios,
+        _store_key,
+        _stored_colour_ratios,
+    )
+
+    phis = tuple(sorted(set(VARIANT_SETTINGS["sdae-bank"]["q_bank_noise_correlations"]) - {0.0}))
+    for cls in (SdaeR, SgdSdaeR, DaeR):
+        est = cls().batched()
+        key = est.colour_ratio_key()
+        name = _store_key(est.networks, key, phis)
+        assert name in _stored_colour_ratios(), (
+            f"{cls.__name__}: no stored colour ratios for the shipped checkpoint; run "
+            "estimation.sdae_r.refresh_colour_ratio_store()"
+        )
+        measured = _measure_colour_ratios(est.networks, key, phis)
+        np.testing.assert_array_equal(_stored_colour_ratios()[name], measured)  # to the bit: the same numbers
+        _COLOUR_RATIOS.clear()
+        np.testing.assert_array_equal(est.colour_ratios(np.array([0.0, *phis])), np.r_[1.0, measured])
+    other = SdaeR(forgetting=0.8).batched()  # settings the store does not hold: measured
+    assert _store_key(other.networks, other.colour_ratio_key(), phis) not in _stored_colour_ratios()
