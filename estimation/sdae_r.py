@@ -658,13 +658,13 @@ class BatchSdaeR(_BatchWindowedR):
         """Measured, not assumed: this estimator's mean R on AR(1) noise of each phi over its mean R on white noise.
 
         The network sees each window with its trend (mean or curve) taken out, so of coloured noise it sees mostly
-        the high frequencies: of AR(1) noise of phi = 0.7 about 0.37 of the variance, of phi = -0.4 about 1.16
+        the high frequencies: of AR(1) noise of phi = 0.7 about 0.375 of the variance, of phi = -0.4 about 1.15
         times it (1/f noise: R / sigma^2 0.42 for pink, 1.35 for blue, 0.02 for brown on straight lines).
-        Measured once per process and settings (:func:`_colour_ratio_table`, 0.1-0.3 s), one ratio per distinct phi
-        (the members of one phi share it; until the evening of 2026-12-24 each member had its own draw, ~5 % apart),
-        on standing targets at the
-        reference period with the nominal sigma the true one, through the estimator itself (its forgetting
-        average, precision correction and prior at the nominal included: the R the members are given).
+        One ratio per distinct phi, shared by every member that assumes it (until the evening of 2026-12-24 each
+        member had its own draw, ~5 % apart), measured on standing targets at the reference period with the
+        nominal sigma the true one, through the estimator itself (its forgetting average, precision correction and
+        prior at the nominal included: the R the members are given): read from the store for the shipped networks,
+        else measured once per process and settings (:func:`_colour_ratio_table`, 0.1-0.3 s).
         """
         key = self.colour_ratio_key()
         phis = np.asarray(phis, dtype=float)
