@@ -18,8 +18,8 @@ default ``sdae-bank`` with the Huber threshold C (``off``: no robust update; how
 chosen, with ``--groups bench,eth04,eth --huber off,2.5,3,3.5``: every cell kind of the benchmark), and each
 ``--colours`` entry A/B/C the default ``sdae-bank`` whose members assume those lag-1 correlations of the noise
 (``q_bank_noise_correlations``; how they were chosen), and each ``--nominal-weights`` entry W the default
-``sdae-bank`` whose member at q0 keeps a prior W times each other member's (``q_bank_nominal_weight``; W@LOW
-also with the lowest member at LOW q0),
+``sdae-bank`` whose member at q0 keeps W times its prior share (``q_bank_nominal_weight``; W@LOW also with the
+lowest member at LOW q0, W@LOW~D also with a prior over q of D decades, ``q_bank_prior_decades``),
 run beside ``fixed``, ``sdae``, ``sdae-aq``, ``sdae-bank`` (the default) and ``hindsight`` through the tracking
 harness's ``run_cell``. Prints, per cell, RMSE / hindsight RMSE of every row; then per row the geometric mean over
 the cells, the cells more than 5 % above hindsight and more than 2 % above ``fixed`` (issue 7's bars), the worst
@@ -97,9 +97,10 @@ def colour_rows(grids: list[str]) -> list:
 
 
 def nominal_rows(specs: list[str]) -> list:
-    """One default ``sdae-bank`` row per W[@LOW]: the member at q0 has the lasting prior weight W over each other
-    member (``q_bank_nominal_weight``), and the bank's lowest member is LOW q0 (a fraction such as 1/65536; the
-    default's when left out), keyed ``nom<W>[@<LOW>]``."""
+    """One default ``sdae-bank`` row per W[@LOW[~D]]: the member at q0 has W times its prior share
+    (``q_bank_nominal_weight``), the bank's lowest member is LOW q0 (a fraction such as 1/65536; the default's when
+    left out) and its prior over q has D decades (``q_bank_prior_decades``; the default's when left out), keyed
+    ``nom<spec>``."""
     from fractions import Fraction
 
     rows = []
