@@ -668,11 +668,16 @@ class BatchSdaeR(_BatchWindowedR):
         """
         key = self.colour_ratio_key()
         phis = np.asarray(phis, dtype=float)
-        distinct = tuple(sorted({float(v) for v in phis.tolist()} - {0.0}))
+        distinct = coloured_correlations(phis)
         out = np.ones(len(phis))
         for value, ratio in zip(distinct, _colour_ratio_table(self.networks, key, distinct), strict=True):
             out[phis == value] = ratio  # one ratio per correlation, whatever number of members assume it
         return out
+
+
+def coloured_correlations(phis) -> tuple[float, ...]:
+    """The distinct non-zero correlations among ``phis``, sorted: the ones a colour-ratio table is measured for."""
+    return tuple(sorted({float(v) for v in np.asarray(phis, dtype=float).tolist()} - {0.0}))
 
 
 #: colour-ratio series: tracks per correlation (white included), samples, their sigma [m], the first sample averaged
@@ -736,7 +741,7 @@ def refresh_colour_ratio_store() -> Path:
     """
     from estimation.registry import VARIANT_SETTINGS
 
-    phis = tuple(sorted({float(v) for v in VARIANT_SETTINGS["sdae-bank"]["q_bank_noise_correlations"]} - {0.0}))
+    phis = coloured_correlations(VARIANT_SETTINGS["sdae-bank"]["q_bank_noise_correlations"])
     tables = {}
     for cls in (SdaeR, SgdSdaeR, DaeR):
         est = cls().batched()

@@ -408,9 +408,10 @@ def test_the_shipped_networks_colour_ratios_are_stored_as_a_measure_gives_them()
         _measure_colour_ratios,
         _store_key,
         _stored_colour_ratios,
+        coloured_correlations,
     )
 
-    phis = tuple(sorted(set(VARIANT_SETTINGS["sdae-bank"]["q_bank_noise_correlations"]) - {0.0}))
+    phis = coloured_correlations(VARIANT_SETTINGS["sdae-bank"]["q_bank_noise_correlations"])
     for cls in (SdaeR, SgdSdaeR, DaeR):
         est = cls().batched()
         key = est.colour_ratio_key()
