@@ -215,9 +215,9 @@ def main(argv: list[str] | None = None) -> int:
         help="default-bank rows assuming these lag-1 noise correlations, each "
         "A/B/C[@P] (comma-separated; e.g. 0,-0.4/0/0.5/0.8@0.75; P: the prior of white noise)",
     )
-    ap.add_argument("--nominal-weights", default="", help="default-bank rows W[@LOW] whose member at q0 has the "
-                    "lasting prior weight W over each other member and whose lowest member is LOW q0 (comma-separated; "
-                    "e.g. 2,4@1/65536)")  # fmt: skip
+    ap.add_argument("--nominal-weights", default="", help="default-bank rows W[@LOW[~D]] whose member at q0 has W "
+                    "times its prior share, whose lowest member is LOW q0 and whose prior over q has D decades "
+                    "(comma-separated; e.g. 2,4@1/65536,2@1/1048576~2.5)")  # fmt: skip
     ap.add_argument("--groups", default=",".join(GROUPS[:4]), help=f"cell groups, of {', '.join(GROUPS)}")
     ap.add_argument("--seeds", default="100:8", help="simulated seeds START:COUNT (the report uses 0-19)")
     ap.add_argument("--eth-tracks", type=int, default=80, help="selection ETH/UCY tracks per experiment")
@@ -240,7 +240,7 @@ def main(argv: list[str] | None = None) -> int:
     if unknown or not groups:
         print(f"select_adaptive_q: unknown or missing group or number: {', '.join(unknown) or '(none)'}; groups are "
               f"{', '.join(GROUPS)}, --seeds START:COUNT, --banks LOW:HIGH:MEMORY[:RATIO],..., --huber C,..., "
-              f"--colours A/B,..., --nominal-weights W[@LOW],...",
+              f"--colours A/B,..., --nominal-weights W[@LOW[~D]],...",
               file=sys.stderr)  # fmt: skip
         return 2
     if min(seeds, default=0) < 20:
