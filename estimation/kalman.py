@@ -533,7 +533,13 @@ def robust_r_factor(y: np.ndarray, S: np.ndarray, settings: TrackerSettings) -> 
     """
     if settings.robust_update == "off":
         return None
-    d2 = (y.swapaxes(-1, -2) @ _inv_2x2(S) @ y)[:, 0, 0]
+    return robust_factor_from_d2((y.swapaxes(-1, -2) @ _inv_2x2(S) @ y)[:, 0, 0], settings)
+
+
+def robust_factor_from_d2(d2: np.ndarray, settings: TrackerSettings) -> np.ndarray | None:
+    """:func:`robust_r_factor` from the squared Mahalanobis distances d^2 (U,) themselves; ``None`` when off."""
+    if settings.robust_update == "off":
+        return None
     d2 = np.maximum(d2, 0.0)
     if settings.robust_update == "huber":
         return np.maximum(1.0, np.sqrt(d2) / settings.robust_huber_threshold)

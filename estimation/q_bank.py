@@ -51,7 +51,7 @@ import math
 import numpy as np
 
 from estimation import models
-from estimation.kalman import _cv_f_q_batch, _inv_2x2, kalman_update, robust_r_factor
+from estimation.kalman import _cv_f_q_batch, _inv_2x2, kalman_update, robust_factor_from_d2, robust_r_factor
 
 
 def bank_factors(lowest: float, highest: float, ratio: float = 2.0) -> np.ndarray:
@@ -114,12 +114,123 @@ def _memory(f: np.ndarray, p: np.ndarray, u: int, k: int, n: int) -> tuple[np.nd
     return (f @ p[:, :, :2]).reshape(u, k, n, 2), p[:, :2, :2].reshape(u, k, 2, 2).copy()
 
 
+# ----- CV members axis by axis ---------------------------------------------------------------------------------
+# A CV member is born with a diagonal P, and F, Q act on each axis's (position, velocity) pair alone, so under a
+# diagonal R (the SDAE's and every windowed estimator's) its P never gains a term between the x and y axes: it is two
+# independent 2-state filters. The functions below do the prediction and the update on those pairs, each quantity a
+# contiguous (2, M) array (row 0 the x axis, row 1 the y axis, one column per member): numpy's per-call cost is then
+# about 1 us an operation, where the stacked 4x4 matrix products (and operations on (M, 2) column views) cost 4-50 us
+# for the same M = 288 filters. They fall back to the matrices whenever any P or R of the batch has a cross-axis term.
+# Hand-written: the arithmetic is the 2x2 expansion of the matrix equations (the same results to rounding; the tests
+# compare both paths).
+_CROSS_4 = np.array([1, 3, 4, 6, 9, 11, 12, 14])  # flat indices of the cross-axis entries of a 4x4 P ([x, y, vx, vy])
+_P_ROWS = np.array([0, 5, 2, 7, 10, 15])  # flat indices of P_pos,pos, P_pos,vel, P_vel,vel (x axis, then y)
+
+
+def _axis_separable(p: np.ndarray, r: np.ndarray | None = None) -> bool:
+    """Whether every P (..., 4, 4) (and R (..., 2, 2)) has exact zeros between the axes (NaN counts as not)."""
+    if p.reshape(-1, 16)[:, _CROSS_4].any():
+        return False
+    return r is None or not r.reshape(-1, 4)[:, 1:3].any()
+
+
+def _axis_rows(xb: np.ndarray, pb: np.ndarray, m: int) -> tuple[np.ndarray, np.ndarray]:
+    """States (4, M) and per-axis covariance rows (6, M) (:data:`_P_ROWS`' order) of M separable members."""
+    return np.ascontiguousarray(xb.reshape(m, 4).T), pb.reshape(m, 16).T[_P_ROWS]
+
+
+def _axis_matrices(p00: np.ndarray, p01: np.ndarray, p11: np.ndarray) -> np.ndarray:
+    """The 4x4 covariances (M, 4, 4) of per-axis rows (2, M) each: P_pos,pos, P_pos,vel, P_vel,vel."""
+    out = np.zeros((16, p00.shape[1]))
+    out[0:6:5], out[2:8:5], out[8:14:5], out[10:16:5] = p00, p01, p01, p11
+    return np.ascontiguousarray(out.T).reshape(-1, 4, 4)
+
+
+def _axis_states(pos: np.ndarray, vel: np.ndarray) -> np.ndarray:
+    """States (M, 4) [x, y, vx, vy] of position and velocity rows (2, M) each."""
+    return np.ascontiguousarray(np.concatenate([pos, vel]).T)
+
+
+def _axis_predict(xb, pb, dt_s, q, memory: bool):
+    """:func:`bank_predict` of separable members, axis by axis: x = F x, P = F P F^T + Q per (position, velocity)."""
+    u, k = q.shape
+    m = u * k
+    x, pr = _axis_rows(xb, pb, m)
+    dt_s = np.asarray(dt_s, dtype=float)
+    dt = float(dt_s[0]) if (dt_s == dt_s[0]).all() else np.repeat(dt_s, k)  # one dt: a scalar (the usual tick)
+    qq = q.reshape(-1)
+    p00, p01, p11 = pr[0:2], pr[2:4], pr[4:6]
+    fp00 = p00 + dt * p01  # F P H^T: (F P)_pos,pos, and (F P)_pos,vel below
+    fp01 = p01 + dt * p11
+    p_out = _axis_matrices(fp00 + dt * fp01 + qq * (dt**3 / 3.0), fp01 + qq * (dt**2 / 2.0), p11 + qq * dt)
+    x_out = _axis_states(x[0:2] + dt * x[2:4], x[2:4]).reshape(u, k, 4)
+    if not memory:
+        return x_out, p_out.reshape(u, k, 4, 4)
+    fph = np.zeros((8, m))  # F P H^T (4, 2): entries (position_a, a) and (velocity_a, a) of the posterior's F P
+    fph[0:4:3], fph[4:8:3] = fp00, p01
+    hph = np.zeros((4, m))
+    hph[0:4:3] = p00
+    fph, hph = np.ascontiguousarray(fph.T).reshape(u, k, 4, 2), np.ascontiguousarray(hph.T).reshape(u, k, 2, 2)
+    return x_out, p_out.reshape(u, k, 4, 4), fph, hph
+
+
+def _axis_update(x, pr, z, r, settings, colour):
+    """:func:`coloured_noise_update` (or, ``colour`` None, the white Joseph-form update) of separable members.
+
+    Rows (:func:`_axis_rows`): x (4, M), P (6, M), z (2, M), R's diagonal (2, M); ``colour`` (phi (M,), vhat
+    (2, M), (F P H^T)_pos and _vel (2, M) each, (H P H^T) (2, M)). Per axis, with the gain k = (k0, k1) on (position,
+    velocity), A = I - k H = [[a, 0], [b, 1]] (a = 1 - k0, b = -k1) and the cross-covariance C = (c0, c1) =
+    -phi F P H^T, the Joseph form with the cross terms A P A^T + r_n k k^T - A C k^T - k C^T A^T written out.
+    Returns y, S's diagonal (2, M), the posterior states (M, 4) and covariances (M, 4, 4).
+    """
+    p00, p01, p11 = pr[0:2], pr[2:4], pr[4:6]
+    pos = x[0:2]
+    if colour is None:
+        y, k0, k1, r_xi = z - pos, p00, p01, r
+        base = p00
+    else:
+        phi, vhat, f0, f1, hph = colour
+        c0, c1 = -phi * f0, -phi * f1
+        phi2 = phi * phi
+        r_xi = (1.0 - phi2) * r
+        r_mem = phi2 * hph
+        y = (z - phi * vhat) - pos
+        k0, k1 = p00 + c0, p01 + c1  # P H^T + C, divided by S below
+        base = p00 + (c0 + c0) + r_mem
+    lam = robust_factor_from_d2((y * y / (base + r_xi)).sum(axis=0), settings)
+    if lam is not None:
+        r_xi = lam * r_xi
+    s = base + r_xi
+    k0, k1 = k0 / s, k1 / s
+    a, b = 1.0 - k0, -k1
+    bp = b * p00 + p01
+    if colour is None:  # the Joseph form A P A^T + r k k^T
+        q00 = a * a * p00 + r_xi * k0 * k0
+        q01 = a * bp + r_xi * k0 * k1
+        q11 = b * bp + (b * p01 + p11) + r_xi * k1 * k1
+    else:
+        r_n = r_xi + r_mem
+        ac0, bc = a * c0, b * c0 + c1
+        q00 = a * a * p00 + r_n * k0 * k0 - (ac0 * k0 + ac0 * k0)
+        q01 = a * bp + r_n * k0 * k1 - (ac0 * k1 + bc * k0)
+        q11 = b * bp + (b * p01 + p11) + r_n * k1 * k1 - (bc * k1 + bc * k1)
+    return y, s, _axis_states(pos + k0 * y, x[2:4] + k1 * y), _axis_matrices(q00, q01, q11)
+
+
 def bank_predict(xb: np.ndarray, pb: np.ndarray, dt_s: np.ndarray, q: np.ndarray, memory: bool = False):
     """Members (U, K, 4), (U, K, 4, 4) predicted over each track's dt (U,) with their PSDs q (U, K).
 
     ``memory``: also return what the coloured-noise update needs of the posteriors just predicted,
-    F P H^T (U, K, 4, 2) and H P H^T (U, K, 2, 2) (:func:`coloured_noise_update`).
+    F P H^T (U, K, 4, 2) and H P H^T (U, K, 2, 2) (:func:`coloured_noise_update`). Members without cross-axis
+    terms (all, under a diagonal R) are predicted axis by axis.
     """
+    if _axis_separable(pb):
+        return _axis_predict(xb, pb, dt_s, q, memory)
+    return _matrix_predict(xb, pb, dt_s, q, memory)
+
+
+def _matrix_predict(xb, pb, dt_s, q, memory: bool):
+    """:func:`bank_predict` with the stacked 4x4 matrices (any P)."""
     u, k = q.shape
     f, qq = _cv_f_q_batch(np.repeat(np.asarray(dt_s, dtype=float), k).tolist(), q.reshape(-1))  # noqa: N806
     x = (f @ xb.reshape(u * k, 4, 1)).reshape(u, k, 4)
@@ -205,6 +316,13 @@ def bank_update(xb, pb, z, r, h, eye, settings, colour=None):
     Returns the posterior members (P symmetrised; a unicycle member's heading wrapped to [-pi, pi)), each member's
     innovation log-likelihood l (U, K) (constant dropped) and ok (U,): every member of the track finite.
     """
+    if xb.shape[2] == 4 and _axis_separable(pb, r):
+        return _axis_bank_update(xb, pb, z, r, settings, colour)
+    return _matrix_bank_update(xb, pb, z, r, h, eye, settings, colour)
+
+
+def _matrix_bank_update(xb, pb, z, r, h, eye, settings, colour):
+    """:func:`bank_update` with the stacked matrices (unicycle members, or any P and R)."""
     u, k, n = xb.shape
     x = xb.reshape(u * k, n, 1)
     p = pb.reshape(u * k, n, n)
@@ -228,6 +346,28 @@ def bank_update(xb, pb, z, r, h, eye, settings, colour=None):
     x_post, p_post = x_post.reshape(u, k, n), p_post.reshape(u, k, n, n)
     ok = np.isfinite(x_post).all(axis=(1, 2)) & np.isfinite(p_post).all(axis=(1, 2, 3)) & np.isfinite(loglik).all(1)
     return x_post, p_post, loglik, ok
+
+
+def _axis_bank_update(xb, pb, z, r, settings, colour):
+    """:func:`bank_update` of separable CV members under diagonal R (:func:`_axis_update`); the same outputs."""
+    u, k, _ = xb.shape
+    m = u * k
+    x, pr = _axis_rows(xb, pb, m)
+    zz = np.repeat(z.T, k, axis=1)
+    rr = np.repeat(r.reshape(-1, 4)[:, 0:4:3].T, k, axis=1)
+    axis_colour = None
+    if colour is not None:
+        phi, vhat, fph, hph, scale = colour
+        rr = rr * np.tile(scale, u)
+        f = fph.reshape(m, 8).T[[0, 3, 4, 7]]  # (F P H^T)_pos,a and _vel,a rows
+        axis_colour = (phi.reshape(-1), vhat.reshape(m, 2).T, f[0:2], f[2:4], hph.reshape(m, 4).T[0:4:3])
+    y, s, x_post, p_post = _axis_update(x, pr, zz, rr, settings, axis_colour)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        loglik = -0.5 * (np.log(s[0] * s[1]) + (y * y / s).sum(axis=0))
+    x_post, p_post = x_post.reshape(u, k, 4), p_post.reshape(u, k, 4, 4)
+    # one sum per member: any non-finite entry makes it non-finite (the filters' numbers are far from overflow)
+    total = loglik + x_post.reshape(m, 4).sum(axis=1) + p_post.reshape(m, 16).sum(axis=1)
+    return x_post, p_post, loglik.reshape(u, k), np.isfinite(total).reshape(u, k).all(axis=1)
 
 
 def faded_log_weights(log_w: np.ndarray, loglik: np.ndarray, dt_s: np.ndarray, memory_s: float,

@@ -550,3 +550,69 @@ def test_the_prior_over_q_is_a_gaussian_in_decades_around_q0():
     for bad in (-1.0, float("nan"), float("inf")):
         with pytest.raises(ValueError, match="q_bank_prior_decades"):
             TrackerSettings(adaptive_q="bank", q_bank_prior_decades=bad)
+
+
+def _separable_members(rng, u: int, k: int):
+    """Random CV members (U, K, 4), (U, K, 4, 4) whose covariances have no term between the x and y axes."""
+    xb = rng.standard_normal((u, k, 4))
+    pb = np.zeros((u, k, 4, 4))
+    for axis in (0, 1):
+        a = rng.standard_normal((u, k, 2, 2))
+        block = a @ a.swapaxes(-1, -2) + 0.1 * np.eye(2)
+        idx = np.array([axis, axis + 2])
+        pb[:, :, idx[:, None], idx[None, :]] = block
+    return xb, pb
+
+
+@pytest.mark.parametrize("robust", ["off", "huber", "student-t"])
+@pytest.mark.parametrize("coloured", [False, True])
+def test_the_axis_by_axis_members_filter_as_the_matrices(robust, coloured):
+    from estimation.kalman import _H_I
+    from estimation.q_bank import _axis_separable, _matrix_bank_update, _matrix_predict, bank_predict, bank_update
+
+    rng = np.random.default_rng(7)
+    u, k = 3, 5
+    xb, pb = _separable_members(rng, u, k)
+    s = replace(TrackerSettings(), robust_update=robust)
+    dt = np.array([0.1, 0.1, 0.3])
+    q = rng.uniform(0.01, 2.0, (u, k))
+    assert _axis_separable(pb)
+    fast, slow = bank_predict(xb, pb, dt, q, memory=True), _matrix_predict(xb, pb, dt, q, True)
+    for name, a, b in zip(("x", "P", "F P H^T", "H P H^T"), fast, slow, strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-14, err_msg=name)
+    z = rng.standard_normal((u, 2))
+    r = np.zeros((u, 2, 2))
+    r[:, 0, 0], r[:, 1, 1] = rng.uniform(0.01, 0.2, u), rng.uniform(0.01, 0.2, u)
+    colour = None
+    if coloured:
+        phi = np.where(rng.random((u, k)) < 0.3, 0.0, rng.uniform(-0.5, 0.8, (u, k)))
+        colour = (phi, 0.1 * rng.standard_normal((u, k, 2)), fast[2], fast[3], rng.uniform(0.5, 2.0, k))
+    h, eye = _H_I["cv"]
+    got = bank_update(fast[0], fast[1], z, r, h, eye, s, colour)
+    want = _matrix_bank_update(slow[0], slow[1], z, r, h, eye, s, colour)
+    for name, a, b in zip(("x", "P", "log-likelihood", "ok"), got, want, strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-11, atol=1e-13, err_msg=name)
+    assert got[3].all()
+
+
+def test_members_with_a_term_between_the_axes_take_the_matrices():
+    from estimation.kalman import _H_I
+    from estimation.q_bank import _axis_separable, _matrix_bank_update, bank_update
+
+    rng = np.random.default_rng(8)
+    xb, pb = _separable_members(rng, 2, 3)
+    z, r = rng.standard_normal((2, 2)), np.array([[[0.05, 0.0], [0.0, 0.05]]] * 2)
+    h, eye = _H_I["cv"]
+    r_full = r.copy()
+    r_full[:, 0, 1] = r_full[:, 1, 0] = 0.01  # an R with a correlation between the axes
+    assert not _axis_separable(pb, r_full)
+    got = bank_update(xb, pb, z, r_full, h, eye, TrackerSettings())
+    want = _matrix_bank_update(xb, pb, z, r_full, h, eye, TrackerSettings(), None)
+    for a, b in zip(got, want, strict=True):
+        np.testing.assert_array_equal(a, b)
+    assert np.abs(got[1][:, :, 0, 1]).max() > 0.0  # the posterior now couples the axes: the matrices from here on
+    pb_cross = got[1]
+    assert not _axis_separable(pb_cross)
+    bad = pb.copy()
+    bad[0, 0, 0, 1] = np.nan
+    assert not _axis_separable(bad)  # a NaN is not a zero: the matrices, whose checks catch it
