@@ -26,11 +26,9 @@ the tracks updating at a step.
 
 from __future__ import annotations
 
-import bisect
 import functools
 import hashlib
 import json
-import math
 import warnings
 from collections.abc import Callable
 from pathlib import Path
@@ -89,12 +87,12 @@ class WindowDenoiser:
         self.path = path
         self.sample_period_s = float(sample_period_s)
         self._fold(layers, normalisation, window)
-        self._log_var: list[float] | None = None
-        self._log_g: list[float] | None = None
+        self._log_var: np.ndarray | None = None
+        self._log_g: np.ndarray | None = None
         if calibration_sigma_m is not None and calibration_mean_sq_m2 is not None:
             g = np.maximum.accumulate(np.maximum(np.asarray(calibration_mean_sq_m2, float), 1e-30))
-            self._log_g = (np.log(g) + 1e-9 * np.arange(g.size)).tolist()  # strictly increasing
-            self._log_var = (2.0 * np.log(np.asarray(calibration_sigma_m, float))).tolist()
+            self._log_g = np.log(g) + 1e-9 * np.arange(g.size)  # strictly increasing
+            self._log_var = 2.0 * np.log(np.asarray(calibration_sigma_m, float))
 
     def _fold(self, layers, normalisation: Normalisation, window: int) -> None:
         """Precompute the centring matrix M and the tanh-form weights (see the class docstring)."""
@@ -151,17 +149,18 @@ class WindowDenoiser:
         return np.exp(self.log_variance_from_residual(np.log(np.maximum(mean_sq_m2, 1e-30))))
 
     def log_variance_from_residual(self, log_mean_sq: np.ndarray) -> np.ndarray:
-        """:meth:`variance_from_residual` in log space: log sigma^2 from log E[d^2] (natural logs).
-
-        Scalar Python arithmetic per element: for the two axes of one update it is several times faster than
-        numpy's interp/clip, whose call overhead dominates on two numbers.
-        """
+        """:meth:`variance_from_residual` in log space: log sigma^2 from log E[d^2] (natural logs, any shape)."""
+        q = np.asarray(log_mean_sq, dtype=float)
         if self._log_g is None:
-            return np.asarray(log_mean_sq, float)
-        return np.array([self._log_variance(float(q)) for q in np.ravel(log_mean_sq)]).reshape(np.shape(log_mean_sq))
+            return q
+        g, v = self._log_g, self._log_var
+        inside = np.interp(q, g, v)  # the piecewise-linear log-log curve, inverted; beyond its ends slope 1
+        return np.where(q <= g[0], v[0] + (q - g[0]), np.where(q >= g[-1], v[-1] + (q - g[-1]), inside))
 
-    def log_variance_and_weight(self, mean_sq_m2: float, min_noise_share: float) -> tuple[float, float]:
-        """Calibrated log sigma^2 for one mean squared residual, and the weight in [0, 1] that residual deserves.
+    def log_variances_and_weights(
+        self, mean_sq_m2: np.ndarray, min_noise_share: float
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Calibrated log sigma^2 of mean squared residuals (any shape), and the weight in [0, 1] each deserves.
 
         The calibration curve starts at E[d^2] = m^2 for a tiny noise: the motion the network leaves in its
         residual (about 1 cm at 0.1 s, 6 cm at 0.8 s). Of a residual E, the share that is noise's is then
@@ -170,22 +169,15 @@ class WindowDenoiser:
         noise is at least ``min_noise_share`` of it and with weight (share / min_noise_share)^2 below (0 at or
         under m^2, where the network cannot tell noise from its own motion floor). Uncalibrated: weight 1.
         """
-        q = math.log(max(mean_sq_m2, 1e-30))
+        q = np.log(np.maximum(mean_sq_m2, 1e-30))
         if self._log_g is None:
-            return q, 1.0
-        share = -math.expm1(self._log_g[0] - q) if q > self._log_g[0] else 0.0
-        weight = 1.0 if share >= min_noise_share else (share / min_noise_share) ** 2
-        return self._log_variance(q), weight
-
-    def _log_variance(self, q: float) -> float:
-        """Piecewise-linear log-log calibration curve, inverted at one log residual ``q``."""
-        g, v = self._log_g, self._log_var
-        if q <= g[0]:
-            return v[0] + q - g[0]
-        if q >= g[-1]:
-            return v[-1] + q - g[-1]
-        i = bisect.bisect_right(g, q)
-        return v[i - 1] + (v[i] - v[i - 1]) * (q - g[i - 1]) / (g[i] - g[i - 1])
+            return q, np.ones_like(q)
+        g0 = self._log_g[0]
+        share = -np.expm1(g0 - np.maximum(q, g0))  # 0 at or below g0
+        if min_noise_share <= 0.0:
+            return self.log_variance_from_residual(q), np.ones_like(q)
+        weight = np.where(share >= min_noise_share, 1.0, (share / min_noise_share) ** 2)
+        return self.log_variance_from_residual(q), weight
 
 
 @functools.lru_cache(maxsize=64)  # 3 kinds x 7 periods are shipped; room for users' own files
@@ -456,26 +448,51 @@ def _log_precision_corrections(window: int, center: str, forgetting: float, axes
     return tuple(np.log(nu / (nu - 2.0)).tolist())
 
 
-def _fused_variance(log_prior: float, w0: float, n: float, log_variance: float, weight: float, floor: float) -> float:
+def _fused_variances(log_prior, w0: float, n, log_variance, weight, floor: float) -> np.ndarray:
     """exp((w0 ln nominal^2 + w N ln sigma2) / (w0 + w N)), floored: the prior and N windows of weight w each.
 
-    With weight 1 (or no prior) the arithmetic is the unweighted rule's, operation for operation.
+    Per track and axis: ``log_prior`` (U, 1) w0 ln nominal^2, ``n`` (U, 1) the windows' forgetting weight N,
+    ``log_variance`` and ``weight`` (U, 2). With weight 1 (or no prior) N is not scaled.
     """
-    if weight != 1.0 and w0 > 0.0:
-        n = n * weight
-    return max(math.exp((log_prior + n * log_variance) / (w0 + n)), floor)
+    if w0 > 0.0:
+        n = np.where(weight != 1.0, n * weight, n)
+    return np.maximum(np.exp((log_prior + n * log_variance) / (w0 + n)), floor)
 
 
-def _log_correction(est: SdaeR | BatchSdaeR, denoiser: WindowDenoiser, count: int) -> float:
-    """ln(nu / (nu - 2)) of a track's forgetting average after ``count`` measurements (``count - W + 1`` windows).
+def _log_corrections(est: SdaeR | BatchSdaeR, denoiser: WindowDenoiser, counts: np.ndarray) -> np.ndarray | float:
+    """ln(nu / (nu - 2)) of each track's forgetting average after ``counts`` (U,) measurements (count - W + 1 windows).
 
     0 when ``est.precision_correction`` is off.
     """
     if not est.precision_correction:
         return 0.0
     axes = 2 if est.isotropic else 1
-    table = _log_precision_corrections(denoiser.window, denoiser.normalisation.center, est.forgetting, axes)
-    return table[min(count - denoiser.window, len(table) - 1)]
+    table = _log_precision_table(denoiser.window, denoiser.normalisation.center, est.forgetting, axes)
+    return table[np.minimum(np.asarray(counts) - denoiser.window, len(table) - 1)]
+
+
+@functools.lru_cache(maxsize=32)
+def _log_precision_table(window: int, center: str, forgetting: float, axes: int) -> np.ndarray:
+    """:func:`_log_precision_corrections` as a read-only array."""
+    table = np.array(_log_precision_corrections(window, center, forgetting, axes))
+    table.setflags(write=False)
+    return table
+
+
+def _sdae_variances(est: SdaeR | BatchSdaeR, denoiser: WindowDenoiser, nominal_var, n, sums, counts) -> np.ndarray:
+    """R's diagonal (U, 2) of tracks sharing ``denoiser``: steps 3-6 of :class:`SdaeR` on the forgetting sums.
+
+    ``nominal_var`` (U,) nominal sigma^2, ``n`` (U,) the windows' forgetting weight, ``sums`` (U, 2) the forgetting
+    sums of the windows' mean squared residuals, ``counts`` (U,) the measurements each track has had.
+    """
+    w0, floor = est.prior_weight, est.floor_m2
+    log_prior = (w0 * np.log(np.maximum(nominal_var, floor)))[:, None]
+    n = np.asarray(n, dtype=float)[:, None]
+    log_variance, weight = denoiser.log_variances_and_weights(sums / n, est.min_noise_share)
+    log_c = _log_corrections(est, denoiser, counts)
+    if np.ndim(log_c):
+        log_c = log_c[:, None]
+    return _fused_variances(log_prior, w0, n, log_variance + log_c, weight, floor)
 
 
 class SdaeR(_WindowedR):
@@ -574,13 +591,8 @@ class SdaeR(_WindowedR):
             q[:] = q.mean()
         self._sum = self.forgetting * self._sum + q
         self._weight = n = self.forgetting * self._weight + 1.0
-        w0 = self.prior_weight
-        log_prior = w0 * math.log(max(nominal_var, self.floor_m2))
-        log_c = _log_correction(self, self.denoiser, self._count)
-        var = []
-        for s in self._sum.tolist():
-            log_variance, weight = self.denoiser.log_variance_and_weight(s / n, self.min_noise_share)
-            var.append(_fused_variance(log_prior, w0, n, log_variance + log_c, weight, self.floor_m2))
+        var = _sdae_variances(self, self.denoiser, np.array([nominal_var]), np.array([n]), self._sum[None],
+                              np.array([self._count]))[0]  # fmt: skip
         return np.array([[var[0], 0.0], [0.0, var[1]]])
 
     def batched(self) -> BatchSdaeR:
@@ -631,21 +643,15 @@ class BatchSdaeR(_BatchWindowedR):
         total = self.forgetting * self._sum[ready] + q
         n = self.forgetting * self._weight[ready] + 1.0
         self._sum[ready], self._weight[ready] = total, n
-        # the calibration and the log-space prior per number, with math.log / math.exp as SdaeR does: numpy's
-        # vectorised log and exp differ from the C library's in the last bit, and the two paths must agree
-        w0, floor, share = self.prior_weight, self.floor_m2, self.min_noise_share
-        var = []
-        counts = self._count[ready].tolist()
-        rows_data = zip(nominal_var[full].tolist(), n.tolist(), total.tolist(), denoisers, counts, strict=True)
-        for nominal, n_u, sums, denoiser, count in rows_data:
-            log_prior = w0 * math.log(max(nominal, floor))
-            log_c = _log_correction(self, denoiser, count)
-            row = []
-            for s in sums:
-                log_variance, weight = denoiser.log_variance_and_weight(s / n_u, share)
-                row.append(_fused_variance(log_prior, w0, n_u, log_variance + log_c, weight, floor))
-            var.append(row)
-        var = np.array(var)
+        counts = self._count[ready]
+        nominal = nominal_var[full]
+        if all(d is denoisers[0] for d in denoisers):  # the usual case: every track on one network
+            var = _sdae_variances(self, denoisers[0], nominal, n, total, counts)
+        else:
+            var = np.empty((len(ready), 2))
+            for denoiser in {id(d): d for d in denoisers}.values():
+                mine = np.array([d is denoiser for d in denoisers])
+                var[mine] = _sdae_variances(self, denoiser, nominal[mine], n[mine], total[mine], counts[mine])
         out[full, 0, 0], out[full, 1, 1] = var[:, 0], var[:, 1]
         return out
 
