@@ -131,7 +131,12 @@ def _axis_separable(p: np.ndarray, r: np.ndarray | None = None) -> bool:
     """Whether every P (..., 4, 4) (and R (..., 2, 2)) has exact zeros between the axes (NaN counts as not)."""
     if p.reshape(-1, 16)[:, _CROSS_4].any():
         return False
-    return r is None or not r.reshape(-1, 4)[:, 1:3].any()
+    return r is None or bank_r_diagonal(r)
+
+
+def bank_r_diagonal(r: np.ndarray) -> bool:
+    """Whether every R (..., 2, 2) is diagonal (exact zeros off the diagonal; NaN counts as not)."""
+    return not r.reshape(-1, 4)[:, 1:3].any()
 
 
 def _axis_rows(xb: np.ndarray, pb: np.ndarray, m: int) -> tuple[np.ndarray, np.ndarray]:
@@ -217,14 +222,16 @@ def _axis_update(x, pr, z, r, settings, colour):
     return y, s, _axis_states(pos + k0 * y, x[2:4] + k1 * y), _axis_matrices(q00, q01, q11)
 
 
-def bank_predict(xb: np.ndarray, pb: np.ndarray, dt_s: np.ndarray, q: np.ndarray, memory: bool = False):
+def bank_predict(xb: np.ndarray, pb: np.ndarray, dt_s: np.ndarray, q: np.ndarray, memory: bool = False,
+                 separable: bool | None = None):  # fmt: skip
     """Members (U, K, 4), (U, K, 4, 4) predicted over each track's dt (U,) with their PSDs q (U, K).
 
     ``memory``: also return what the coloured-noise update needs of the posteriors just predicted,
     F P H^T (U, K, 4, 2) and H P H^T (U, K, 2, 2) (:func:`coloured_noise_update`). Members without cross-axis
-    terms (all, under a diagonal R) are predicted axis by axis.
+    terms (all, under a diagonal R) are predicted axis by axis; ``separable`` says whether they are (a caller that
+    knows it: the tracker), ``None`` checks.
     """
-    if _axis_separable(pb):
+    if _axis_separable(pb) if separable is None else separable:
         return _axis_predict(xb, pb, dt_s, q, memory)
     return _matrix_predict(xb, pb, dt_s, q, memory)
 
@@ -306,17 +313,19 @@ def coloured_noise_update(x, p, z, r, phi, vhat, fph, hph, h, eye, settings):  #
     return y, s, s_inv, x + k @ y, p_post
 
 
-def bank_update(xb, pb, z, r, h, eye, settings, colour=None):
+def bank_update(xb, pb, z, r, h, eye, settings, colour=None, separable: bool | None = None):
     """Joseph-form update of every member (CV (U, K, 4) or unicycle (U, K, 5)) with its track's z (U, 2), R (U, 2, 2).
 
     ``colour``: ``None`` (white noise), or (phi (U, K), vhat (U, K, 2), F P H^T (U, K, n, 2), H P H^T (U, K, 2, 2),
     scale (K,)): each member's assumed noise correlation (0 where the track has no previous update to difference
     against), its memory of the last update, for :func:`coloured_noise_update`, and the factor its R takes (the
     inverse of the R estimator's ``colour_ratios`` at its phi: the marginal variance its hypothesis implies).
+    ``separable``: whether every P has no cross-axis term (``None`` checks); with a diagonal R such members are
+    updated axis by axis.
     Returns the posterior members (P symmetrised; a unicycle member's heading wrapped to [-pi, pi)), each member's
     innovation log-likelihood l (U, K) (constant dropped) and ok (U,): every member of the track finite.
     """
-    if xb.shape[2] == 4 and _axis_separable(pb, r):
+    if xb.shape[2] == 4 and (_axis_separable(pb, r) if separable is None else separable and bank_r_diagonal(r)):
         return _axis_bank_update(xb, pb, z, r, settings, colour)
     return _matrix_bank_update(xb, pb, z, r, h, eye, settings, colour)
 
@@ -354,11 +363,12 @@ def _axis_bank_update(xb, pb, z, r, settings, colour):
     m = u * k
     x, pr = _axis_rows(xb, pb, m)
     zz = np.repeat(z.T, k, axis=1)
-    rr = np.repeat(r.reshape(-1, 4)[:, 0:4:3].T, k, axis=1)
     axis_colour = None
-    if colour is not None:
+    if colour is None:
+        rr = np.repeat(r.reshape(-1, 4)[:, 0:4:3].T, k, axis=1)
+    else:
         phi, vhat, fph, hph, scale = colour
-        rr = rr * np.tile(scale, u)
+        rr = (r.reshape(-1, 4)[:, 0:4:3].T[:, :, None] * scale).reshape(2, m)  # each member's R factor
         f = fph.reshape(m, 8).T[[0, 3, 4, 7]]  # (F P H^T)_pos,a and _vel,a rows
         axis_colour = (phi.reshape(-1), vhat.reshape(m, 2).T, f[0:2], f[2:4], hph.reshape(m, 4).T[0:4:3])
     y, s, x_post, p_post = _axis_update(x, pr, zz, rr, settings, axis_colour)

@@ -87,6 +87,7 @@ from estimation.q_bank import (
     bank_members,
     bank_mixture,
     bank_predict,
+    bank_r_diagonal,
     bank_to_unicycle,
     bank_unicycle_predict,
     bank_update,
@@ -229,6 +230,10 @@ class EkfTracker(ObstacleEstimator):
         self._vhat, self._fph, self._hph = np.zeros((n, kc, 2)), np.zeros((n, kc, 5, 2)), np.zeros((n, kc, 2, 2))
         self._fresh, self._ready = np.zeros(n, dtype=bool), np.zeros(n, dtype=bool)
         self._xb, self._Pb, self._log_w = np.zeros((n, k, 4)), np.zeros((n, k, 4, 4)), np.zeros((n, k))
+        # the CV members have no term between the x and y axes (born diagonal, F and Q per axis) while every R has
+        # been diagonal: then q_bank filters them axis by axis without checking; the first R with a correlation
+        # between the axes ends it for good (until reset)
+        self._separable = True
         # a unicycle track's members after its CV start (q_bank_unicycle; otherwise it leaves the bank there)
         self._bank_uni = self._bank and s.q_bank_unicycle and s.motion_model == "unicycle"
         ku = k if self._bank_uni else 0
@@ -326,7 +331,7 @@ class EkfTracker(ObstacleEstimator):
             self._fresh[slots] = False
         if cv.size and self._bank:  # every member by its own q, the track the mixture (weights unchanged)
             q = np.broadcast_to(self._bank_q, (len(cv), len(self._bank_q)))
-            out = bank_predict(self._xb[cv], self._Pb[cv], t - self._t[cv], q, memory=self._coloured)
+            out = bank_predict(self._xb[cv], self._Pb[cv], t - self._t[cv], q, self._coloured, self._separable)
             xb, pb = out[:2]
             if self._coloured:  # F P H^T, H P H^T of the posteriors just predicted, for the differenced update
                 self._fph[cv, :, :4], self._hph[cv] = out[2:]
@@ -490,16 +495,21 @@ class EkfTracker(ObstacleEstimator):
         if self._coloured:
             phi = np.where(self._ready[slots, None], self._bank_phi[None, :], 0.0)
             colour = (phi, self._vhat[slots], self._fph[slots, :, :n], self._hph[slots], self._r_scale)
-        xb, pb, loglik, ok = bank_update(xs[slots], ps[slots], z, r, H, I, self.settings, colour)
-        good = slots[ok]
+        separable = None
+        if model == "cv":
+            self._separable = separable = self._separable and bank_r_diagonal(r)
+        xb, pb, loglik, ok = bank_update(xs[slots], ps[slots], z, r, H, I, self.settings, colour, separable)
+        good = slots
+        if not ok.all():  # the rare track with a non-finite member keeps its prior
+            good, xb, pb, loglik, z = slots[ok], xb[ok], pb[ok], loglik[ok], z[ok]
         if self._coloured:  # each member's posterior residual, the noise estimate the next update differences with
-            self._vhat[good] = z[ok, None, :] - xb[ok, :, :2]
+            self._vhat[good] = z[:, None, :] - xb[:, :, :2]
             self._fresh[good], self._ready[good] = True, False
-        log_w = faded_log_weights(self._log_w[good], loglik[ok], self._t[good] - self._last_update[good],
+        log_w = faded_log_weights(self._log_w[good], loglik, self._t[good] - self._last_update[good],
                                   self.settings.q_bank_memory_s, self._log_prior)  # fmt: skip
-        xs[good], ps[good], self._log_w[good] = xb[ok], pb[ok], log_w
+        xs[good], ps[good], self._log_w[good] = xb, pb, log_w
         q = np.broadcast_to(self._bank_q, (len(good), len(self._bank_q)))
-        self.x[good, :n, 0], self.P[good, :n, :n], self._q_psd[good], _ = bank_mixture(xb[ok], pb[ok], log_w, q)
+        self.x[good, :n, 0], self.P[good, :n, :n], self._q_psd[good], _ = bank_mixture(xb, pb, log_w, q)
         return ok
 
     def _start_unicycles(self, slots: np.ndarray) -> None:

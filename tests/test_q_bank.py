@@ -616,3 +616,28 @@ def test_members_with_a_term_between_the_axes_take_the_matrices():
     bad = pb.copy()
     bad[0, 0, 0, 1] = np.nan
     assert not _axis_separable(bad)  # a NaN is not a zero: the matrices, whose checks catch it
+
+
+@pytest.mark.parametrize("r_name", ["sdae", "innovation"])
+def test_the_tracker_filters_axis_by_axis_as_with_the_matrices(r_name):
+    """The same tracker with its members in 4x4 matrices throughout; the innovation R has a term between the axes,
+    which ends the axis-by-axis path for good at its first update."""
+    import estimation.sdae_r  # noqa: F401 - registers the "sdae" R estimator
+    from estimation.tracker import make_tracker
+
+    t = 0.1 * np.arange(60)
+    z = np.column_stack([3.0 * np.sin(0.5 * t), 0.9 * t]) + noisy(np.zeros((60, 2)), 21)
+    settings = {"adaptive_q": "bank", "q_bank_noise_correlations": (-0.4, 0.0, 0.6), "robust_update": "huber"}
+    fast, slow = make_tracker(r_name, **settings), make_tracker(r_name, **settings)
+    slow._separable = False  # the matrices from the start
+    for k in range(len(t)):
+        tick = EstimatorInput(float(t[k]), z[k][None], np.zeros(2), SIGMA_M)
+        a, b = fast.step(tick), slow.step(tick)
+        assert len(a) == len(b)
+        for ta, tb in zip(a, b, strict=True):
+            np.testing.assert_allclose(ta.position_m, tb.position_m, rtol=1e-10, atol=1e-13)
+            np.testing.assert_allclose(ta.covariance, tb.covariance, rtol=1e-9, atol=1e-15)
+    assert fast._separable == (r_name == "sdae")
+    slot = fast._order[0]
+    couples = np.abs(fast._Pb[slot, :, 0, 1]).max() > 0.0
+    assert couples == (r_name == "innovation")  # only a correlated R couples the members' axes
