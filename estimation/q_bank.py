@@ -103,6 +103,15 @@ def bank_log_prior(settings) -> np.ndarray | None:
     return np.log(per_value * (share / share.sum(axis=1, keepdims=True)).reshape(-1))
 
 
+def bank_prior_q(q: np.ndarray, log_prior: np.ndarray | None) -> np.ndarray | float:
+    """The mixture's q, sum_j w_j q_j, under the members' prior weights (a new track's): q (K,) or (U, K)."""
+    if log_prior is None:
+        return q.mean(axis=-1) if q.ndim > 1 else float(q.mean())
+    w = np.exp(log_prior - log_prior.max())
+    w = w / w.sum()
+    return q @ w if q.ndim > 1 else float(q @ w)
+
+
 def nominal_member(factors: np.ndarray, phis: np.ndarray) -> int:
     """Index of the member at q0 that assumes white noise (the nearest factor to 1 among the phi = 0 members)."""
     cost = np.abs(np.log2(factors)) + np.where(phis == 0.0, 0.0, np.inf)

@@ -87,6 +87,7 @@ from estimation.q_bank import (
     bank_members,
     bank_mixture,
     bank_predict,
+    bank_prior_q,
     bank_r_diagonal,
     bank_to_unicycle,
     bank_unicycle_predict,
@@ -227,6 +228,7 @@ class EkfTracker(ObstacleEstimator):
         self._coloured = self._bank and bool(np.any(self._bank_phi != 0.0))
         kc = k if self._coloured else 0
         self._log_prior = bank_log_prior(s) if self._bank else None
+        self._birth_q = bank_prior_q(self._bank_q, self._log_prior) if self._bank else 0.0
         self._vhat, self._fph, self._hph = np.zeros((n, kc, 2)), np.zeros((n, kc, 5, 2)), np.zeros((n, kc, 2, 2))
         self._fresh, self._ready = np.zeros(n, dtype=bool), np.zeros(n, dtype=bool)
         self._xb, self._Pb, self._log_w = np.zeros((n, k, 4)), np.zeros((n, k, 4, 4)), np.zeros((n, k))
@@ -329,15 +331,16 @@ class EkfTracker(ObstacleEstimator):
         if self._coloured:  # the tracks updated at their last tick difference at this one
             self._ready[slots] = self._fresh[slots]
             self._fresh[slots] = False
-        if cv.size and self._bank:  # every member by its own q, the track the mixture (weights unchanged)
+        if cv.size and self._bank:  # every member by its own q
             q = np.broadcast_to(self._bank_q, (len(cv), len(self._bank_q)))
             out = bank_predict(self._xb[cv], self._Pb[cv], t - self._t[cv], q, self._coloured, self._separable)
-            xb, pb = out[:2]
             if self._coloured:  # F P H^T, H P H^T of the posteriors just predicted, for the differenced update
                 self._fph[cv, :, :4], self._hph[cv] = out[2:]
-            self._xb[cv], self._Pb[cv] = xb, pb
-            self.x[cv, :4, 0], self.P[cv, :4, :4], self._q_psd[cv], _ = bank_mixture(xb, pb, self._log_w[cv], q)
-        elif cv.size:
+            self._xb[cv], self._Pb[cv] = out[:2]
+        # The track itself: a bank track's x, P are its members' mixture, and the mixture of the predicted members
+        # is the mixture predicted with its own q (sum_j w_j q_j, in _q_psd): F is linear and shared, Q linear in q
+        # and the weights do not change (bank_mixture's moments, predicted; equal to rounding)
+        if cv.size:
             psd = self._q_psd[cv] if s.adaptive_q != "off" else s.accel_psd_m2ps3  # each track's own q, adapted
             dts = (t - self._t[cv]).tolist()
             F, Q = _cv_f_q_batch(dts, psd)  # noqa: N806 - filterpy's names
@@ -541,7 +544,7 @@ class EkfTracker(ObstacleEstimator):
         if self._bank:  # every member starts from the birth prior, with equal weights
             self._xb[slot], self._Pb[slot] = self.x[slot, :4, 0], self.P[slot, :4, :4]
             self._log_w[slot] = 0.0 if self._log_prior is None else self._log_prior
-            self._q_psd[slot] = float(self._bank_q.mean())
+            self._q_psd[slot] = self._birth_q  # the mixture's q under the members' prior weights
             if self._coloured:
                 self._fresh[slot] = self._ready[slot] = False
         self.last_r[slot] = var * np.eye(2)
@@ -569,12 +572,15 @@ class EkfTracker(ObstacleEstimator):
         """Confirm tentative tracks with enough hits (or hand them to a coasting track), drop failed and stale ones."""
         s = self.settings
         slots = np.array(self._order, dtype=np.int64)
-        due = (self._track_id[slots] < 0) & (self._hits[slots].sum(axis=1) >= s.confirm_hits)
+        tentative = self._track_id[slots] < 0
+        due = tentative & (self._hits[slots].sum(axis=1) >= s.confirm_hits) if tentative.any() else tentative
         if due.any():
             kept = np.array(self._confirm(due.tolist(), t_s), dtype=np.int64)
         else:  # nothing changes during the pass: one array expression
-            failed = (self._track_id[slots] < 0) & (self._n_hits[slots] >= s.confirm_window)
-            kept = slots[~failed & (t_s - self._last_update[slots] <= s.delete_after_s)]
+            alive = t_s - self._last_update[slots] <= s.delete_after_s
+            if tentative.any():
+                alive &= ~(tentative & (self._n_hits[slots] >= s.confirm_window))  # failed tentative tracks go
+            kept = slots[alive]
         kept = kept[~self._superseded(kept, t_s)]
         self._order = kept.tolist()
         self._used[:] = False
@@ -625,9 +631,11 @@ class EkfTracker(ObstacleEstimator):
         out = np.zeros(len(slots), dtype=bool)
         if self.handover_d2 <= 0.0 or len(slots) < 2:
             return out
+        updated = self._last_update[slots] >= t_s
+        if updated.all():  # the usual tick: no track missed, none superseded
+            return out
         confirmed = self._track_id[slots] >= 0
-        fresh = confirmed & (self._last_update[slots] >= t_s)
-        stale = confirmed & (self._last_update[slots] < t_s)
+        fresh, stale = confirmed & updated, confirmed & ~updated
         if not (fresh.any() and stale.any()):
             return out
         for k in np.flatnonzero(stale).tolist():

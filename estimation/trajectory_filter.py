@@ -52,6 +52,7 @@ from estimation.q_bank import (
     bank_members,
     bank_mixture,
     bank_predict,
+    bank_prior_q,
     bank_to_unicycle,
     bank_unicycle_predict,
     bank_update,
@@ -381,7 +382,7 @@ class _Lockstep:
             self.xb[idx] = self.x[idx, None, :4]
             self.pb[idx] = self.P[idx, None, :4, :4]
             self.log_w[idx] = 0.0 if self.log_prior is None else self.log_prior
-            self.accel_psd[idx] = self.bank_q[idx].mean(axis=1)
+            self.accel_psd[idx] = bank_prior_q(self.bank_q[idx], self.log_prior)
             self.fresh[idx] = self.ready[idx] = False
 
     def predict(self, idx: np.ndarray, t: np.ndarray) -> None:
@@ -401,9 +402,7 @@ class _Lockstep:
             self.xb[cv], self.pb[cv] = out[:2]
             if self.coloured:  # F P H^T, H P H^T of the posteriors just predicted, for the differenced update
                 self.fph[cv, :, :4], self.hph[cv] = out[2:]
-            self.x[cv, :4], self.P[cv, :4, :4], self.accel_psd[cv], _ = bank_mixture(
-                self.xb[cv], self.pb[cv], self.log_w[cv], self.bank_q[cv])  # fmt: skip
-        elif cv.size:
+        if cv.size:  # a bank filter's mixture predicted with its q: the predicted members' mixture (as the tracker)
             self.x[cv, :4], self.P[cv, :4, :4] = _cv_predict(self.x[cv, :4], self.P[cv, :4, :4], dt_cv,
                                                              self._psd(self.accel_psd, cv))  # fmt: skip
         if uni.any() and self.bank_uni:
