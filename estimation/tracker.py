@@ -616,10 +616,17 @@ class EkfTracker(ObstacleEstimator):
                 kept.append(slot)
         return kept
 
-    def _gate_d2(self, slot: int, z: np.ndarray) -> float:
-        """Squared Mahalanobis distance of a position z (2,) from a track, in its gate S = H P H^T + R (its last R)."""
-        y = z - self.x[slot, :2, 0]
-        return float(y @ _inv_2x2(self.P[slot, :2, :2] + self.last_r[slot]) @ y)
+    def _gate_d2_matrix(self, slots: np.ndarray, points: np.ndarray) -> np.ndarray:
+        """(tracks, points) squared Mahalanobis distances of positions (M, 2) from tracks ``slots``, each in its gate.
+
+        The gate of a track is S = H P H^T + R (its last R); y^T S^-1 y written out with the closed-form inverse.
+        """
+        si = _inv_2x2(self.P[slots, :2, :2] + self.last_r[slots])  # (T, 2, 2)
+        y0 = points[None, :, 0] - self.x[slots, 0, 0][:, None]  # (T, M)
+        y1 = points[None, :, 1] - self.x[slots, 1, 0][:, None]
+        a0 = y0 * si[:, 0, 0, None] + y1 * si[:, 1, 0, None]  # y^T S^-1, then its product with y
+        a1 = y0 * si[:, 0, 1, None] + y1 * si[:, 1, 1, None]
+        return a0 * y0 + a1 * y1
 
     def _superseded(self, slots: np.ndarray, t_s: float) -> np.ndarray:
         """Per kept slot: a confirmed track, missed this tick, with an updated confirmed track inside its gate.
@@ -638,8 +645,8 @@ class EkfTracker(ObstacleEstimator):
         fresh, stale = confirmed & updated, confirmed & ~updated
         if not (fresh.any() and stale.any()):
             return out
-        for k in np.flatnonzero(stale).tolist():
-            out[k] = any(self._gate_d2(slots[k], self.x[o, :2, 0]) < self.handover_d2 for o in slots[fresh].tolist())
+        d2 = self._gate_d2_matrix(slots[stale], self.x[slots[fresh], :2, 0])  # (stale, fresh)
+        out[stale] = (d2 < self.handover_d2).any(axis=1)
         return out
 
     def _coasting_track_at(self, order: list[int], new: int, t_s: float) -> int | None:
@@ -651,14 +658,15 @@ class EkfTracker(ObstacleEstimator):
         instead, so the obstacle keeps one track and its id (without this, about 5-10 % of obstacle-ticks in the
         paper's scenarios had a duplicate track for up to ``delete_after_s``).
         """
-        z = self.x[new, :2, 0]
-        best, best_d2 = None, self.handover_d2
-        for pos, slot in enumerate(order):
-            if self._track_id[slot] < 0 or self._last_update[slot] >= t_s:
-                continue
-            if (d2 := self._gate_d2(slot, z)) < best_d2:
-                best, best_d2 = pos, d2
-        return best
+        slots = np.array(order, dtype=np.int64)
+        coasting = np.flatnonzero((self._track_id[slots] >= 0) & (self._last_update[slots] < t_s))
+        if coasting.size == 0:
+            return None
+        d2 = self._gate_d2_matrix(slots[coasting], self.x[new, :2, 0][None])[:, 0]
+        inside = d2 < self.handover_d2
+        if not inside.any():
+            return None
+        return int(coasting[np.flatnonzero(inside)[np.argmin(d2[inside])]])  # the nearest; the first on a tie
 
     # ----- outputs ------------------------------------------------------------------------------------------
     def _states(self, slots: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
