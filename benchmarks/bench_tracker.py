@@ -13,9 +13,10 @@ Scenario: N obstacles in parallel lanes 3 m apart, each at its own constant velo
 (0.1 s) with white noise of 0.05 m and in a shuffled order; the tracker (``fixed`` and ``sdae`` R, motion models
 ``cv`` and ``unicycle`` by default, ``--models`` picks them) warms up 20 ticks so all N tracks are confirmed, then
 ``step`` and ``predict_paths(tracks, 10, 0.1, t)`` are timed per call over ``--ticks`` ticks (median and p90 in
-microseconds). Prints its figures and PASS/FAIL lines for the bars of issue 7 part 6, "one tracker tick with 8
-tracks under 0.4 ms and with 32 tracks under 1.2 ms" (median ``step`` of ``sdae``, each motion model;
-``step + predict`` is printed beside it); asserts nothing.
+microseconds), with the machine's momentary speed before and after (``benchmarks.machine``). Prints its figures
+and PASS/FAIL lines for the bars of issue 7 part 6, "one tracker tick with 8 tracks under 0.4 ms and with 32
+tracks under 1.2 ms" (median ``step`` of ``sdae``, each motion model; ``step + predict`` is printed beside it);
+asserts nothing.
 
 ``--save`` writes every tracker output of the run (track ids, positions, velocities, covariances, R, predicted
 paths per tick) to an ``.npz``, so two versions of the tracker can be compared number for number (the 8-track
@@ -38,6 +39,9 @@ from estimation.interfaces import EstimatorInput, ObstacleTruth  # noqa: E402
 from estimation.models import TRACKER_MODELS  # noqa: E402
 from estimation.registry import VARIANT_SETTINGS  # noqa: E402
 from estimation.tracker import make_tracker  # noqa: E402
+from sim.checkout import benchmark_module  # noqa: E402
+
+gauge_line = benchmark_module("machine").gauge_line  # run as a script, this folder is not importable as a package
 
 DT_S = 0.1
 NOISE_SIGMA_M = 0.05
@@ -130,6 +134,7 @@ def main() -> None:
         parser.error(f"--models: unknown {', '.join(unknown)}; expected some of {', '.join(known)}")
     record = {} if args.save else None
     verdicts = []
+    print(gauge_line("before"))
     for n_obstacles in (int(n) for n in args.tracks.split(",")):
         ticks = scenario(WARMUP_TICKS + args.ticks, args.seed, n_obstacles)
         print(f"{n_obstacles} obstacles, {args.ticks} timed ticks x {args.repeats}, predict_paths horizon "
@@ -151,6 +156,7 @@ def main() -> None:
                       f" {p_med:11.0f} {np.percentile(p, 90):8.0f} | {np.median(s + p):16.0f}")  # fmt: skip
                 if r_name == "sdae":
                     verdicts.append((n_obstacles, model, s_med, n))
+    print(gauge_line("after"))
     for n_obstacles, model, s_med, n in verdicts:
         bar = BAR_US.get(n_obstacles)
         if bar is None:
