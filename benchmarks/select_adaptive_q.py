@@ -2,8 +2,8 @@
 
 Run: ``.venv/bin/python benchmarks/select_adaptive_q.py [--gains 1,2,3] [--floors 0.25,0.05] [--banks
 1/256:4:10,1/64:4:10] [--huber off,3] [--colours 0,-0.4/0/0.5/0.8]
-[--groups eth04,maneuver,lines,turns-t,tails,eth,bench] [--seeds 100:8]
-[--eth-tracks 80] [--workers 2]`` (the default groups are
+[--nominal-weights W[@LOW[~D]]] [--evidence-after N] [--groups eth04,maneuver,lines,turns-t,tails,eth,bench]
+[--seeds 100:8] [--eth-tracks 80] [--workers 2]`` (the default groups are
 the 20 cells the defaults were chosen on, about 15 minutes on two cores with the default grid; ``tails`` and
 ``eth`` add the five cells they were checked on). This is how
 ``TrackerSettings.adaptive_q_whiteness_gain`` and ``adaptive_q_min_factor`` were chosen (README, "How the gain
@@ -19,11 +19,13 @@ chosen, with ``--groups bench,eth04,eth --huber off,2.5,3,3.5``: every cell kind
 ``--colours`` entry A/B/C the default ``sdae-bank`` whose members assume those lag-1 correlations of the noise
 (``q_bank_noise_correlations``; how they were chosen), and each ``--nominal-weights`` entry W the default
 ``sdae-bank`` whose member at q0 keeps W times its prior share (``q_bank_nominal_weight``; W@LOW also with the
-lowest member at LOW q0, W@LOW~D also with a prior over q of D decades, ``q_bank_prior_decades``),
-run beside ``fixed``, ``sdae``, ``sdae-aq``, ``sdae-bank`` (the default) and ``hindsight`` through the tracking
-harness's ``run_cell``. Prints, per cell, RMSE / hindsight RMSE of every row; then per row the geometric mean over
-the cells, the cells more than 5 % above hindsight and more than 2 % above ``fixed`` (issue 7's bars), the worst
-cell against ``sdae-bank`` and the geometric mean of the 2 s FDE against ``sdae-bank``. Asserts nothing.
+lowest member at LOW q0, W@LOW~D also with a prior over q of D decades, ``q_bank_prior_decades``), and each
+``--evidence-after`` entry N the default ``sdae-bank`` whose tracks' first N updates are no evidence about q
+(``q_bank_evidence_after``), run beside ``fixed``, ``sdae``, ``sdae-aq``, ``sdae-bank`` (the default) and
+``hindsight`` through the tracking harness's ``run_cell``. Prints, per cell, RMSE / hindsight RMSE of every row;
+then per row the geometric mean over the cells, the cells more than 5 % above hindsight and more than 2 % above
+``fixed`` (issue 7's bars), the worst cell against ``sdae-bank`` and the geometric mean of the 2 s FDE against
+``sdae-bank``. Asserts nothing.
 """
 
 from __future__ import annotations
@@ -114,6 +116,13 @@ def nominal_rows(specs: list[str]) -> list:
             overrides += (("q_bank_factors", (float(Fraction(low)), TrackerSettings().q_bank_factors[1])),)
         rows.append(th.EstimatorRow(f"nom{spec}", f"nom{spec}", "sdae", tracker_overrides=overrides))
     return rows
+
+
+def evidence_rows(specs: list[str]) -> list:
+    """One default ``sdae-bank`` row per N: a track's first N updates are no evidence about q
+    (``q_bank_evidence_after``), keyed ``ev<N>``."""
+    return [th.EstimatorRow(f"ev{n}", f"ev{n}", "sdae", tracker_overrides=(*th.BANK_OVERRIDES,
+                            ("q_bank_evidence_after", int(n)))) for n in specs]  # fmt: skip
 
 
 def grid_rows(gains: list[float], floors: list[float]) -> list:
@@ -218,6 +227,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--nominal-weights", default="", help="default-bank rows W[@LOW[~D]] whose member at q0 has W "
                     "times its prior share, whose lowest member is LOW q0 and whose prior over q has D decades "
                     "(comma-separated; e.g. 2,4@1/65536,2@1/1048576~2.5)")  # fmt: skip
+    ap.add_argument("--evidence-after", default="", help="default-bank rows whose tracks' first N updates are no "
+                    "evidence about q (comma-separated N; e.g. 0,5,10)")  # fmt: skip
     ap.add_argument("--groups", default=",".join(GROUPS[:4]), help=f"cell groups, of {', '.join(GROUPS)}")
     ap.add_argument("--seeds", default="100:8", help="simulated seeds START:COUNT (the report uses 0-19)")
     ap.add_argument("--eth-tracks", type=int, default=80, help="selection ETH/UCY tracks per experiment")
@@ -233,6 +244,7 @@ def main(argv: list[str] | None = None) -> int:
         banks += huber_rows([h.strip() for h in args.huber.split(",") if h.strip()])
         banks += colour_rows([c.strip() for c in args.colours.split(",") if c.strip()])
         banks += nominal_rows([w.strip() for w in args.nominal_weights.split(",") if w.strip()])
+        banks += evidence_rows([n.strip() for n in args.evidence_after.split(",") if n.strip()])
         for row in banks:  # a bad bound or memory is refused here, not in a worker
             TrackerSettings(**dict(row.tracker_overrides))
     except (ValueError, ZeroDivisionError, TypeError):
@@ -240,7 +252,7 @@ def main(argv: list[str] | None = None) -> int:
     if unknown or not groups:
         print(f"select_adaptive_q: unknown or missing group or number: {', '.join(unknown) or '(none)'}; groups are "
               f"{', '.join(GROUPS)}, --seeds START:COUNT, --banks LOW:HIGH:MEMORY[:RATIO],..., --huber C,..., "
-              f"--colours A/B,..., --nominal-weights W[@LOW[~D]],...",
+              f"--colours A/B,..., --nominal-weights W[@LOW[~D]],..., --evidence-after N,...",
               file=sys.stderr)  # fmt: skip
         return 2
     if min(seeds, default=0) < 20:

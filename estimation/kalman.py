@@ -105,6 +105,11 @@ class TrackerSettings:
         q_bank_prior_decades: standard deviation of the ``"bank"``'s lasting prior over log10 (q / q0), a Gaussian
             (per noise correlation; 0: flat over the members) [decades].
         q_bank_memory_s: time constant of the fading of the members' log-likelihoods in the ``"bank"`` [s].
+        q_bank_evidence_after: a track's first updates whose innovations are no evidence about q: the members are
+            updated, their weights stay at the prior. A windowed R estimator (the SDAE's) gives the nominal R until
+            its first window is full, and an innovation scored under a nominal R that is off says as much about R
+            as about q (a nominal 3x too low made the bank favour high q for the first ~10 s on straight lines);
+            0: every update counts [updates].
         adaptive_q_predictions: the q of an adaptive track's predicted paths (``predict_paths``, the planner's
             input): ``"adapted"``, the track's own (adapted, or the bank's weighted) q; or ``"nominal"``,
             ``accel_psd_m2ps3``: the track's state comes from the adaptation, the uncertainty it is extrapolated
@@ -152,6 +157,7 @@ class TrackerSettings:
     q_bank_white_prior: float = 0.95
     q_bank_nominal_weight: float = 1.0
     q_bank_prior_decades: float = 0.0
+    q_bank_evidence_after: int = 0
     adaptive_q_predictions: str = "adapted"
     robust_update: str = "off"
     robust_huber_threshold: float = 3.0
@@ -218,6 +224,8 @@ class TrackerSettings:
         if not (math.isfinite(self.q_bank_prior_decades) and self.q_bank_prior_decades >= 0.0):
             raise ValueError(f"q_bank_prior_decades: need a finite width >= 0 (0: a flat prior), got "
                              f"{self.q_bank_prior_decades}")  # fmt: skip
+        if self.q_bank_evidence_after < 0:
+            raise ValueError(f"q_bank_evidence_after: need a count of updates >= 0, got {self.q_bank_evidence_after}")
         steps_to_q0 = -math.log(lo) / math.log(self.q_bank_ratio)  # the member at q0 is this many ratios above lo
         if self.adaptive_q_predictions not in ADAPTIVE_Q_PREDICTIONS:
             raise ValueError(f"adaptive_q_predictions must be one of {ADAPTIVE_Q_PREDICTIONS}, "

@@ -390,12 +390,16 @@ def _axis_bank_update(xb, pb, z, r, settings, colour):
 
 
 def faded_log_weights(log_w: np.ndarray, loglik: np.ndarray, dt_s: np.ndarray, memory_s: float,
-                      log_prior: np.ndarray | None = None) -> np.ndarray:  # fmt: skip
+                      log_prior: np.ndarray | None = None,
+                      evidence: np.ndarray | None = None) -> np.ndarray:  # fmt: skip
     """L (U, K) after an update: a L + l, a = exp(-dt / memory), shifted so each track's largest is 0.
 
     The shift leaves the weights unchanged. With a ``log_prior`` c (K,): a L + l + (1 - a) c, so the prior lasts
-    (L - c is the faded likelihood sum).
+    (L - c is the faded likelihood sum). ``evidence`` (U,) bool: tracks whose update counts; the others add no l
+    (``q_bank_evidence_after``: their L, the prior since birth, stays the prior; ``None``: all count).
     """
+    if evidence is not None and not evidence.all():
+        loglik = np.where(evidence[:, None], loglik, 0.0)
     fade = np.exp(-np.maximum(np.asarray(dt_s, dtype=float), 0.0) / memory_s)
     out = fade[:, None] * log_w + loglik
     if log_prior is not None:

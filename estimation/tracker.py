@@ -508,8 +508,9 @@ class EkfTracker(ObstacleEstimator):
         if self._coloured:  # each member's posterior residual, the noise estimate the next update differences with
             self._vhat[good] = z[:, None, :] - xb[:, :, :2]
             self._fresh[good], self._ready[good] = True, False
+        evidence = self._n_updates[good] >= self.settings.q_bank_evidence_after  # (_n_updates: before this one)
         log_w = faded_log_weights(self._log_w[good], loglik, self._t[good] - self._last_update[good],
-                                  self.settings.q_bank_memory_s, self._log_prior)  # fmt: skip
+                                  self.settings.q_bank_memory_s, self._log_prior, evidence)  # fmt: skip
         xs[good], ps[good], self._log_w[good] = xb, pb, log_w
         q = np.broadcast_to(self._bank_q, (len(good), len(self._bank_q)))
         self.x[good, :n, 0], self.P[good, :n, :n], self._q_psd[good], _ = bank_mixture(xb, pb, log_w, q)

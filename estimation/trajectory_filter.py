@@ -480,8 +480,9 @@ class _Lockstep:
         if self.coloured:  # each member's posterior residual, the noise estimate the next update differences with
             self.vhat[good] = z[ok, None, :] - xb[ok, :, :2]
             self.fresh[good], self.ready[good] = True, False
+        evidence = self.n_updates[good] >= self.settings.q_bank_evidence_after  # (n_updates: before this one)
         log_w = faded_log_weights(self.log_w[good], loglik[ok], self.t_s[good] - self.t_update[good],
-                                  self.settings.q_bank_memory_s, self.log_prior)  # fmt: skip
+                                  self.settings.q_bank_memory_s, self.log_prior, evidence)  # fmt: skip
         y, s = z[ok] - self.x[good, :2], self.P[good, :2, :2] + r[ok]
         xs[good], ps[good], self.log_w[good] = xb[ok], pb[ok], log_w
         self.x[good, :n], self.P[good, :n, :n], self.accel_psd[good], _ = bank_mixture(xb[ok], pb[ok], log_w,
