@@ -8,7 +8,7 @@ import pytest
 from benchmarks.tracking_harness import cv_white_acceleration_trajectory
 from estimation.interfaces import EstimatorInput
 from estimation.kalman import KalmanTrackFilter, TrackerSettings
-from estimation.q_bank import bank_factors, bank_mixture
+from estimation.q_bank import bank_factors, bank_log_prior, bank_mixture
 from estimation.r_estimators import make_r_estimator
 from estimation.registry import make_estimator
 from estimation.tracker import EkfTracker, filter_trajectory
@@ -641,3 +641,31 @@ def test_the_tracker_filters_axis_by_axis_as_with_the_matrices(r_name):
     slot = fast._order[0]
     couples = np.abs(fast._Pb[slot, :, 0, 1]).max() > 0.0
     assert couples == (r_name == "innovation")  # only a correlated R couples the members' axes
+
+
+@pytest.mark.parametrize("model", ["cv", "unicycle"])
+def test_the_first_updates_give_no_evidence_about_q_and_the_rest_do(model):
+    """``q_bank_evidence_after``: the weights stay at the prior through a track's first N updates, online and
+    offline alike; from the next update on they move as before."""
+    t = 0.1 * np.arange(60)
+    z = np.column_stack([3.0 * np.sin(0.5 * t), 0.9 * t]) + ar1_noise(len(t), 0.6, SIGMA_M, 12)
+    s = TrackerSettings(adaptive_q="bank", motion_model=model, q_bank_noise_correlations=(-0.4, 0.0, 0.6),
+                        q_bank_prior_decades=2.0, q_bank_evidence_after=6)  # fmt: skip
+    tracker = EkfTracker(s)
+    prior = bank_log_prior(s)
+    for k in range(len(t)):
+        tracks = tracker.step(EstimatorInput(float(t[k]), z[k][None], np.zeros(2), SIGMA_M))
+        slot = tracker._order[0]
+        log_w = tracker._log_w[slot]
+        at_prior = np.allclose(log_w - log_w.max(), prior - prior.max(), rtol=0, atol=1e-12)
+        assert at_prior == (tracker._n_updates[slot] <= 6), k  # born at k = 0; updates 1..6 are no evidence
+    offline = filter_trajectory(t, z, model, settings=s, nominal_sigma_m=SIGMA_M)
+    np.testing.assert_allclose(tracks[0].position_m, offline.x[-1, :2], rtol=1e-9, atol=1e-12)
+    plain = filter_trajectory(t, z, model, settings=replace(s, q_bank_evidence_after=0), nominal_sigma_m=SIGMA_M)
+    assert not np.allclose(plain.x[-1], offline.x[-1], rtol=0, atol=1e-9)  # the setting changes the estimate
+
+
+@pytest.mark.parametrize("bad", [-1, 2.5, True])
+def test_a_bad_evidence_count_raises(bad):
+    with pytest.raises((ValueError, TypeError), match="q_bank_evidence_after"):
+        TrackerSettings(adaptive_q="bank", q_bank_evidence_after=bad)
