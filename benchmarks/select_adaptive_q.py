@@ -21,11 +21,11 @@ chosen, with ``--groups bench,eth04,eth --huber off,2.5,3,3.5``: every cell kind
 ``sdae-bank`` whose member at q0 keeps W times its prior share (``q_bank_nominal_weight``; W@LOW also with the
 lowest member at LOW q0, W@LOW~D also with a prior over q of D decades, ``q_bank_prior_decades``), and each
 ``--evidence-after`` entry N the default ``sdae-bank`` whose tracks' first N updates are no evidence about q
-(``q_bank_evidence_after``), run beside ``fixed``, ``sdae``, ``sdae-aq``, ``sdae-bank`` (the default) and
-``hindsight`` through the tracking harness's ``run_cell``. Prints, per cell, RMSE / hindsight RMSE of every row;
-then per row the geometric mean over the cells, the cells more than 5 % above hindsight and more than 2 % above
-``fixed`` (issue 7's bars), the worst cell against ``sdae-bank`` and the geometric mean of the 2 s FDE against
-``sdae-bank``. Asserts nothing.
+(``q_bank_evidence_after``; Nc: they still weigh the noise colour, ``q_bank_early_evidence``), run beside
+``fixed``, ``sdae``, ``sdae-aq``, ``sdae-bank`` (the default) and ``hindsight`` through the tracking harness's
+``run_cell``. Prints, per cell, RMSE / hindsight RMSE of every row; then per row the geometric mean over the cells,
+the cells more than 5 % above hindsight and more than 2 % above ``fixed`` (issue 7's bars), the worst cell against
+``sdae-bank`` and the geometric mean of the 2 s FDE against ``sdae-bank``. Asserts nothing.
 """
 
 from __future__ import annotations
@@ -119,10 +119,16 @@ def nominal_rows(specs: list[str]) -> list:
 
 
 def evidence_rows(specs: list[str]) -> list:
-    """One default ``sdae-bank`` row per N: a track's first N updates are no evidence about q
-    (``q_bank_evidence_after``), keyed ``ev<N>``."""
-    return [th.EstimatorRow(f"ev{n}", f"ev{n}", "sdae", tracker_overrides=(*th.BANK_OVERRIDES,
-                            ("q_bank_evidence_after", int(n)))) for n in specs]  # fmt: skip
+    """One default ``sdae-bank`` row per N[c]: a track's first N updates are no evidence about q
+    (``q_bank_evidence_after``; with ``c`` they still weigh the noise colour, ``q_bank_early_evidence="colour"``),
+    keyed ``ev<N>[c]``."""
+    rows = []
+    for spec in specs:
+        colour = spec.endswith("c")
+        overrides = (*th.BANK_OVERRIDES, ("q_bank_evidence_after", int(spec.removesuffix("c"))),
+                     ("q_bank_early_evidence", "colour" if colour else "none"))  # fmt: skip
+        rows.append(th.EstimatorRow(f"ev{spec}", f"ev{spec}", "sdae", tracker_overrides=overrides))
+    return rows
 
 
 def grid_rows(gains: list[float], floors: list[float]) -> list:
@@ -228,7 +234,7 @@ def main(argv: list[str] | None = None) -> int:
                     "times its prior share, whose lowest member is LOW q0 and whose prior over q has D decades "
                     "(comma-separated; e.g. 2,4@1/65536,2@1/1048576~2.5)")  # fmt: skip
     ap.add_argument("--evidence-after", default="", help="default-bank rows whose tracks' first N updates are no "
-                    "evidence about q (comma-separated N; e.g. 0,5,10)")  # fmt: skip
+                    "evidence about q (comma-separated N[c]; c: they still weigh the colour; e.g. 5,10c)")  # fmt: skip
     ap.add_argument("--groups", default=",".join(GROUPS[:4]), help=f"cell groups, of {', '.join(GROUPS)}")
     ap.add_argument("--seeds", default="100:8", help="simulated seeds START:COUNT (the report uses 0-19)")
     ap.add_argument("--eth-tracks", type=int, default=80, help="selection ETH/UCY tracks per experiment")
@@ -252,7 +258,7 @@ def main(argv: list[str] | None = None) -> int:
     if unknown or not groups:
         print(f"select_adaptive_q: unknown or missing group or number: {', '.join(unknown) or '(none)'}; groups are "
               f"{', '.join(GROUPS)}, --seeds START:COUNT, --banks LOW:HIGH:MEMORY[:RATIO],..., --huber C,..., "
-              f"--colours A/B,..., --nominal-weights W[@LOW[~D]],..., --evidence-after N,...",
+              f"--colours A/B,..., --nominal-weights W[@LOW[~D]],..., --evidence-after N[c],...",
               file=sys.stderr)  # fmt: skip
         return 2
     if min(seeds, default=0) < 20:

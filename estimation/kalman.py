@@ -32,6 +32,7 @@ if TYPE_CHECKING:
 ADAPTIVE_Q_METHODS = ("off", "matching", "whiteness", "bank")  # values of TrackerSettings.adaptive_q
 ADAPTIVE_Q_PREDICTIONS = ("adapted", "nominal", "nominal-member")  # values of TrackerSettings.adaptive_q_predictions
 ROBUST_UPDATES = ("off", "huber", "student-t")  # values of TrackerSettings.robust_update
+EARLY_EVIDENCE = ("none", "colour")  # values of TrackerSettings.q_bank_early_evidence
 IMM_PREDICTION_COVARIANCES = ("mixture", "cv")  # values of TrackerSettings.imm_prediction_covariance
 IMM_PREDICTION_MEANS = ("mixture", "cv")  # values of TrackerSettings.imm_prediction_means
 MEASUREMENT_DIM = 2  # m, the dimension of z (position) [-]
@@ -110,6 +111,9 @@ class TrackerSettings:
             its first window is full, and an innovation scored under a nominal R that is off says as much about R
             as about q (a nominal 3x too low made the bank favour high q for the first ~10 s on straight lines);
             0: every update counts [updates].
+        q_bank_early_evidence: what those first updates still weigh: ``"none"``, nothing (the weights stay at the
+            prior); ``"colour"``, the noise correlations (each correlation's members move together by that set's
+            marginal likelihood, their weights over q within it unchanged).
         adaptive_q_predictions: the q of an adaptive track's predicted paths (``predict_paths``, the planner's
             input): ``"adapted"``, the track's own (adapted, or the bank's weighted) q; or ``"nominal"``,
             ``accel_psd_m2ps3``: the track's state comes from the adaptation, the uncertainty it is extrapolated
@@ -158,6 +162,7 @@ class TrackerSettings:
     q_bank_nominal_weight: float = 1.0
     q_bank_prior_decades: float = 0.0
     q_bank_evidence_after: int = 0
+    q_bank_early_evidence: str = "none"
     adaptive_q_predictions: str = "adapted"
     robust_update: str = "off"
     robust_huber_threshold: float = 3.0
@@ -226,6 +231,9 @@ class TrackerSettings:
                              f"{self.q_bank_prior_decades}")  # fmt: skip
         if self.q_bank_evidence_after < 0:
             raise ValueError(f"q_bank_evidence_after: need a count of updates >= 0, got {self.q_bank_evidence_after}")
+        if self.q_bank_early_evidence not in EARLY_EVIDENCE:
+            raise ValueError(f"q_bank_early_evidence must be one of {EARLY_EVIDENCE}, "
+                             f"got {self.q_bank_early_evidence!r}")  # fmt: skip
         steps_to_q0 = -math.log(lo) / math.log(self.q_bank_ratio)  # the member at q0 is this many ratios above lo
         if self.adaptive_q_predictions not in ADAPTIVE_Q_PREDICTIONS:
             raise ValueError(f"adaptive_q_predictions must be one of {ADAPTIVE_Q_PREDICTIONS}, "

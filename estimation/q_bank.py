@@ -112,6 +112,17 @@ def bank_prior_q(q: np.ndarray, log_prior: np.ndarray | None) -> np.ndarray | fl
     return q @ w if q.ndim > 1 else float(q @ w)
 
 
+def bank_colour_groups(settings, phis: np.ndarray) -> np.ndarray | None:
+    """Each member's correlation as a set label (K,), or ``None``.
+
+    The labels where the held-back early updates weigh the noise colour (``q_bank_early_evidence = "colour"`` with
+    several correlations); ``None`` otherwise.
+    """
+    if settings.q_bank_early_evidence != "colour" or len(settings.q_bank_noise_correlations) < 2:
+        return None
+    return np.unique(np.asarray(phis, dtype=float), return_inverse=True)[1]
+
+
 def nominal_member(factors: np.ndarray, phis: np.ndarray) -> int:
     """Index of the member at q0 that assumes white noise (the nearest factor to 1 among the phi = 0 members)."""
     cost = np.abs(np.log2(factors)) + np.where(phis == 0.0, 0.0, np.inf)
@@ -390,21 +401,40 @@ def _axis_bank_update(xb, pb, z, r, settings, colour):
 
 
 def faded_log_weights(log_w: np.ndarray, loglik: np.ndarray, dt_s: np.ndarray, memory_s: float,
-                      log_prior: np.ndarray | None = None,
-                      evidence: np.ndarray | None = None) -> np.ndarray:  # fmt: skip
+                      log_prior: np.ndarray | None = None, evidence: np.ndarray | None = None,
+                      colour_groups: np.ndarray | None = None) -> np.ndarray:  # fmt: skip
     """L (U, K) after an update: a L + l, a = exp(-dt / memory), shifted so each track's largest is 0.
 
     The shift leaves the weights unchanged. With a ``log_prior`` c (K,): a L + l + (1 - a) c, so the prior lasts
     (L - c is the faded likelihood sum). ``evidence`` (U,) bool: tracks whose update counts; the others add no l
     (``q_bank_evidence_after``: their L, the prior since birth, stays the prior; ``None``: all count).
+    ``colour_groups`` (K,): with it, the tracks whose update does not count still weigh the noise correlations:
+    every member of a correlation adds that set's marginal log-likelihood log sum_(i in set) w_i exp(l_i)
+    - log sum_(i in set) w_i (``q_bank_early_evidence = "colour"``).
     """
     if evidence is not None and not evidence.all():
-        loglik = np.where(evidence[:, None], loglik, 0.0)
+        held = loglik if colour_groups is None else _set_marginals(log_w, loglik, colour_groups)
+        loglik = np.where(evidence[:, None], loglik, 0.0 if colour_groups is None else held)
     fade = np.exp(-np.maximum(np.asarray(dt_s, dtype=float), 0.0) / memory_s)
     out = fade[:, None] * log_w + loglik
     if log_prior is not None:
         out += (1.0 - fade)[:, None] * log_prior[None, :]
     return out - out.max(axis=1, keepdims=True)
+
+
+def _set_marginals(log_w: np.ndarray, loglik: np.ndarray, groups: np.ndarray) -> np.ndarray:
+    """(U, K): each member's set's marginal log-likelihood under the weights within the set (log-sum-exp)."""
+    out = np.empty_like(loglik)
+    for g in np.unique(groups).tolist():
+        m = groups == g
+        lw = log_w[:, m]
+        top = lw.max(axis=1, keepdims=True)
+        a = lw + loglik[:, m]
+        a_top = a.max(axis=1, keepdims=True)
+        num = a_top[:, 0] + np.log(np.exp(a - a_top).sum(axis=1))
+        den = top[:, 0] + np.log(np.exp(lw - top).sum(axis=1))
+        out[:, m] = (num - den)[:, None]
+    return out
 
 
 def bank_mixture(xb: np.ndarray, pb: np.ndarray, log_w: np.ndarray, q: np.ndarray):

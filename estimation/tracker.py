@@ -83,6 +83,7 @@ from estimation.kalman import (  # noqa: F401 - re-exported
     update_filters,
 )
 from estimation.q_bank import (
+    bank_colour_groups,
     bank_log_prior,
     bank_members,
     bank_mixture,
@@ -228,6 +229,7 @@ class EkfTracker(ObstacleEstimator):
         self._coloured = self._bank and bool(np.any(self._bank_phi != 0.0))
         kc = k if self._coloured else 0
         self._log_prior = bank_log_prior(s) if self._bank else None
+        self._colour_groups = bank_colour_groups(s, self._bank_phi) if self._bank else None
         self._birth_q = bank_prior_q(self._bank_q, self._log_prior) if self._bank else 0.0
         self._vhat, self._fph, self._hph = np.zeros((n, kc, 2)), np.zeros((n, kc, 5, 2)), np.zeros((n, kc, 2, 2))
         self._fresh, self._ready = np.zeros(n, dtype=bool), np.zeros(n, dtype=bool)
@@ -510,7 +512,8 @@ class EkfTracker(ObstacleEstimator):
             self._fresh[good], self._ready[good] = True, False
         evidence = self._n_updates[good] >= self.settings.q_bank_evidence_after  # (_n_updates: before this one)
         log_w = faded_log_weights(self._log_w[good], loglik, self._t[good] - self._last_update[good],
-                                  self.settings.q_bank_memory_s, self._log_prior, evidence)  # fmt: skip
+                                  self.settings.q_bank_memory_s, self._log_prior, evidence,
+                                  self._colour_groups)  # fmt: skip
         xs[good], ps[good], self._log_w[good] = xb, pb, log_w
         q = np.broadcast_to(self._bank_q, (len(good), len(self._bank_q)))
         self.x[good, :n, 0], self.P[good, :n, :n], self._q_psd[good], _ = bank_mixture(xb, pb, log_w, q)

@@ -48,6 +48,7 @@ from estimation.kalman import (
 )
 from estimation.pf import ParticleFilter, PfSettings
 from estimation.q_bank import (
+    bank_colour_groups,
     bank_log_prior,
     bank_members,
     bank_mixture,
@@ -349,6 +350,7 @@ class _Lockstep:
             self.coloured = bool(np.any(self.bank_phi != 0.0))
             self.r_scale = None  # (K,) set at the first update, from the R estimator (update)
             self.log_prior = bank_log_prior(settings)
+            self.colour_groups = bank_colour_groups(settings, self.bank_phi)
             kc = k if self.coloured else 0
             self.vhat, self.fph, self.hph = np.zeros((n, kc, 2)), np.zeros((n, kc, 5, 2)), np.zeros((n, kc, 2, 2))
             self.fresh, self.ready = np.zeros(n, dtype=bool), np.zeros(n, dtype=bool)
@@ -482,7 +484,8 @@ class _Lockstep:
             self.fresh[good], self.ready[good] = True, False
         evidence = self.n_updates[good] >= self.settings.q_bank_evidence_after  # (n_updates: before this one)
         log_w = faded_log_weights(self.log_w[good], loglik[ok], self.t_s[good] - self.t_update[good],
-                                  self.settings.q_bank_memory_s, self.log_prior, evidence)  # fmt: skip
+                                  self.settings.q_bank_memory_s, self.log_prior, evidence,
+                                  self.colour_groups)  # fmt: skip
         y, s = z[ok] - self.x[good, :2], self.P[good, :2, :2] + r[ok]
         xs[good], ps[good], self.log_w[good] = xb[ok], pb[ok], log_w
         self.x[good, :n], self.P[good, :n, :n], self.accel_psd[good], _ = bank_mixture(xb[ok], pb[ok], log_w,

@@ -669,3 +669,26 @@ def test_the_first_updates_give_no_evidence_about_q_and_the_rest_do(model):
 def test_a_bad_evidence_count_raises(bad):
     with pytest.raises((ValueError, TypeError), match="q_bank_evidence_after"):
         TrackerSettings(adaptive_q="bank", q_bank_evidence_after=bad)
+
+
+def test_early_updates_can_still_weigh_the_noise_colour():
+    """``q_bank_early_evidence="colour"``: through the first N updates each correlation's members move together
+    (their weights over q within it stay the prior's) while the correlations' shares move with the data."""
+    t = 0.1 * np.arange(30)
+    z = np.column_stack([0.8 * t, 1.0 - 0.3 * t]) + ar1_noise(len(t), -0.4, SIGMA_M, 5)
+    s = TrackerSettings(adaptive_q="bank", q_bank_noise_correlations=(-0.4, 0.0, 0.6), q_bank_prior_decades=2.0,
+                        q_bank_evidence_after=40, q_bank_early_evidence="colour")  # fmt: skip
+    tracker = EkfTracker(s)
+    prior = bank_log_prior(s)
+    for k in range(len(t)):
+        tracker.step(EstimatorInput(float(t[k]), z[k][None], np.zeros(2), SIGMA_M))
+    slot = tracker._order[0]
+    log_w, phis = tracker._log_w[slot], tracker._bank_phi
+    for phi in (-0.4, 0.0, 0.6):  # within a correlation: the prior's ratios
+        m = phis == phi
+        np.testing.assert_allclose(log_w[m] - log_w[m].max(), prior[m] - prior[m].max(), rtol=0, atol=1e-9)
+    w = np.exp(log_w - log_w.max())
+    share = {phi: w[phis == phi].sum() / w.sum() for phi in (-0.4, 0.0, 0.6)}
+    assert share[-0.4] > np.exp(prior[phis == -0.4]).sum()  # the blue set gained on blue noise
+    with pytest.raises(ValueError, match="q_bank_early_evidence"):
+        TrackerSettings(adaptive_q="bank", q_bank_early_evidence="q")
