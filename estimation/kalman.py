@@ -109,8 +109,9 @@ class TrackerSettings:
         q_bank_evidence_after: a track's first updates whose innovations are no evidence about q: the members are
             updated, their weights stay at the prior. A windowed R estimator (the SDAE's) gives the nominal R until
             its first window is full, and an innovation scored under a nominal R that is off says as much about R
-            as about q (a nominal 3x too low made the bank favour high q for the first ~10 s on straight lines);
-            0: every update counts [updates].
+            as about q (a nominal 3x too low: the members with a high q, whose S is largest, take the weight; on
+            straight lines 29 % more error over the first quarter of a 30 s run than with the nominal right, README
+            "Holding back a track's first updates"); 0: every update counts [updates].
         q_bank_early_evidence: what those first updates still weigh: ``"none"``, nothing (the weights stay at the
             prior); ``"colour"``, the noise correlations (each correlation's members move together by that set's
             marginal likelihood, their weights over q within it unchanged).
