@@ -2,7 +2,7 @@
 
 Run: ``.venv/bin/python benchmarks/select_adaptive_q.py [--gains 1,2,3] [--floors 0.25,0.05] [--banks
 1/256:4:10,1/64:4:10] [--huber off,3] [--colours 0,-0.4/0/0.5/0.8]
-[--nominal-weights W[@LOW[~D]]] [--evidence-after N] [--groups eth04,maneuver,lines,turns-t,tails,eth,bench]
+[--nominal-weights W[@LOW[~D]]] [--evidence-after N[c]] [--groups eth04,maneuver,lines,turns-t,tails,eth,bench]
 [--seeds 100:8] [--eth-tracks 80] [--workers 2]`` (the default groups are
 the 20 cells the defaults were chosen on, about 15 minutes on two cores with the default grid; ``tails`` and
 ``eth`` add the five cells they were checked on). This is how

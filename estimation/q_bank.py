@@ -413,8 +413,8 @@ def faded_log_weights(log_w: np.ndarray, loglik: np.ndarray, dt_s: np.ndarray, m
     - log sum_(i in set) w_i (``q_bank_early_evidence = "colour"``).
     """
     if evidence is not None and not evidence.all():
-        held = loglik if colour_groups is None else _set_marginals(log_w, loglik, colour_groups)
-        loglik = np.where(evidence[:, None], loglik, 0.0 if colour_groups is None else held)
+        held = 0.0 if colour_groups is None else _set_marginals(log_w, loglik, colour_groups)
+        loglik = np.where(evidence[:, None], loglik, held)
     fade = np.exp(-np.maximum(np.asarray(dt_s, dtype=float), 0.0) / memory_s)
     out = fade[:, None] * log_w + loglik
     if log_prior is not None:
@@ -424,16 +424,13 @@ def faded_log_weights(log_w: np.ndarray, loglik: np.ndarray, dt_s: np.ndarray, m
 
 def _set_marginals(log_w: np.ndarray, loglik: np.ndarray, groups: np.ndarray) -> np.ndarray:
     """(U, K): each member's set's marginal log-likelihood under the weights within the set (log-sum-exp)."""
+    from scipy.special import logsumexp  # scipy.special is loaded already (association's chi-square quantile)
+
     out = np.empty_like(loglik)
     for g in np.unique(groups).tolist():
         m = groups == g
         lw = log_w[:, m]
-        top = lw.max(axis=1, keepdims=True)
-        a = lw + loglik[:, m]
-        a_top = a.max(axis=1, keepdims=True)
-        num = a_top[:, 0] + np.log(np.exp(a - a_top).sum(axis=1))
-        den = top[:, 0] + np.log(np.exp(lw - top).sum(axis=1))
-        out[:, m] = (num - den)[:, None]
+        out[:, m] = (logsumexp(lw + loglik[:, m], axis=1) - logsumexp(lw, axis=1))[:, None]
     return out
 
 

@@ -170,12 +170,10 @@ class WindowDenoiser:
         under m^2, where the network cannot tell noise from its own motion floor). Uncalibrated: weight 1.
         """
         q = np.log(np.maximum(mean_sq_m2, 1e-30))
-        if self._log_g is None:
-            return q, np.ones_like(q)
+        if self._log_g is None or min_noise_share <= 0.0:
+            return self.log_variance_from_residual(q), np.ones_like(q)
         g0 = self._log_g[0]
         share = -np.expm1(g0 - np.maximum(q, g0))  # 0 at or below g0
-        if min_noise_share <= 0.0:
-            return self.log_variance_from_residual(q), np.ones_like(q)
         weight = np.where(share >= min_noise_share, 1.0, (share / min_noise_share) ** 2)
         return self.log_variance_from_residual(q), weight
 
@@ -413,8 +411,10 @@ DOF_HORIZON_WINDOWS = 400  # windows after which the effective dof of the forget
 
 
 @functools.lru_cache(maxsize=32)
-def _log_precision_corrections(window: int, center: str, forgetting: float, axes: int) -> tuple[float, ...]:
+def _log_precision_corrections(window: int, center: str, forgetting: float, axes: int) -> np.ndarray:
     """ln(nu_m / (nu_m - 2)) for m = 1 .. DOF_HORIZON_WINDOWS windows averaged: the precision correction of SdaeR.
+
+    A read-only array (cached: one table per network shape and settings).
 
     Model (white noise, the network's residual taken as the centred window: d = -(I - P) n per axis, which the
     calibration's E[d^2] / sigma^2 ~ 1 - 3 / W bears out): a window's q_i = n_i^T G n_i / W with G = I - P the
@@ -445,7 +445,9 @@ def _log_precision_corrections(window: int, center: str, forgetting: float, axes
     for k in range(1, min(window, DOF_HORIZON_WINDOWS)):
         var[k:] += 2.0 * lag_cov[k] * forgetting**k * s2[: DOF_HORIZON_WINDOWS - k]
     nu = np.maximum(axes * 2.0 * mean**2 * s1**2 / var, MIN_DOF)
-    return tuple(np.log(nu / (nu - 2.0)).tolist())
+    table = np.log(nu / (nu - 2.0))
+    table.setflags(write=False)
+    return table
 
 
 def _fused_variances(log_prior, w0: float, n, log_variance, weight, floor: float) -> np.ndarray:
@@ -467,16 +469,8 @@ def _log_corrections(est: SdaeR | BatchSdaeR, denoiser: WindowDenoiser, counts: 
     if not est.precision_correction:
         return 0.0
     axes = 2 if est.isotropic else 1
-    table = _log_precision_table(denoiser.window, denoiser.normalisation.center, est.forgetting, axes)
+    table = _log_precision_corrections(denoiser.window, denoiser.normalisation.center, est.forgetting, axes)
     return table[np.minimum(np.asarray(counts) - denoiser.window, len(table) - 1)]
-
-
-@functools.lru_cache(maxsize=32)
-def _log_precision_table(window: int, center: str, forgetting: float, axes: int) -> np.ndarray:
-    """:func:`_log_precision_corrections` as a read-only array."""
-    table = np.array(_log_precision_corrections(window, center, forgetting, axes))
-    table.setflags(write=False)
-    return table
 
 
 def _sdae_variances(est: SdaeR | BatchSdaeR, denoiser: WindowDenoiser, nominal_var, n, sums, counts) -> np.ndarray:

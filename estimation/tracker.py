@@ -510,7 +510,8 @@ class EkfTracker(ObstacleEstimator):
         if self._coloured:  # each member's posterior residual, the noise estimate the next update differences with
             self._vhat[good] = z[:, None, :] - xb[:, :, :2]
             self._fresh[good], self._ready[good] = True, False
-        evidence = self._n_updates[good] >= self.settings.q_bank_evidence_after  # (_n_updates: before this one)
+        held = self.settings.q_bank_evidence_after  # updates whose evidence is held back (_n_updates: before this)
+        evidence = self._n_updates[good] >= held if held else None
         log_w = faded_log_weights(self._log_w[good], loglik, self._t[good] - self._last_update[good],
                                   self.settings.q_bank_memory_s, self._log_prior, evidence,
                                   self._colour_groups)  # fmt: skip

@@ -482,7 +482,8 @@ class _Lockstep:
         if self.coloured:  # each member's posterior residual, the noise estimate the next update differences with
             self.vhat[good] = z[ok, None, :] - xb[ok, :, :2]
             self.fresh[good], self.ready[good] = True, False
-        evidence = self.n_updates[good] >= self.settings.q_bank_evidence_after  # (n_updates: before this one)
+        held = self.settings.q_bank_evidence_after  # updates whose evidence is held back (n_updates: before this)
+        evidence = self.n_updates[good] >= held if held else None
         log_w = faded_log_weights(self.log_w[good], loglik[ok], self.t_s[good] - self.t_update[good],
                                   self.settings.q_bank_memory_s, self.log_prior, evidence,
                                   self.colour_groups)  # fmt: skip
