@@ -591,6 +591,7 @@ def cmd_run(args: argparse.Namespace) -> int:
             out_dir=out,
             record=args.record,
             plot=args.plot,
+            plot_in_background=True,  # matplotlib imported beside the episode, not after it (sim.plot_worker)
             progress=sys.stderr.isatty() if args.progress is None else args.progress,
             end_on_collision=args.stop_on_collision,
         )

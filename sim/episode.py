@@ -11,6 +11,7 @@ import importlib.metadata
 import math
 import platform
 import time
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -49,6 +50,9 @@ class EpisodeSettings:
         out_dir: where outputs go (``None``: write nothing).
         record: write ``recording.rrd`` into ``out_dir``.
         plot: write ``episode.png`` (a top-down picture) into ``out_dir``.
+        plot_in_background: draw that picture in a helper process started with the episode, which imports
+            matplotlib (~0.4 s) while the episode runs (:mod:`sim.plot_worker`; ``sdaenav run`` does); the episode
+            draws it itself if the helper fails. Off by default: a sweep's episodes draw no pictures.
         progress: show a progress bar.
         end_on_collision: stop at the first collision.
         detection: rangefinder detection settings (``None``: defaults for the scenario's obstacles).
@@ -61,6 +65,7 @@ class EpisodeSettings:
     out_dir: Path | None = None
     record: bool = False
     plot: bool = False
+    plot_in_background: bool = False
     progress: bool = False
     end_on_collision: bool = True
     detection: DetectionSettings | None = None
@@ -170,6 +175,11 @@ class EpisodeRunner:
                 Path(settings.out_dir) / "recording.rrd", scenario, self.physics.robot_radius_m,
                 estimator=self.estimator.name, planner=self.planner.name,
             )  # fmt: skip
+        self._picture_worker = None
+        if settings.plot and settings.plot_in_background and settings.out_dir is not None:
+            from sim.plot_worker import PictureWorker
+
+            self._picture_worker = PictureWorker()
 
     # ---------------------------------------------------------------------------------------------------------
     def _truth(self) -> ObstacleTruth:
@@ -325,6 +335,14 @@ class EpisodeRunner:
 
     def run(self) -> EpisodeResult:
         """Run to the goal, a collision, the time limit, a physics failure or Ctrl-C."""
+        try:
+            return self._run()
+        finally:
+            if self._picture_worker is not None:  # the picture drawn, given up or never wanted: end the helper
+                self._picture_worker.close()
+
+    def _run(self) -> EpisodeResult:
+        """:meth:`run`, without ending the picture's helper process."""
         ticks: list[TickRecord] = []
         n_ticks = int(round(self.scenario.duration_s / self.scenario.control_period_s))
         bar = _progress_bar(n_ticks, self.scenario.name) if self.settings.progress else None
@@ -356,11 +374,9 @@ class EpisodeRunner:
             result = EpisodeResult(status, metrics, ticks, self.settings.out_dir)
             self._write_summary(result)  # before the picture: a Ctrl-C while plotting cannot lose it
         if self.writer is not None and self.settings.plot and not late:
-            from sim.plots import plot_episode
-
             try:
                 with atomic_output(Path(self.settings.out_dir) / "episode.png") as tmp:
-                    plot_episode(ticks, self.scenario, status, tmp, self.physics.robot_radius_m)
+                    self._draw_picture(ticks, status, tmp)
             except KeyboardInterrupt:
                 late.count += 1
                 self.interrupted_during = self.interrupted_during or "picture"
@@ -371,6 +387,17 @@ class EpisodeRunner:
                 self._write_summary(result)
             if not late or result.status == "interrupted":
                 return result
+
+    def _draw_picture(self, ticks: list[TickRecord], status: str | None, path: Path) -> None:
+        """Write ``episode.png`` to ``path``: by the helper process if there is one, else (or if it fails) here."""
+        worker, radius = self._picture_worker, self.physics.robot_radius_m
+        if worker is not None:
+            if worker.draw(ticks, self.scenario, status, path, radius):
+                return
+            warnings.warn(f"{worker.error}; the episode draws its picture itself", RuntimeWarning, stacklevel=2)
+        from sim.plots import plot_episode
+
+        plot_episode(ticks, self.scenario, status, path, radius)
 
     def _close_outputs(self, status: str | None, ticks: list[TickRecord], bar) -> None:
         """Close the progress bar, the CSVs and the recording (logging an ending the loop did not log)."""

@@ -12,6 +12,7 @@ import pytest
 
 import sim.episode
 import sim.outputs
+import sim.plot_worker
 import sim.plots
 from sim.cli import main
 
@@ -120,14 +121,54 @@ def test_ctrl_c_between_the_two_csv_files_cuts_the_half_tick(tmp_path, monkeypat
     assert _assert_whole_ticks(tmp_path, summary) == 3
 
 
-def test_ctrl_c_while_drawing_the_picture(tmp_path, monkeypatch):
+def test_ctrl_c_while_drawing_the_picture_here(tmp_path, monkeypatch):
     def half_a_picture(ticks, scenario, status, path, *args):
         path.write_bytes(b"\x89PNG half")
         raise KeyboardInterrupt
 
+    def no_helper(self, *args):
+        self.error = "no helper in this test"
+        return False
+
+    monkeypatch.setattr(sim.plot_worker.PictureWorker, "draw", no_helper)  # the episode draws the picture itself
     monkeypatch.setattr(sim.plots, "plot_episode", half_a_picture)
+    with pytest.warns(RuntimeWarning, match="no helper in this test"):
+        code, summary = _run(tmp_path, "--plot")
+    assert code == 130
+    assert summary["status"] == "interrupted" and summary["interrupted_during"] == "picture"
+    assert summary["metrics"]["ticks"] > 0 and _assert_whole_ticks(tmp_path, summary) > 0
+    assert not (tmp_path / "ep" / "episode.png").exists()
+    assert "episode.png" not in summary["outputs"]
+
+
+def test_ctrl_c_while_the_helper_draws_the_picture(tmp_path, monkeypatch):
+    """A Ctrl-C while the episode waits for its picture's helper process: the helper is killed, no picture."""
+    helpers = []
+    start = sim.plot_worker.PictureWorker.__init__
+
+    def started(self):
+        start(self)
+        proc, wait = self._proc, self._proc.communicate
+        calls = {"n": 0}
+
+        def interrupted_wait(*args, **kwargs):
+            calls["n"] += 1
+            if calls["n"] == 1:  # the wait for the picture: the helper has written part of it, then Ctrl-C
+                (tmp_path / "ep" / f"episode{sim.outputs.TEMP_SUFFIX}.png").write_bytes(b"\x89PNG half")
+                raise KeyboardInterrupt
+            return wait(*args, **kwargs)
+
+        proc.communicate = interrupted_wait
+        helpers.append(proc)
+
+    monkeypatch.setattr(sim.plot_worker.PictureWorker, "__init__", started)
     code, summary = _run(tmp_path, "--plot")
     assert code == 130
+    assert len(helpers) == 1 and helpers[0].returncode is not None  # killed and reaped
+    assert summary["status"] == "interrupted" and summary["interrupted_during"] == "picture"
+    assert _assert_whole_ticks(tmp_path, summary) > 0  # no temporary left either
+    assert not (tmp_path / "ep" / "episode.png").exists()
+    assert "episode.png" not in summary["outputs"]
     assert summary["status"] == "interrupted" and summary["interrupted_during"] == "picture"
     assert summary["metrics"]["ticks"] > 0 and _assert_whole_ticks(tmp_path, summary) > 0
     assert not (tmp_path / "ep" / "episode.png").exists()
