@@ -7,6 +7,7 @@ recording). Physics divergence and Ctrl-C end the episode with a status and flus
 
 from __future__ import annotations
 
+import functools
 import importlib.metadata
 import math
 import platform
@@ -131,6 +132,13 @@ def _nominal_sigma(scenario: Scenario) -> float:
 
 
 def _package_versions() -> dict[str, str]:
+    """Versions of Python and the packages an episode's numbers depend on (a copy of the process's one reading)."""
+    return dict(_read_package_versions())
+
+
+@functools.cache
+def _read_package_versions() -> dict[str, str]:
+    """Read once per process: each summary re-reading ten packages' metadata cost 20-40 ms (a run writes two)."""
     out = {"python": platform.python_version()}
     for name in (*PACKAGES, "sdaenav"):
         try:
