@@ -27,6 +27,9 @@ from typing import Any
 _ROOT = str(Path(__file__).resolve().parent.parent)
 #: the child's command line
 COMMAND = (sys.executable, "-m", "sim.plot_worker")
+#: how long the episode waits for its picture before drawing it itself [s] (a first matplotlib import that builds
+#: its font cache takes seconds; a drawing takes about 0.3 s)
+DRAW_TIMEOUT_S = 300.0
 
 
 class PictureWorker:
@@ -57,9 +60,11 @@ class PictureWorker:
             return False
         payload = pickle.dumps((ticks, scenario, status, str(path), robot_radius_m), protocol=pickle.HIGHEST_PROTOCOL)
         try:
-            _, err = self._proc.communicate(payload)
-        except BrokenPipeError:  # the child is gone already
-            _, err = self._proc.communicate()
+            _, err = self._proc.communicate(payload, timeout=DRAW_TIMEOUT_S)
+        except subprocess.TimeoutExpired:
+            self.close()
+            self.error = f"the picture process took longer than {DRAW_TIMEOUT_S:g} s"
+            return False
         except BaseException:
             self.close()
             raise
@@ -77,7 +82,12 @@ class PictureWorker:
             return
         if proc.poll() is None:
             proc.kill()
-        proc.communicate()  # reap it and close the pipes
+        for pipe in (proc.stdin, proc.stderr):
+            try:
+                pipe.close()
+            except OSError:  # unwritten input of a killed child
+                pass
+        proc.wait()  # reap it
 
 
 def main() -> int:

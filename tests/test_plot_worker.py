@@ -80,3 +80,12 @@ def test_sdaenav_run_never_imports_matplotlib_itself(tmp_path):
                           env={**os.environ, "MUJOCO_GL": "disable"})  # fmt: skip
     assert done.stdout.strip().splitlines()[-1] == "0 False", done.stderr
     assert (out / "episode.png").stat().st_size > 10_000
+
+
+def test_a_helper_that_hangs_is_given_up_on(tmp_path, monkeypatch):
+    hanging = (sys.executable, "-c", "import sys, time; sys.stdin.buffer.read(); time.sleep(600)")
+    monkeypatch.setattr(sim.plot_worker, "COMMAND", hanging)
+    monkeypatch.setattr(sim.plot_worker, "DRAW_TIMEOUT_S", 1.0)
+    with pytest.warns(RuntimeWarning, match="took longer than 1 s"):
+        _episode(tmp_path / "ep", background=True)
+    assert (tmp_path / "ep" / "episode.png").stat().st_size > 10_000
