@@ -60,6 +60,11 @@ VARIANT_SETTINGS["sdae-bank"]["q_bank_white_prior"] = 0.95
 VARIANT_SETTINGS["sdae-bank"]["q_bank_factors"] = (2.0**-20, 4.0)
 VARIANT_SETTINGS["sdae-bank"]["q_bank_prior_decades"] = 2.5
 VARIANT_SETTINGS["sdae-bank"]["q_bank_nominal_weight"] = 2.0
+# and a track's first 5 updates move its members and weigh the noise's colour, but say nothing about q: under the
+# nominal R the SDAE gives until its first window is full, innovations are as much about R as about q (README,
+# "Holding back a track's first updates")
+VARIANT_SETTINGS["sdae-bank"]["q_bank_evidence_after"] = 5
+VARIANT_SETTINGS["sdae-bank"]["q_bank_early_evidence"] = "colour"
 
 
 def network_r_name(name: str) -> str | None:
